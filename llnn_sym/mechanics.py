@@ -1,0 +1,339 @@
+"""Second-order mechanical systems written once in CasADi.
+
+A :class:`MechanicalSystem` is given by a kinetic energy T(q, qdot) (or a mass
+matrix M(q), for T = 1/2 qdot^T M qdot), a potential V(q), a damping law and,
+optionally, a map between its generalized coordinates q (m of them) and the
+physical coordinates y (n of them) in which forces are applied and motion is
+observed. Everything else derives from those, here and nowhere else:
+
+    M  = d2T/dqdot2,   K = d2V/dq2,   C = damping matrix
+    f(q, qdot, qddot) = M qddot + (d2T/dqdot dq) qdot - dT/dq + dV/dq + C qdot
+    B(q) = (dy/dq)^T                     (virtual work: physical force -> generalized)
+    ode:  x = [q; qdot],  x' = [qdot; M^-1 (B u - (f(q, qdot, 0)))]
+
+For the true benchmark systems the coordinate map is the identity (m = n,
+B = I). For a learned ROM, the encoder and decoder are the maps, and the very
+same code gives its latent dynamics (paper eqs. 13-14 and Algorithm 2).
+
+Products are formed with ``jtimes`` (directional derivatives) wherever only a
+product is needed; full matrices only where the output is the matrix.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import casadi as ca
+
+Expr = Any  # casadi.SX or casadi.MX
+
+
+# --------------------------------------------------------------------------- damping laws
+@dataclasses.dataclass(frozen=True)
+class ConstantDamping:
+    """Viscous damping with a constant matrix C, shape (m, m)."""
+
+    C: Any
+
+    def matrix(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
+        return _const(q, self.C)
+
+    def force(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
+        return ca.mtimes(_const(q, self.C), qdot)
+
+
+@dataclasses.dataclass(frozen=True)
+class RayleighDamping:
+    """Position-dependent Rayleigh damping C = alpha M(q, qdot) + beta K(q) (paper eq. 13)."""
+
+    alpha: float
+    beta: float
+
+    def matrix(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
+        return self.alpha * system._mass_expr(q, qdot) + self.beta * ca.hessian(
+            system.potential(q), q
+        )[0]
+
+    def force(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
+        grad_v = ca.gradient(system.potential(q), q)
+        return self.alpha * system._mass_times(q, qdot, qdot) + self.beta * ca.jtimes(
+            grad_v, q, qdot
+        )
+
+
+def _const(like: Expr, value) -> Expr:
+    """A constant as the symbol type of ``like`` (SX constants stay sparse-aware)."""
+    return type(like)(ca.DM(value)) if isinstance(like, (ca.SX, ca.MX)) else ca.DM(value)
+
+
+# --------------------------------------------------------------------------- the system
+@dataclasses.dataclass(frozen=True)
+class MechanicalSystem:
+    """A forced, damped Lagrangian system in generalized coordinates q (m,).
+
+    Parameters
+    ----------
+    name : str
+    m : int
+        Number of generalized coordinates (latent dimension for a ROM).
+    potential : callable ``V(q) -> (1,1) expr``
+    damping : ConstantDamping or RayleighDamping (or any object with
+        ``matrix(system, q, qdot)`` and ``force(system, q, qdot)``)
+    kinetic : callable ``T(q, qdot) -> (1,1) expr``, optional
+    mass : callable ``M(q) -> (m, m) expr``, optional
+        Give exactly one of ``kinetic`` and ``mass``; with ``mass``,
+        T = 1/2 qdot^T M(q) qdot and M is used in closed form.
+    n : int, optional
+        Number of physical coordinates y (default m).
+    encoder : callable ``q(y)``, optional; decoder : callable ``y(q)``, optional
+        Maps between physical and generalized coordinates (identity if omitted).
+    sym : {"SX", "MX"}
+        Symbol type of the derived functions. MX keeps network weights as
+        matrix operations; SX is faster for small scalar expressions.
+    coordinate_names, physical_names : tuple of str, optional
+    params : dict
+        Physical parameters, for metadata only.
+    """
+
+    name: str
+    m: int
+    potential: Callable[[Expr], Expr]
+    damping: Any
+    kinetic: Callable[[Expr, Expr], Expr] | None = None
+    mass: Callable[[Expr], Expr] | None = None
+    n: int | None = None
+    encoder: Callable[[Expr], Expr] | None = None
+    decoder: Callable[[Expr], Expr] | None = None
+    sym: str = "SX"
+    coordinate_names: tuple[str, ...] | None = None
+    physical_names: tuple[str, ...] | None = None
+    params: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if (self.kinetic is None) == (self.mass is None):
+            raise ValueError(f"{self.name}: give exactly one of `kinetic` and `mass`")
+        if self.sym not in ("SX", "MX"):
+            raise ValueError(f"{self.name}: sym must be 'SX' or 'MX', got {self.sym!r}")
+        if self.n is None:
+            object.__setattr__(self, "n", self.m)
+        if (self.encoder is None) != (self.decoder is None):
+            raise ValueError(f"{self.name}: give both `encoder` and `decoder`, or neither")
+        if self.encoder is None and self.n != self.m:
+            raise ValueError(f"{self.name}: n != m needs an encoder and a decoder")
+        if self.coordinate_names is None:
+            object.__setattr__(self, "coordinate_names", tuple(f"q{i+1}" for i in range(self.m)))
+        if self.physical_names is None:
+            names = self.coordinate_names if self.encoder is None else tuple(
+                f"y{i+1}" for i in range(self.n)
+            )
+            object.__setattr__(self, "physical_names", names)
+
+    # ------------------------------------------------------------------ expression builders
+    @property
+    def S(self):
+        """The CasADi symbol class (``casadi.SX`` or ``casadi.MX``)."""
+        return ca.SX if self.sym == "SX" else ca.MX
+
+    def _kinetic_expr(self, q: Expr, qdot: Expr) -> Expr:
+        if self.mass is not None:
+            return 0.5 * ca.dot(qdot, ca.mtimes(self.mass(q), qdot))
+        return self.kinetic(q, qdot)
+
+    def _mass_expr(self, q: Expr, qdot: Expr) -> Expr:
+        if self.mass is not None:
+            return self.mass(q)
+        return ca.hessian(self.kinetic(q, qdot), qdot)[0]
+
+    def _mass_times(self, q: Expr, qdot: Expr, v: Expr) -> Expr:
+        """M(q, qdot) v without forming M when T is a general network."""
+        if self.mass is not None:
+            return ca.mtimes(self.mass(q), v)
+        return ca.jtimes(ca.gradient(self.kinetic(q, qdot), qdot), qdot, v)
+
+    def _bias_expr(self, q: Expr, qdot: Expr) -> Expr:
+        """Everything but the inertial term: (d2T/dqdot dq) qdot - dT/dq + dV/dq + C qdot."""
+        T = self._kinetic_expr(q, qdot)
+        p = ca.gradient(T, qdot)  # generalized momentum
+        mixed = ca.jtimes(p, q, qdot)
+        return (
+            mixed
+            - ca.gradient(T, q)
+            + ca.gradient(self.potential(q), q)
+            + self.damping.force(self, q, qdot)
+        )
+
+    def _force_expr(self, q: Expr, qdot: Expr, qddot: Expr) -> Expr:
+        return self._mass_times(q, qdot, qddot) + self._bias_expr(q, qdot)
+
+    def _decode_expr(self, q: Expr) -> Expr:
+        return q if self.decoder is None else self.decoder(q)
+
+    def _encode_expr(self, y: Expr) -> Expr:
+        return y if self.encoder is None else self.encoder(y)
+
+    def _input_map_expr(self, q: Expr) -> Expr:
+        if self.decoder is None:
+            return _const(q, ca.DM.eye(self.m))
+        return ca.jacobian(self.decoder(q), q).T
+
+    def _generalized_input(self, q: Expr, u: Expr) -> Expr:
+        if self.decoder is None:
+            return u
+        return ca.jtimes(self.decoder(q), q, u, True)  # J_dec^T u as one reverse product
+
+    # ------------------------------------------------------------------ CasADi functions
+    def _syms(self, *specs: tuple[str, int]):
+        return [self.S.sym(name, size) for name, size in specs]
+
+    def _function(self, name: str, inputs, outputs, in_names, out_names) -> ca.Function:
+        return ca.Function(name, inputs, outputs, in_names, out_names)
+
+    @functools.cached_property
+    def kinetic_function(self) -> ca.Function:
+        """``kinetic(q, qdot) -> T``."""
+        q, qd = self._syms(("q", self.m), ("qdot", self.m))
+        return self._function("kinetic", [q, qd], [self._kinetic_expr(q, qd)], ["q", "qdot"], ["T"])
+
+    @functools.cached_property
+    def potential_function(self) -> ca.Function:
+        """``potential(q) -> V``."""
+        (q,) = self._syms(("q", self.m))
+        return self._function("potential", [q], [self.potential(q)], ["q"], ["V"])
+
+    @functools.cached_property
+    def mass_function(self) -> ca.Function:
+        """``mass(q, qdot) -> M`` (m, m)."""
+        q, qd = self._syms(("q", self.m), ("qdot", self.m))
+        return self._function("mass", [q, qd], [self._mass_expr(q, qd)], ["q", "qdot"], ["M"])
+
+    @functools.cached_property
+    def stiffness_function(self) -> ca.Function:
+        """``stiffness(q) -> K = d2V/dq2`` (m, m)."""
+        (q,) = self._syms(("q", self.m))
+        return self._function("stiffness", [q], [ca.hessian(self.potential(q), q)[0]], ["q"], ["K"])
+
+    @functools.cached_property
+    def damping_function(self) -> ca.Function:
+        """``damping(q, qdot) -> C`` (m, m)."""
+        q, qd = self._syms(("q", self.m), ("qdot", self.m))
+        C = self.damping.matrix(self, q, qd)
+        return self._function("damping", [q, qd], [C], ["q", "qdot"], ["C"])
+
+    @functools.cached_property
+    def force_function(self) -> ca.Function:
+        """``force(q, qdot, qddot) -> f``: the generalized force producing a motion (m,)."""
+        q, qd, qdd = self._syms(("q", self.m), ("qdot", self.m), ("qddot", self.m))
+        return self._function(
+            "force", [q, qd, qdd], [self._force_expr(q, qd, qdd)], ["q", "qdot", "qddot"], ["f"]
+        )
+
+    @functools.cached_property
+    def input_map_function(self) -> ca.Function:
+        """``input_map(q) -> B`` (m, n): generalized force = B u for a physical force u."""
+        (q,) = self._syms(("q", self.m))
+        return self._function("input_map", [q], [self._input_map_expr(q)], ["q"], ["B"])
+
+    def _on_state(self, name, inner: ca.Function, in_names, out_names) -> ca.Function:
+        """Wrap ``inner(q, qdot, *rest)`` as ``name(*pre, x, *rest)`` with x = [q; qdot].
+
+        Expressions are always built on pure symbols q and qdot (MX cannot be
+        differentiated with respect to a slice of x) and composed here.
+        """
+        x = self.S.sym("x", 2 * self.m)
+        rest = [self.S.sym(n_, inner.size1_in(i + 2)) for i, n_ in enumerate(in_names[1:])]
+        out = inner(x[: self.m], x[self.m :], *rest)
+        out = out if isinstance(out, (list, tuple)) else [out]
+        return self._function(name, [x, *rest], list(out), in_names, out_names)
+
+    @functools.cached_property
+    def ode(self) -> ca.Function:
+        """``ode(x, u) -> xdot`` with x = [q; qdot] (2m,) and u the physical force (n,)."""
+        q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
+        rhs = self._generalized_input(q, u) - self._bias_expr(q, qd)
+        qdd = _solve(self._mass_expr(q, qd), rhs)
+        inner = ca.Function("ode_qv", [q, qd, u], [ca.vertcat(qd, qdd)])
+        return self._on_state("ode", inner, ["x", "u"], ["xdot"])
+
+    @functools.cached_property
+    def ode_implicit(self) -> ca.Function:
+        """``ode_implicit(xdot, x, u) -> res`` (2m,), zero on solutions; no inverse of M."""
+        q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
+        v, a = self._syms(("v", self.m), ("a", self.m))  # xdot = [v; a]
+        res = ca.vertcat(v - qd, self._force_expr(q, qd, a) - self._generalized_input(q, u))
+        inner = ca.Function("ode_implicit_qv", [q, qd, u, v, a], [res])
+        x, u_, xd = self._syms(("x", 2 * self.m), ("u", self.n), ("xdot", 2 * self.m))
+        m = self.m
+        out = inner(x[:m], x[m:], u_, xd[:m], xd[m:])
+        return self._function("ode_implicit", [xd, x, u_], [out], ["xdot", "x", "u"], ["res"])
+
+    @functools.cached_property
+    def energy_function(self) -> ca.Function:
+        """``energy(x) -> [E, T, V]``: total, kinetic and potential energy."""
+        q, qd = self._syms(("q", self.m), ("qdot", self.m))
+        T, V = self._kinetic_expr(q, qd), self.potential(q)
+        inner = ca.Function("energy_qv", [q, qd], [T + V, T, V])
+        return self._on_state("energy", inner, ["x"], ["E", "T", "V"])
+
+    @functools.cached_property
+    def encode_function(self) -> ca.Function:
+        """``encode(y) -> q``: physical (n,) to generalized (m,) coordinates."""
+        (y,) = self._syms(("y", self.n))
+        return self._function("encode", [y], [self._encode_expr(y)], ["y"], ["q"])
+
+    @functools.cached_property
+    def decode_function(self) -> ca.Function:
+        """``decode(q) -> y``: generalized (m,) to physical (n,) coordinates."""
+        (q,) = self._syms(("q", self.m))
+        return self._function("decode", [q], [self._decode_expr(q)], ["q"], ["y"])
+
+    @functools.cached_property
+    def lift(self) -> ca.Function:
+        """``lift(y, ydot) -> x = [q(y); J_enc(y) ydot]`` (2m,) (Algorithm 2, steps 1-3)."""
+        y, yd = self._syms(("y", self.n), ("ydot", self.n))
+        q = self._encode_expr(y)
+        return self._function("lift", [y, yd], [ca.vertcat(q, ca.jtimes(q, y, yd))], ["y", "ydot"], ["x"])
+
+    @functools.cached_property
+    def output(self) -> ca.Function:
+        """``output(x) -> [y(q); J_dec(q) qdot]`` (2n,) (Algorithm 2, step 16)."""
+        q, qd = self._syms(("q", self.m), ("qdot", self.m))
+        y = self._decode_expr(q)
+        inner = ca.Function("output_qv", [q, qd], [ca.vertcat(y, ca.jtimes(y, q, qd))])
+        return self._on_state("output", inner, ["x"], ["y"])
+
+    @functools.cached_property
+    def physical_force(self) -> ca.Function:
+        """``force_q(y, ydot, yddot) -> f_y`` (n,): the physical force of a physical motion.
+
+        Latent velocity and acceleration by the chain rule (paper eqs. 3-7), the
+        generalized force (eq. 13) and its projection J_enc^T f (eq. 14).
+        """
+        y, yd, ydd = self._syms(("q", self.n), ("qdot", self.n), ("qddot", self.n))
+        q = self._encode_expr(y)
+        qd = ca.jtimes(q, y, yd)
+        qdd = ca.jtimes(q, y, ydd) + ca.jtimes(ca.jtimes(q, y, yd), y, yd)
+        f = self.force_function(q, qd, qdd)
+        fy = ca.jtimes(q, y, f, True)
+        return self._function("force_q", [y, yd, ydd], [fy], ["q", "qdot", "qddot"], ["f_q"])
+
+    # ------------------------------------------------------------------ conveniences
+    def with_sym(self, sym: str) -> "MechanicalSystem":
+        """The same system with another symbol type."""
+        return dataclasses.replace(self, sym=sym)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.coordinate_names + tuple(f"{c}_dot" for c in self.coordinate_names)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return self.physical_names + tuple(f"{c}_dot" for c in self.physical_names)
+
+
+def _solve(A: Expr, b: Expr) -> Expr:
+    """A^-1 b for a small symmetric positive definite A, code-generation friendly."""
+    if isinstance(A, ca.MX) or isinstance(b, ca.MX):
+        return ca.solve(A, b, "symbolicqr")
+    return ca.solve(A, b)
