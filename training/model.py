@@ -22,63 +22,21 @@ layer, none after the last). Saved arrays (see :func:`weight_arrays`):
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
 import torch
 from torch import nn
 
+from llnn_sym.architecture import ModelConfig
 from llnn_sym.errors import ConfigError
 
 ACTIVATIONS = {
     "gelu": lambda: nn.GELU(approximate="none"),
     "elu": nn.ELU,
-    "softplus": nn.Softplus,
+    "softplus": nn.Softplus,  # beta = 1, threshold = 20
     "tanh": nn.Tanh,
 }
-KINETIC_VARIANTS = ("structured", "mlp")
-
-
-@dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Architecture of an L-LNN (paper Table 2)."""
-
-    n: int
-    m: int
-    kinetic: str = "structured"
-    activation: str = "gelu"
-    encoder_depth: int = 1
-    encoder_width: int = 64
-    decoder_depth: int = 1
-    decoder_width: int = 64
-    potential_depth: int = 3
-    potential_width: int = 128
-    kinetic_depth: int = 1
-    kinetic_width: int = 128
-    mass_epsilon: float = 1e-3
-
-    def __post_init__(self):
-        if self.activation == "relu":
-            raise ConfigError(
-                "model.activation = 'relu' is not allowed: its Hessian is zero, so the mass"
-                " and stiffness matrices (second derivatives) would vanish; use gelu, elu,"
-                " softplus or tanh"
-            )
-        if self.activation not in ACTIVATIONS:
-            raise ConfigError(
-                f"model.activation = {self.activation!r}; expected one of {', '.join(ACTIVATIONS)}"
-            )
-        if self.kinetic not in KINETIC_VARIANTS:
-            raise ConfigError(
-                f"model.kinetic = {self.kinetic!r}; expected one of {', '.join(KINETIC_VARIANTS)}"
-            )
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.type == "int" and (not isinstance(v, int) or v < (0 if "depth" in f.name else 1)):
-                raise ConfigError(f"model.{f.name} must be a positive integer, got {v!r}")
-        if not self.mass_epsilon >= 0:
-            raise ConfigError(f"model.mass_epsilon must be >= 0, got {self.mass_epsilon!r}")
 
 
 def mlp(sizes: list[int], activation: str) -> nn.Sequential:
@@ -107,17 +65,9 @@ class LLNN(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
+        for net in ("encoder", "decoder", "potential", "kinetic"):
+            setattr(self, net, mlp(cfg.layer_sizes(net), cfg.activation))
         n, m = cfg.n, cfg.m
-        hidden = lambda depth, width: [width] * depth  # noqa: E731
-        self.encoder = mlp([n, *hidden(cfg.encoder_depth, cfg.encoder_width), m], cfg.activation)
-        self.decoder = mlp([m, *hidden(cfg.decoder_depth, cfg.decoder_width), n], cfg.activation)
-        self.potential = mlp(
-            [m, *hidden(cfg.potential_depth, cfg.potential_width), 1], cfg.activation
-        )
-        k_in, k_out = (m, m * (m + 1) // 2) if cfg.kinetic == "structured" else (2 * m, 1)
-        self.kinetic = mlp(
-            [k_in, *hidden(cfg.kinetic_depth, cfg.kinetic_width), k_out], cfg.activation
-        )
         self.register_buffer("q_shift", torch.zeros(n))
         self.register_buffer("q_scale", torch.ones(n))
         self.register_buffer("energy_scale", torch.tensor(1.0))

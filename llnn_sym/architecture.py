@@ -1,0 +1,81 @@
+"""The architecture of an L-LNN: the one description that training (torch) and the
+symbolic rebuild (CasADi) share. Torch-free.
+
+A run folder's ``config.toml`` holds it as its ``[model]`` table, one key per field.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from .errors import ConfigError
+
+ACTIVATION_NAMES = ("gelu", "elu", "softplus", "tanh")
+KINETIC_VARIANTS = ("structured", "mlp")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Architecture of an L-LNN (paper Table 2)."""
+
+    n: int
+    m: int
+    kinetic: str = "structured"
+    activation: str = "gelu"
+    encoder_depth: int = 1
+    encoder_width: int = 64
+    decoder_depth: int = 1
+    decoder_width: int = 64
+    potential_depth: int = 3
+    potential_width: int = 128
+    kinetic_depth: int = 1
+    kinetic_width: int = 128
+    mass_epsilon: float = 1e-3
+
+    def __post_init__(self):
+        if self.activation == "relu":
+            raise ConfigError(
+                "model.activation = 'relu' is not allowed: its Hessian is zero, so the mass"
+                " and stiffness matrices (second derivatives) would vanish; use gelu, elu,"
+                " softplus or tanh"
+            )
+        if self.activation not in ACTIVATION_NAMES:
+            raise ConfigError(
+                f"model.activation = {self.activation!r}; expected one of {', '.join(ACTIVATION_NAMES)}"
+            )
+        if self.kinetic not in KINETIC_VARIANTS:
+            raise ConfigError(
+                f"model.kinetic = {self.kinetic!r}; expected one of {', '.join(KINETIC_VARIANTS)}"
+            )
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.type == "int" and (not isinstance(v, int) or v < (0 if "depth" in f.name else 1)):
+                raise ConfigError(f"model.{f.name} must be a positive integer, got {v!r}")
+        if not self.mass_epsilon >= 0:
+            raise ConfigError(f"model.mass_epsilon must be >= 0, got {self.mass_epsilon!r}")
+
+    @classmethod
+    def from_dict(cls, table: dict, source: str = "[model]") -> "ModelConfig":
+        """Build from a ``[model]`` table, naming unknown or missing keys."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(table) - names)
+        if unknown:
+            raise ConfigError(
+                f"{source}: unknown key(s) {', '.join(unknown)}; expected some of {', '.join(sorted(names))}"
+            )
+        missing = [k for k in ("n", "m") if k not in table]
+        if missing:
+            raise ConfigError(f"{source}: missing required key(s) {', '.join(missing)}")
+        return cls(**table)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def layer_sizes(self, net: str) -> list[int]:
+        """Layer widths of one network: ``encoder``, ``decoder``, ``potential`` or ``kinetic``."""
+        n, m = self.n, self.m
+        inputs = {"encoder": n, "decoder": m, "potential": m,
+                  "kinetic": m if self.kinetic == "structured" else 2 * m}
+        outputs = {"encoder": m, "decoder": n, "potential": 1,
+                   "kinetic": m * (m + 1) // 2 if self.kinetic == "structured" else 1}
+        depth, width = getattr(self, f"{net}_depth"), getattr(self, f"{net}_width")
+        return [inputs[net], *[width] * depth, outputs[net]]
