@@ -1,0 +1,249 @@
+"""Time integration of a :class:`~llnn_sym.mechanics.MechanicalSystem`.
+
+``simulate``    integrate ``ode(x, u)`` on an output grid with ``casadi.integrator``
+                (cvodes, rk or collocation) and decode the motion (Algorithm 2)
+``discretize``  a CasADi Function x_{k+1} = F(x_k, u_k), the building block of MPC
+
+The force u is always the physical force (n,), mapped to generalized
+coordinates inside ``ode`` (B(q) u, virtual work), so one call serves a true
+system and a ROM alike.
+"""
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from collections.abc import Callable
+
+import casadi as ca
+import numpy as np
+
+from .errors import UserError
+from .mechanics import MechanicalSystem
+
+#: casadi integrator plugins ``simulate`` accepts
+METHODS = ("cvodes", "idas", "rk", "collocation")
+#: explicit one-step schemes ``discretize`` writes out symbolically
+EXPLICIT_SCHEMES = ("rk4", "euler")
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+    """A simulated motion on an output grid.
+
+    Attributes
+    ----------
+    t : (N,) ndarray
+    x : (N, 2m) ndarray
+        Generalized state [q; qdot] (latent for a ROM).
+    y : (N, 2n) ndarray
+        Physical state [y; ydot], decoded by ``system.output``.
+    u : (N, n) ndarray
+        The physical force at the grid points.
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+
+    @property
+    def q(self) -> np.ndarray:
+        """(N, n) physical positions."""
+        return self.y[:, : self.u.shape[1]]
+
+    @property
+    def qdot(self) -> np.ndarray:
+        """(N, n) physical velocities."""
+        return self.y[:, self.u.shape[1] :]
+
+
+def initial_state(system: MechanicalSystem, x0=None, y0=None) -> np.ndarray:
+    """The generalized initial state (2m,), given directly or lifted from physical ``y0``.
+
+    Parameters
+    ----------
+    x0 : (2m,) array_like, optional
+    y0 : tuple ``(q0, qdot0)`` of (n,) array_like, optional
+        Physical positions and velocities, lifted by ``system.lift``
+        (encoder and its Jacobian, Algorithm 2 steps 1-3).
+    """
+    if (x0 is None) == (y0 is None):
+        raise UserError("give exactly one of x0 (generalized state) and y0 (physical q0, qdot0)")
+    if y0 is not None:
+        q0, qd0 = (np.asarray(v, float).ravel() for v in y0)
+        for label, v in (("q0", q0), ("qdot0", qd0)):
+            if v.size != system.n:
+                raise UserError(f"y0: {label} has {v.size} entries, expected n = {system.n}")
+        return np.array(system.lift(q0, qd0), float).ravel()
+    x0 = np.asarray(x0, float).ravel()
+    if x0.size != 2 * system.m:
+        raise UserError(f"x0 has {x0.size} entries, expected 2m = {2 * system.m}")
+    return x0
+
+
+def simulate(
+    system: MechanicalSystem,
+    x0=None,
+    t=None,
+    u=None,
+    *,
+    method: str = "cvodes",
+    y0=None,
+    rtol: float = 1e-8,
+    atol: float = 1e-10,
+    options: dict | None = None,
+) -> Trajectory:
+    """Integrate the system on the output grid ``t``.
+
+    Parameters
+    ----------
+    system : MechanicalSystem
+    x0 : (2m,) array_like, optional
+        Generalized initial state [q; qdot]; or give ``y0``.
+    t : (N,) array_like
+        Strictly increasing output times, t[0] the initial time.
+    u : None, callable, (n,) or (N, n) array_like
+        The physical force. ``None``: zero. A callable ``u(t) -> (n,)`` is traced
+        once with a CasADi symbol for t (write it with numpy ufuncs or casadi
+        functions) and integrated as an exact function of time. An (n,) array
+        is a constant force. An (N, n) array is a zero-order hold: u[k] acts on
+        [t[k], t[k+1]) (its last row is only recorded).
+    method : {"cvodes", "idas", "rk", "collocation"}
+        casadi integrator plugin. ``rk`` and ``collocation`` are fixed-step;
+        set their ``number_of_finite_elements`` per output interval in ``options``.
+    y0 : tuple ``(q0, qdot0)`` of (n,) array_like, optional
+        Physical initial state, lifted by ``system.lift``.
+    rtol, atol : float
+        Tolerances of the adaptive plugins (cvodes, idas).
+    options : dict, optional
+        Further casadi integrator options (override the defaults).
+
+    Returns
+    -------
+    Trajectory
+    """
+    if method not in METHODS:
+        raise UserError(f"method {method!r}: expected one of {', '.join(METHODS)}")
+    x_init = initial_state(system, x0, y0)
+    grid = _grid(t)
+    opts = dict(options or {})
+    if method in ("cvodes", "idas"):
+        opts = {"reltol": rtol, "abstol": atol, **opts}
+    if callable(u):
+        x = _simulate_timed(system, x_init, grid, u, method, opts)
+        u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
+    else:
+        u_grid = _force_samples(system, u, grid.size)
+        x = _simulate_held(system, x_init, grid, u_grid, method, opts)
+    y = np.array(system.output.map(grid.size)(x.T), float).T
+    return Trajectory(t=grid, x=x, y=y, u=u_grid)
+
+
+def _grid(t) -> np.ndarray:
+    if t is None:
+        raise UserError("t: give the output grid (N,) of times")
+    grid = np.asarray(t, float).ravel()
+    if grid.size < 2 or not np.all(np.diff(grid) > 0):
+        raise UserError("t: expected at least two strictly increasing times")
+    return grid
+
+
+def _force_samples(system: MechanicalSystem, u, N: int) -> np.ndarray:
+    if u is None:
+        return np.zeros((N, system.n))
+    arr = np.asarray(u, float)
+    if arr.shape == (system.n,):
+        return np.tile(arr, (N, 1))
+    if arr.shape == (N, system.n):
+        return arr
+    raise UserError(
+        f"u: expected None, a callable u(t), shape ({system.n},) or ({N}, {system.n}); got {arr.shape}"
+    )
+
+
+def _trace_force(system: MechanicalSystem, u: Callable, t_sym) -> ca.SX | ca.MX:
+    """``u(t)`` as a CasADi expression of the symbol t."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # numpy ufuncs on casadi symbols
+        try:
+            value = u(t_sym)
+        except Exception as exc:  # any failure of user code to trace symbolically
+            raise UserError(
+                f"u(t) could not be evaluated on a CasADi symbol ({exc}); write it with numpy "
+                "ufuncs or casadi functions, or pass its samples as an (N, n) array"
+            ) from exc
+    parts = value.ravel().tolist() if isinstance(value, np.ndarray) else [value]
+    expr = ca.vertcat(*[t_sym * 0 + p for p in parts])
+    if expr.numel() != system.n:
+        raise UserError(f"u(t) returned {expr.numel()} entries, expected n = {system.n}")
+    return expr
+
+
+def _simulate_timed(system, x_init, grid, u, method, opts) -> np.ndarray:
+    S = system.S
+    x, t = S.sym("x", 2 * system.m), S.sym("t")
+    dae = {"x": x, "t": t, "ode": system.ode(x, _trace_force(system, u, t))}
+    F = ca.integrator("simulate", method, dae, grid[0], grid[1:], opts)
+    xf = np.array(F(x0=x_init)["xf"], float)
+    return np.vstack([x_init, xf.T])
+
+
+def _simulate_held(system, x_init, grid, u_grid, method, opts) -> np.ndarray:
+    """Zero-order hold: one integrator over the unit interval, time scaled by h, mapped along."""
+    S = system.S
+    x, p = S.sym("x", 2 * system.m), S.sym("p", system.n + 1)  # p = [u; h]
+    dae = {"x": x, "p": p, "ode": p[-1] * system.ode(x, p[:-1])}
+    F = ca.integrator("simulate", method, dae, 0.0, 1.0, opts)
+    xm, pm = ca.MX.sym("x", 2 * system.m), ca.MX.sym("p", system.n + 1)
+    step = ca.Function("step", [xm, pm], [F(x0=xm, p=pm)["xf"]])
+    params = np.vstack([u_grid[:-1].T, np.diff(grid)[None, :]])
+    xf = np.array(step.mapaccum(grid.size - 1)(x_init, params), float)
+    return np.vstack([x_init, xf.T])
+
+
+def discretize(
+    system: MechanicalSystem, dt: float, method: str = "rk4", steps: int = 1
+) -> ca.Function:
+    """A discrete-time model ``F(x, u) -> x_next`` over one interval dt, u held constant.
+
+    Parameters
+    ----------
+    system : MechanicalSystem
+    dt : float
+        Sampling interval.
+    method : {"rk4", "euler"} or a casadi integrator plugin ("cvodes", "idas", "rk", "collocation")
+        ``rk4`` and ``euler`` are written out symbolically (differentiable,
+        code-generation friendly); a plugin name wraps ``casadi.integrator``.
+    steps : int
+        Number of equal sub-steps of the explicit schemes within dt.
+
+    Returns
+    -------
+    casadi.Function
+        ``F(x (2m,), u (n,)) -> x_next (2m,)``, input names ``x``, ``u``, output ``x_next``.
+    """
+    if dt <= 0 or steps < 1:
+        raise UserError(f"discretize: need dt > 0 and steps >= 1, got dt={dt}, steps={steps}")
+    S = system.S
+    x, u = S.sym("x", 2 * system.m), S.sym("u", system.n)
+    if method in EXPLICIT_SCHEMES:
+        f, h = system.ode, dt / steps
+        xk = x
+        for _ in range(steps):
+            if method == "euler":
+                xk = xk + h * f(xk, u)
+            else:
+                k1 = f(xk, u)
+                k2 = f(xk + h / 2 * k1, u)
+                k3 = f(xk + h / 2 * k2, u)
+                k4 = f(xk + h * k3, u)
+                xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        x_next = xk
+    elif method in METHODS:
+        F = ca.integrator("discrete_step", method, {"x": x, "p": u, "ode": system.ode(x, u)}, 0.0, dt)
+        x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)  # integrators take MX only
+        x_next = F(x0=x, p=u)["xf"]
+    else:
+        raise UserError(f"discretize: method {method!r}: expected one of "
+                        f"{', '.join(EXPLICIT_SCHEMES + METHODS)}")
+    return ca.Function("discrete", [x, u], [x_next], ["x", "u"], ["x_next"])
