@@ -1,0 +1,499 @@
+"""Training datasets of forced benchmark systems (paper section 3.2), and their .npz files.
+
+A dataset is S time series of N samples of an n-DOF system: time ``t`` (S, N),
+displacement ``q``, velocity ``qdot``, acceleration ``qddot`` and applied external
+force ``f`` (S, N, n), the harmonic forcing of each series (``forcing_amplitude``
+and ``forcing_omega``, (S, n), zero for unforced DOFs) and a ``meta`` dict.
+
+Generation (:func:`generate`) follows section 3.2: every series starts from rest
+and is driven by f_i(t) = F_i sin(omega_i t) on the recipe's forced DOFs, with
+F_i and omega_i drawn uniformly per series; classical RK4 with the forcing
+evaluated at the stage times, dt = 0.01 s for 10 s (1001 samples including
+t = 0); all series are integrated at once. The acceleration of each sample is
+the system's equation of motion ``system.ode`` at that sample's state and force.
+
+Noise (:func:`add_noise`, section 4): zero-mean Gaussian noise with standard
+deviation ``level`` times the standard deviation of each signal channel (per
+array and DOF, over all series and samples of the clean data) is added to q,
+qdot, qddot and f; t and the forcing parameters stay exact.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import uuid
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from llnn_sym import __version__
+from llnn_sym.errors import DatasetError, UserError
+from llnn_sym.systems import get_system
+
+#: Arrays every dataset file must hold, with their axes.
+REQUIRED_ARRAYS = {"t": "(S, N)", "q": "(S, N, n)", "qdot": "(S, N, n)", "qddot": "(S, N, n)",
+                   "f": "(S, N, n)"}
+#: Arrays that may be missing in user data (zeros if so).
+OPTIONAL_ARRAYS = {"forcing_amplitude": "(S, n)", "forcing_omega": "(S, n)"}
+#: The measured signals, to which :func:`add_noise` adds noise.
+NOISY_ARRAYS = ("q", "qdot", "qddot", "f")
+_SIGNALS = ("q", "qdot", "qddot", "f")
+
+
+# --------------------------------------------------------------------------- recipes
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """How the series of a dataset are forced.
+
+    Parameters
+    ----------
+    series : int
+        Default number of series S.
+    forced : tuple of int
+        Forced DOFs, 0-based; negative counts from the last DOF (-1 = last).
+    amplitude, omega : (float, float)
+        Uniform ranges of F_i and omega_i (rad/s), drawn independently per series and forced DOF.
+    source : str
+        Where the recipe comes from.
+    """
+
+    series: int
+    forced: tuple[int, ...]
+    amplitude: tuple[float, float]
+    omega: tuple[float, float]
+    source: str
+
+    def forced_dofs(self, n: int) -> list[int]:
+        """The forced DOFs (0-based) of an n-DOF system."""
+        dofs = sorted({d % n for d in self.forced if -n <= d < n})
+        if len(dofs) != len(self.forced):
+            raise UserError(
+                f"the recipe's forced DOFs {self.forced} (0-based, negative from the end) "
+                f"are not distinct DOFs of a system with n = {n}"
+            )
+        return dofs
+
+
+#: family -> recipe name -> Recipe. ``five-dof`` is ``duffing-5``: the chain recipes
+#: apply to every ``duffing-N``.
+RECIPES: dict[str, dict[str, Recipe]] = {
+    "two-dof": {
+        "paper": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0), "section 3.2"),
+        "noisy": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0),
+                        "section 4.1: the section 3.2 dataset, to which noise is added"),
+    },
+    "duffing-N": {
+        "paper": Recipe(70, (-1,), (-1.0, 1.0), (0.0, 5.0), "section 3.2: force on the last DOF"),
+        "noisy": Recipe(100, (1, -1), (-1.0, 1.0), (0.0, 12.0),
+                        "section 4.2: forces on DOF 2 and the last DOF"),
+    },
+}
+
+
+def _recipe(system_name: str, recipe: str) -> Recipe:
+    family = "two-dof" if system_name == "two-dof" else "duffing-N"
+    if recipe not in RECIPES[family]:
+        raise UserError(
+            f"unknown recipe {recipe!r} for {system_name}; expected one of "
+            f"{', '.join(RECIPES[family])}"
+        )
+    return RECIPES[family][recipe]
+
+
+# --------------------------------------------------------------------------- the dataset
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """S time series of an n-DOF forced system.
+
+    Attributes
+    ----------
+    t : (S, N) ndarray
+    q, qdot, qddot : (S, N, n) ndarray
+    f : (S, N, n) ndarray
+        Applied external force.
+    forcing_amplitude, forcing_omega : (S, n) ndarray
+        F_i and omega_i of f_i = F_i sin(omega_i t); zeros for unforced DOFs.
+    meta : dict
+        System name and parameters, recipe, seed, noise, dt, duration, package version.
+    """
+
+    t: np.ndarray
+    q: np.ndarray
+    qdot: np.ndarray
+    qddot: np.ndarray
+    f: np.ndarray
+    forcing_amplitude: np.ndarray
+    forcing_omega: np.ndarray
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        arrays = {k: getattr(self, k) for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
+        for name, value in _checked(arrays, "dataset").items():
+            object.__setattr__(self, name, value)
+
+    @property
+    def n(self) -> int:
+        """Number of DOFs."""
+        return self.q.shape[2]
+
+    @property
+    def series(self) -> int:
+        """Number of time series S."""
+        return self.q.shape[0]
+
+    @property
+    def samples(self) -> int:
+        """Samples per series N."""
+        return self.q.shape[1]
+
+    def subset(self, index) -> "Dataset":
+        """The series ``index`` (int array or slice) as a new dataset."""
+        arrays = {k: getattr(self, k)[index] for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
+        return Dataset(**arrays, meta=dict(self.meta))
+
+    def split(self, validation_fraction: float = 0.2, seed: int = 0) -> tuple["Dataset", "Dataset"]:
+        """Split by series into (train, validation), seeded.
+
+        ``round(validation_fraction * S)`` series, chosen by a permutation from
+        ``numpy.random.default_rng(seed)``, go to validation; both parts keep
+        their series in the original order. ``meta["split"]`` records the indices.
+        """
+        if not 0.0 < validation_fraction < 1.0:
+            raise UserError(f"validation_fraction must be in (0, 1), got {validation_fraction}")
+        n_val = int(round(validation_fraction * self.series))
+        if not 0 < n_val < self.series:
+            raise UserError(
+                f"cannot split {self.series} series with validation_fraction "
+                f"{validation_fraction}: each part needs at least one series"
+            )
+        perm = np.random.default_rng(seed).permutation(self.series)
+        parts = []
+        for name, idx in (("train", np.sort(perm[n_val:])), ("validation", np.sort(perm[:n_val]))):
+            part = self.subset(idx)
+            part.meta["split"] = dict(part=name, series=idx.tolist(), of=self.series,
+                                      validation_fraction=validation_fraction, seed=seed)
+            parts.append(part)
+        return parts[0], parts[1]
+
+    def save(self, path) -> None:
+        """Write the dataset as one .npz file (atomically: a temporary file, then a rename).
+
+        ``meta`` is stored as a 0-d string array holding its JSON text.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {k: getattr(self, k) for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+        try:
+            with open(tmp, "xb") as fh:
+                np.savez(fh, **arrays, meta=np.array(json.dumps(self.meta)))
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+
+# --------------------------------------------------------------------------- generation
+def generate(
+    system: str,
+    *,
+    series: int | None = None,
+    recipe: str = "paper",
+    noise: float = 0.0,
+    seed: int = 0,
+    duration: float = 10.0,
+    dt: float = 0.01,
+    progress: bool = True,
+) -> Dataset:
+    """Simulate a benchmark system under random harmonic forcing (paper section 3.2).
+
+    Parameters
+    ----------
+    system : str
+        ``two-dof``, ``five-dof`` or ``duffing-N`` (see :func:`llnn_sym.get_system`).
+    series : int, optional
+        Number of series S (default: the recipe's).
+    recipe : str
+        A key of ``RECIPES[family]``: ``paper`` or ``noisy``.
+    noise : float
+        Relative noise level (0.05 for the paper's 5 %), see :func:`add_noise`.
+    seed : int
+        Seeds the forcing draw (``numpy.random.default_rng([seed, 0])``: amplitudes
+        (S, k) first, then frequencies (S, k), k = number of forced DOFs) and,
+        separately, the noise (see :func:`add_noise`).
+    duration, dt : float
+        Simulated time and RK4 step; N = duration / dt + 1 samples including t = 0.
+    progress : bool
+        Show a progress bar over the time steps.
+
+    Returns
+    -------
+    Dataset
+    """
+    sysm = _system(system)
+    rec = _recipe(sysm.name, recipe)
+    S = rec.series if series is None else int(series)
+    if S < 1:
+        raise UserError(f"--series must be at least 1, got {series}")
+    if noise < 0:
+        raise UserError(f"--noise must be >= 0, got {noise}")
+    if not (dt > 0 and duration > 0):
+        raise UserError(f"duration and dt must be positive, got duration={duration}, dt={dt}")
+    steps = int(round(duration / dt))
+    if abs(steps * dt - duration) > 1e-9 * duration:
+        raise UserError(f"duration {duration} is not a whole number of steps dt = {dt}")
+
+    n = sysm.n
+    dofs = rec.forced_dofs(n)
+    rng = np.random.default_rng([seed, 0])
+    amplitude = np.zeros((S, n))
+    omega = np.zeros((S, n))
+    amplitude[:, dofs] = rng.uniform(*rec.amplitude, size=(S, len(dofs)))
+    omega[:, dofs] = rng.uniform(*rec.omega, size=(S, len(dofs)))
+
+    t = np.arange(steps + 1) * dt
+    f = _forcing(amplitude, omega, t)  # (S, N, n)
+    x, xdot = _rk4(_BatchODE(sysm.ode, S), amplitude, omega, t, progress, f"{sysm.name} RK4")
+    q, qdot, qddot = x[..., :n], x[..., n:], xdot[..., n:]
+
+    meta = dict(
+        format="llnn-sym dataset",
+        system=sysm.name,
+        params=dict(sysm.params),
+        recipe=recipe,
+        recipe_details=dict(
+            forced_dofs=[d + 1 for d in dofs],
+            amplitude_range=list(rec.amplitude),
+            omega_range=list(rec.omega),
+            source=rec.source,
+            forcing="f_i(t) = F_i sin(omega_i t), F_i and omega_i uniform per series",
+        ),
+        seed=seed,
+        series=S,
+        samples=t.size,
+        dt=dt,
+        duration=duration,
+        initial_state="rest",
+        integrator="classical RK4, forcing evaluated at the stage times",
+        noise=0.0,
+        package_version=__version__,
+    )
+    ds = Dataset(t=np.tile(t, (S, 1)), q=q, qdot=qdot, qddot=qddot, f=f,
+                 forcing_amplitude=amplitude, forcing_omega=omega, meta=meta)
+    return add_noise(ds, noise, seed) if noise > 0 else ds
+
+
+def _system(name: str):
+    try:
+        return get_system(name)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _forcing(amplitude: np.ndarray, omega: np.ndarray, t) -> np.ndarray:
+    """f = F sin(omega t): (S, n) parameters, scalar t -> (S, n); (N,) t -> (S, N, n)."""
+    t = np.asarray(t, float)
+    if t.ndim == 0:
+        return amplitude * np.sin(omega * t)
+    return amplitude[:, None, :] * np.sin(omega[:, None, :] * t[None, :, None])
+
+
+class _BatchODE:
+    """``ode`` of S states at once, (S, 2n) and (S, n) -> (S, 2n), through CasADi's buffer API.
+
+    Row-major (S, k) numpy arrays are column-major (k, S) CasADi matrices, so
+    ``ode.map(S)`` reads and writes them in place without conversions.
+    """
+
+    def __init__(self, ode, S: int):
+        n2, n = ode.size1_in(0), ode.size1_in(1)
+        self._x, self._u, self._out = np.zeros((S, n2)), np.zeros((S, n)), np.zeros((S, n2))
+        self._buffer, self._eval = ode.map(S).buffer()
+        self._buffer.set_arg(0, memoryview(self._x))
+        self._buffer.set_arg(1, memoryview(self._u))
+        self._buffer.set_res(0, memoryview(self._out))
+
+    def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        self._x[...] = x
+        self._u[...] = u
+        self._eval()
+        return self._out.copy()
+
+
+def _rk4(ode: _BatchODE, amplitude, omega, t, progress: bool, desc: str):
+    """Classical RK4 of all series at once from rest, forced at the stage times.
+
+    Returns the states x = [q, qdot] and their derivatives xdot = ode(x, f(t))
+    at the samples, both (S, N, 2n).
+    """
+    S, n = amplitude.shape
+    rhs = lambda x, tk: ode(x, _forcing(amplitude, omega, tk))  # noqa: E731
+    x = np.zeros((S, 2 * n))
+    xs, xdots = np.empty((t.size, S, 2 * n)), np.empty((t.size, S, 2 * n))
+    xs[0] = x
+    for k in tqdm(range(t.size - 1), desc=desc, unit="step", disable=not progress):
+        tk, h = t[k], t[k + 1] - t[k]
+        k1 = rhs(x, tk)
+        k2 = rhs(x + 0.5 * h * k1, tk + 0.5 * h)
+        k3 = rhs(x + 0.5 * h * k2, tk + 0.5 * h)
+        k4 = rhs(x + h * k3, tk + h)
+        xdots[k] = k1
+        x = x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xs[k + 1] = x
+    xdots[-1] = rhs(x, t[-1])
+    return xs.transpose(1, 0, 2), xdots.transpose(1, 0, 2)
+
+
+# --------------------------------------------------------------------------- noise
+def add_noise(ds: Dataset, level: float, seed: int) -> Dataset:
+    """The dataset with zero-mean Gaussian measurement noise (paper section 4).
+
+    For each array a in q, qdot, qddot, f and each DOF i, noise of standard
+    deviation ``level * std(a[:, :, i])`` (the std over all series and samples
+    of the given data) is added; channels with zero std (unforced DOFs of f)
+    stay exact, as do t and the forcing parameters. The noise comes from
+    ``numpy.random.default_rng([seed, 1])``, drawn array by array in the order
+    q, qdot, qddot, f, each as one (S, N, n) standard normal block; the stream
+    is separate from the forcing draw of :func:`generate` (``[seed, 0]``).
+    ``meta["noise"]`` is the level, ``meta["noise_details"]`` the recipe and stds.
+    """
+    if level < 0:
+        raise UserError(f"noise level must be >= 0, got {level}")
+    if ds.meta.get("noise", 0.0):
+        raise UserError(f"the dataset already has noise (level {ds.meta['noise']})")
+    rng = np.random.default_rng([seed, 1])
+    noisy, stds = {}, {}
+    for name in NOISY_ARRAYS:
+        clean = getattr(ds, name)
+        std = clean.std(axis=(0, 1))
+        noisy[name] = clean + level * std * rng.standard_normal(clean.shape)
+        stds[name] = std.tolist()
+    meta = dict(ds.meta, noise=float(level), noise_details=dict(
+        kind="zero-mean Gaussian, std = level * std of each clean channel (per array and DOF, "
+             "over all series and samples)",
+        arrays=list(NOISY_ARRAYS),
+        seed=seed,
+        rng="numpy.random.default_rng([seed, 1]), arrays in the order listed",
+        channel_std=stds,
+    ))
+    return dataclasses.replace(ds, **noisy, meta=meta)
+
+
+# --------------------------------------------------------------------------- loading
+def load_dataset(path, n: int | None = None) -> Dataset:
+    """Read and validate a dataset .npz file.
+
+    Required arrays: ``t`` (S, N), ``q``, ``qdot``, ``qddot``, ``f`` (S, N, n).
+    Optional: ``forcing_amplitude`` and ``forcing_omega`` (S, n), filled with
+    zeros when missing, and ``meta`` (a JSON object as a string), ``{}`` when
+    missing. Other arrays are ignored.
+
+    Parameters
+    ----------
+    path : str or Path
+    n : int, optional
+        The number of DOFs the model expects; checked against the data.
+
+    Raises
+    ------
+    DatasetError
+        Missing or unreadable file, missing array, inconsistent shape,
+        non-finite value, non-increasing t or n mismatch; the message names
+        the file, the array and the series.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"dataset file {path} does not exist")
+    if path.is_dir():
+        raise DatasetError(f"dataset file {path} is a directory, not an .npz file")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            names = set(npz.files)
+            missing = [k for k in REQUIRED_ARRAYS if k not in names]
+            if missing:
+                raise DatasetError(
+                    f"{path}: missing array(s) {', '.join(missing)}; a dataset needs "
+                    + ", ".join(f"{k} {s}" for k, s in REQUIRED_ARRAYS.items())
+                    + f" (found: {', '.join(sorted(names)) or 'none'})"
+                )
+            arrays = {k: npz[k] for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS) if k in names}
+            meta_raw = npz["meta"] if "meta" in names else None
+    except DatasetError:
+        raise
+    except AttributeError:  # np.load returned a plain array: a .npy file
+        raise DatasetError(f"{path} is a .npy array, not an .npz archive of named arrays") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise DatasetError(f"{path} is not a readable .npz file ({exc})") from None
+
+    meta = _parse_meta(meta_raw, path)
+    S, N = arrays["t"].shape[:2] if arrays["t"].ndim == 2 else (None, None)
+    if S is not None and arrays["q"].ndim == 3:
+        for k in OPTIONAL_ARRAYS:
+            arrays.setdefault(k, np.zeros((S, arrays["q"].shape[2])))
+    checked = _checked(arrays, str(path))
+    if n is not None and checked["q"].shape[2] != n:
+        raise DatasetError(
+            f"{path}: the data have n = {checked['q'].shape[2]} DOFs (last axis of q), "
+            f"but the model expects n = {n}"
+        )
+    return Dataset(**checked, meta=meta)
+
+
+def _parse_meta(raw, path: Path) -> dict:
+    if raw is None:
+        return {}
+    try:
+        meta = json.loads(str(raw[()]) if raw.ndim == 0 else str(raw.ravel()[0]))
+    except (json.JSONDecodeError, IndexError, TypeError) as exc:
+        raise DatasetError(f"{path}: array meta is not a JSON string ({exc})") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{path}: array meta must hold a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _checked(arrays: dict, source: str) -> dict:
+    """Validate shapes, finiteness and time; return float64 copies of the arrays."""
+    out = {}
+    for name, value in arrays.items():
+        try:
+            out[name] = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise DatasetError(
+                f"{source}: array {name} is not numeric (dtype {np.asarray(value).dtype})"
+            ) from None
+    t, q = out["t"], out["q"]
+    if t.ndim != 2 or t.shape[1] < 1 or t.shape[0] < 1:
+        raise DatasetError(f"{source}: array t has shape {t.shape}, expected (S, N) with S, N >= 1")
+    S, N = t.shape
+    if q.ndim != 3 or q.shape[2] < 1:
+        raise DatasetError(f"{source}: array q has shape {q.shape}, expected (S, N, n) = "
+                           f"({S}, {N}, n) from t {t.shape}")
+    n = q.shape[2]
+    expected = {"t": (S, N), **{k: (S, N, n) for k in _SIGNALS},
+                **{k: (S, n) for k in OPTIONAL_ARRAYS}}
+    for name, shape in expected.items():
+        if out[name].shape != shape:
+            raise DatasetError(
+                f"{source}: array {name} has shape {out[name].shape}, expected {shape} "
+                f"(S = {S}, N = {N} from t; n = {n} from q)"
+            )
+    for name, value in out.items():
+        bad = ~np.isfinite(value)
+        if bad.any():
+            index = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise DatasetError(
+                f"{source}: array {name} has a non-finite value ({value[index]}) at index "
+                f"{list(index)}, in series {index[0]} ({int(bad.any(axis=tuple(range(1, bad.ndim))).sum())} "
+                f"series affected)"
+            )
+    dt = np.diff(t, axis=1)
+    if (dt <= 0).any():
+        s, k = np.argwhere(dt <= 0)[0]
+        raise DatasetError(
+            f"{source}: array t is not strictly increasing in series {s}: "
+            f"t[{s}, {k + 1}] = {t[s, k + 1]} after t[{s}, {k}] = {t[s, k]}"
+        )
+    return out
