@@ -410,7 +410,10 @@ def load_dataset(path, n: int | None = None) -> Dataset:
     if path.is_dir():
         raise DatasetError(f"dataset file {path} is a directory, not an .npz file")
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        npz = np.load(path, allow_pickle=False)
+        if not isinstance(npz, np.lib.npyio.NpzFile):
+            raise DatasetError(f"{path} is a .npy array, not an .npz archive of named arrays")
+        with npz:
             names = set(npz.files)
             missing = [k for k in REQUIRED_ARRAYS if k not in names]
             if missing:
@@ -423,8 +426,6 @@ def load_dataset(path, n: int | None = None) -> Dataset:
             meta_raw = npz["meta"] if "meta" in names else None
     except DatasetError:
         raise
-    except AttributeError:  # np.load returned a plain array: a .npy file
-        raise DatasetError(f"{path} is a .npy array, not an .npz archive of named arrays") from None
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
         raise DatasetError(f"{path} is not a readable .npz file ({exc})") from None
 
