@@ -186,17 +186,12 @@ def small() -> Dataset:
     return generate("five-dof", series=3, duration=0.1, progress=False)
 
 
-def _arrays(ds: Dataset) -> dict:
-    return {k: getattr(ds, k) for k in ("t", "q", "qdot", "qddot", "f", "forcing_amplitude",
-                                         "forcing_omega")}
-
-
 def test_save_load_roundtrip(small, tmp_path):
     path = tmp_path / "sub" / "data.npz"
     small.save(path)
     assert [p.name for p in path.parent.iterdir()] == ["data.npz"]  # no temporary left behind
     back = load_dataset(path, n=5)
-    for name, value in _arrays(small).items():
+    for name, value in small.arrays().items():
         np.testing.assert_array_equal(getattr(back, name), value)
     assert back.meta == small.meta and back.meta["system"] == "five-dof"
     assert json.loads(str(np.load(path)["meta"][()]))["package_version"]
@@ -204,7 +199,7 @@ def test_save_load_roundtrip(small, tmp_path):
 
 def test_user_data_without_forcing_and_meta_loads(small, tmp_path):
     path = tmp_path / "user.npz"
-    arrays = _arrays(small)
+    arrays = small.arrays()
     np.savez(path, **{k: arrays[k] for k in ("t", "q", "qdot", "qddot", "f")})
     ds = load_dataset(path)
     assert ds.meta == {} and ds.forcing_amplitude.shape == (3, 5)
@@ -212,7 +207,7 @@ def test_user_data_without_forcing_and_meta_loads(small, tmp_path):
 
 
 def _bad(small, tmp_path, **change):
-    arrays = {**_arrays(small), "meta": np.array(json.dumps(small.meta))}
+    arrays = {**small.arrays(), "meta": np.array(json.dumps(small.meta))}
     for k, v in change.items():
         if v is None:
             del arrays[k]

@@ -38,9 +38,8 @@ REQUIRED_ARRAYS = {"t": "(S, N)", "q": "(S, N, n)", "qdot": "(S, N, n)", "qddot"
                    "f": "(S, N, n)"}
 #: Arrays that may be missing in user data (zeros if so).
 OPTIONAL_ARRAYS = {"forcing_amplitude": "(S, n)", "forcing_omega": "(S, n)"}
-#: The measured signals, to which :func:`add_noise` adds noise.
-NOISY_ARRAYS = ("q", "qdot", "qddot", "f")
-_SIGNALS = ("q", "qdot", "qddot", "f")
+#: The measured signals (S, N, n); :func:`add_noise` adds noise to exactly these.
+SIGNALS = ("q", "qdot", "qddot", "f")
 
 
 # --------------------------------------------------------------------------- recipes
@@ -130,9 +129,12 @@ class Dataset:
     meta: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
-        arrays = {k: getattr(self, k) for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
-        for name, value in _checked(arrays, "dataset").items():
+        for name, value in _checked(self.arrays(), "dataset").items():
             object.__setattr__(self, name, value)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays by name: t, q, qdot, qddot, f, forcing_amplitude, forcing_omega."""
+        return {k: getattr(self, k) for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
 
     @property
     def n(self) -> int:
@@ -151,8 +153,7 @@ class Dataset:
 
     def subset(self, index) -> "Dataset":
         """The series ``index`` (int array or slice) as a new dataset."""
-        arrays = {k: getattr(self, k)[index] for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
-        return Dataset(**arrays, meta=dict(self.meta))
+        return Dataset(**{k: a[index] for k, a in self.arrays().items()}, meta=dict(self.meta))
 
     def split(self, validation_fraction: float = 0.2, seed: int = 0) -> tuple["Dataset", "Dataset"]:
         """Split by series into (train, validation), seeded.
@@ -172,10 +173,10 @@ class Dataset:
         perm = np.random.default_rng(seed).permutation(self.series)
         parts = []
         for name, idx in (("train", np.sort(perm[n_val:])), ("validation", np.sort(perm[:n_val]))):
+            split = dict(part=name, series=idx.tolist(), of=self.series,
+                         validation_fraction=validation_fraction, seed=seed)
             part = self.subset(idx)
-            part.meta["split"] = dict(part=name, series=idx.tolist(), of=self.series,
-                                      validation_fraction=validation_fraction, seed=seed)
-            parts.append(part)
+            parts.append(dataclasses.replace(part, meta={**part.meta, "split": split}))
         return parts[0], parts[1]
 
     def save(self, path) -> None:
@@ -185,11 +186,10 @@ class Dataset:
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {k: getattr(self, k) for k in (*REQUIRED_ARRAYS, *OPTIONAL_ARRAYS)}
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
         try:
             with open(tmp, "xb") as fh:
-                np.savez(fh, **arrays, meta=np.array(json.dumps(self.meta)))
+                np.savez(fh, **self.arrays(), meta=np.array(json.dumps(self.meta)))
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -366,7 +366,7 @@ def add_noise(ds: Dataset, level: float, seed: int) -> Dataset:
         raise UserError(f"the dataset already has noise (level {ds.meta['noise']})")
     rng = np.random.default_rng([seed, 1])
     noisy, stds = {}, {}
-    for name in NOISY_ARRAYS:
+    for name in SIGNALS:
         clean = getattr(ds, name)
         std = clean.std(axis=(0, 1))
         noisy[name] = clean + level * std * rng.standard_normal(clean.shape)
@@ -374,7 +374,7 @@ def add_noise(ds: Dataset, level: float, seed: int) -> Dataset:
     meta = dict(ds.meta, noise=float(level), noise_details=dict(
         kind="zero-mean Gaussian, std = level * std of each clean channel (per array and DOF, "
              "over all series and samples)",
-        arrays=list(NOISY_ARRAYS),
+        arrays=list(SIGNALS),
         seed=seed,
         rng="numpy.random.default_rng([seed, 1]), arrays in the order listed",
         channel_std=stds,
@@ -430,10 +430,9 @@ def load_dataset(path, n: int | None = None) -> Dataset:
         raise DatasetError(f"{path} is not a readable .npz file ({exc})") from None
 
     meta = _parse_meta(meta_raw, path)
-    S, N = arrays["t"].shape[:2] if arrays["t"].ndim == 2 else (None, None)
-    if S is not None and arrays["q"].ndim == 3:
+    if arrays["t"].ndim == 2 and arrays["q"].ndim == 3:
         for k in OPTIONAL_ARRAYS:
-            arrays.setdefault(k, np.zeros((S, arrays["q"].shape[2])))
+            arrays.setdefault(k, np.zeros((arrays["t"].shape[0], arrays["q"].shape[2])))
     checked = _checked(arrays, str(path))
     if n is not None and checked["q"].shape[2] != n:
         raise DatasetError(
@@ -473,7 +472,7 @@ def _checked(arrays: dict, source: str) -> dict:
         raise DatasetError(f"{source}: array q has shape {q.shape}, expected (S, N, n) = "
                            f"({S}, {N}, n) from t {t.shape}")
     n = q.shape[2]
-    expected = {"t": (S, N), **{k: (S, N, n) for k in _SIGNALS},
+    expected = {"t": (S, N), **{k: (S, N, n) for k in SIGNALS},
                 **{k: (S, n) for k in OPTIONAL_ARRAYS}}
     for name, shape in expected.items():
         if out[name].shape != shape:
