@@ -47,3 +47,39 @@ def resolve_run_dir(spec: str | Path) -> Path:
         if not (path / required).is_file():
             raise ModelFolderError(f"{path} is not a run folder: {required} is missing")
     return path
+
+
+def load_model(spec: str | Path, sym: str = "MX"):
+    """The :class:`~llnn_sym.mechanics.MechanicalSystem` a SPEC names.
+
+    ``truth:NAME`` gives the true benchmark system (in SX, whatever ``sym``);
+    a run folder, ``pretrained:NAME`` or an exported ROM folder gives the ROM
+    (``llnn_sym.rom.load_rom``, in ``sym``). A run's training normalization
+    (``normalization.q_shift``, ``normalization.q_scale`` in its weights) is
+    added to the ROM's ``params`` as ``q_shift`` and ``q_scale``: it sets the
+    default search box of :func:`llnn_sym.equilibria.equilibria`.
+
+    Raises
+    ------
+    UserError
+        For an unknown true system or a folder that is neither a run nor a ROM.
+    """
+    import dataclasses
+
+    spec = str(spec)
+    if spec.startswith("truth:"):
+        from .systems import get_system
+
+        try:
+            return get_system(spec.split(":", 1)[1])
+        except ValueError as exc:
+            raise UserError(f"{spec}: {exc}") from None
+    from . import rom  # the neural-network rebuild; imported only when a ROM is asked for
+
+    system = rom.load_rom(spec, sym)
+    if spec.startswith("pretrained:") or (Path(spec) / rom.WEIGHTS_FILE).is_file():
+        weights = rom.read_weights(resolve_run_dir(spec))
+        norm = {k: weights[f"normalization.{k}"] for k in ("q_shift", "q_scale")
+                if f"normalization.{k}" in weights}
+        system = dataclasses.replace(system, params={**system.params, **norm})
+    return system

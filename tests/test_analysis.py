@@ -1,0 +1,144 @@
+"""Equilibria, linearization, modal analysis and the nlsys adapter, checked independently."""
+import casadi as ca
+import control
+import numpy as np
+import pytest
+from scipy.optimize import root
+
+from llnn_sym import ConstantDamping, MechanicalSystem, duffing_chain, five_dof, two_dof
+from llnn_sym.equilibria import default_region, equilibria
+from llnn_sym.linearize import linearize, modes, nlsys
+from llnn_sym.systems import chain_matrix
+
+RNG = np.random.default_rng(1)
+
+
+def two_dof_potential(q, L0=1.0):
+    """Eq. (A.3)-(A.5) in numpy, independent of the CasADi model."""
+    Lx, Ly = np.hypot(L0 + q[0], q[1]), np.hypot(q[0], L0 + q[1])
+    return 0.5 * (Lx - L0) ** 2 + 0.5 * (Ly - L0) ** 2
+
+
+def fd_gradient(f, q, h=1e-6):
+    return np.array([(f(q + h * e) - f(q - h * e)) / (2 * h) for e in np.eye(q.size)])
+
+
+def fd_jacobian(f, x, h=1e-6):
+    return np.stack([(f(x + h * e) - f(x - h * e)) / (2 * h) for e in np.eye(x.size)], axis=1)
+
+
+# --------------------------------------------------------------------------- equilibria
+def test_two_dof_equilibria_positions_classes_and_energies():
+    found = equilibria(two_dof())
+    assert [e.stability for e in found] == ["stable", "stable", "saddle", "saddle", "saddle"]
+    stable = sorted(tuple(np.round(e.z, 9)) for e in found[:2])
+    assert stable == [(-1.0, -1.0), (0.0, 0.0)]
+    for e in found[:2]:
+        assert abs(e.V) < 1e-12
+        np.testing.assert_allclose(e.q, e.z)
+        assert np.all(e.eigenvalues.real < 0)
+    # saddles by an independent computation: root of a finite-difference gradient of a numpy V
+    grad = lambda q: fd_gradient(two_dof_potential, q)  # noqa: E731
+    for e in found[2:]:
+        ref = root(grad, e.z + 0.05, tol=1e-12)
+        assert ref.success
+        np.testing.assert_allclose(e.z, ref.x, atol=1e-7)
+        np.testing.assert_allclose(e.V, two_dof_potential(ref.x), atol=1e-10)
+        hess = fd_jacobian(grad, ref.x, 1e-4)
+        np.testing.assert_allclose(e.stiffness_eigenvalues, np.linalg.eigvalsh(hess), atol=1e-5)
+        assert np.sum(np.linalg.eigvalsh(hess) < 0) == 1
+    np.testing.assert_allclose(found[2].z, [-0.5, -0.5], atol=1e-12)
+    np.testing.assert_allclose(found[2].V, (np.sqrt(0.5) - 1) ** 2, atol=1e-12)
+
+
+def test_static_deflection_of_five_dof_under_a_tip_force():
+    u = np.array([0, 0, 0, 0, 0.4])
+    (e,) = equilibria(five_dof(), u=u)
+    assert e.stability == "stable"
+    q = e.z
+    np.testing.assert_allclose(chain_matrix(5, 1.0) @ q + 0.5 * q**3, u, atol=1e-12)
+    assert np.all(q > 0) and np.all(np.diff(q) > 0)
+
+
+def test_region_and_starts_are_honoured():
+    found = equilibria(two_dof(), region=([-0.3, -0.3], [0.3, 0.3]), starts=[[0.2, 0.1]])
+    assert len(found) == 1 and np.allclose(found[0].z, 0, atol=1e-12)
+    lo, hi = default_region(two_dof())
+    np.testing.assert_array_equal(lo, [-2, -2])
+    np.testing.assert_array_equal(hi, [1, 1])
+
+
+# --------------------------------------------------------------------------- linearization
+def test_linearize_two_dof_matches_finite_differences_and_names():
+    s = two_dof()
+    x0, u0 = RNG.uniform(-0.7, 0.7, 4), RNG.normal(size=2)
+    ss, point = linearize(s, x0, u0)
+    f = lambda x, u: np.array(s.ode(x, u), float).ravel()  # noqa: E731
+    np.testing.assert_allclose(ss.A, fd_jacobian(lambda x: f(x, u0), x0), atol=1e-7)
+    np.testing.assert_allclose(ss.B, fd_jacobian(lambda u: f(x0, u), u0), atol=1e-7)
+    np.testing.assert_allclose(ss.C, np.eye(4))
+    assert ss.input_labels == ["F_q1", "F_q2"]
+    assert ss.state_labels == ["q1", "q2", "q1_dot", "q2_dot"]
+    np.testing.assert_array_equal(point.x, x0)
+    np.testing.assert_array_equal(point.y, x0)
+
+
+def test_linearize_five_dof_at_rest_is_the_analytic_M_C_K():
+    ss, _ = linearize(five_dof(), np.zeros(10), input_matrix=np.eye(5)[:, [4]])
+    K, C, Minv = chain_matrix(5, 1.0), chain_matrix(5, 0.9), np.eye(5)
+    A = np.block([[np.zeros((5, 5)), np.eye(5)], [-Minv @ K, -Minv @ C]])
+    np.testing.assert_allclose(ss.A, A, atol=1e-14)
+    np.testing.assert_allclose(ss.B, np.r_[np.zeros(5), Minv[:, 4]][:, None], atol=1e-14)
+    assert ss.input_labels == ["F_q5"]
+
+
+def test_nlsys_adapter_linearizes_like_python_control_finite_differences():
+    sysio = nlsys(two_dof(), input_matrix=[[1.0], [0.5]])
+    x0, v0 = np.array([0.2, -0.3, 0.1, 0.4]), np.array([0.7])
+    exact = sysio.linearize(x0, v0, copy_names=True)
+    fd = control.NonlinearIOSystem.linearize(sysio, x0, v0, eps=1e-7, copy_names=True)
+    for M in "ABCD":
+        np.testing.assert_allclose(getattr(exact, M), getattr(fd, M), atol=2e-6)
+    assert exact.input_labels == ["v1"] and exact.name == fd.name
+    resp = control.input_output_response(sysio, np.array([0.0, 0.5]), np.array([[0.7, 0.7]]), x0)
+    assert resp.outputs.shape == (4, 2)
+
+
+def _linear_rom_of(truth: MechanicalSystem, K, C, A):
+    """The linear system M = I, K, C in coordinates z = A q, as a ROM with encoder and decoder."""
+    Ai = np.linalg.inv(A)
+    return MechanicalSystem(
+        name="linear-rom",
+        m=truth.m,
+        n=truth.n,
+        mass=lambda z: ca.DM(Ai.T @ Ai),
+        potential=lambda z: 0.5 * ca.dot(z, ca.mtimes(ca.DM(Ai.T @ K @ Ai), z)),
+        damping=ConstantDamping(Ai.T @ C @ Ai),
+        encoder=lambda q: ca.mtimes(ca.DM(A), q),
+        decoder=lambda z: ca.mtimes(ca.DM(Ai), z),
+        coordinate_names=tuple(f"z{i + 1}" for i in range(truth.m)),
+        physical_names=truth.coordinate_names,
+    )
+
+
+def test_rom_of_a_linear_system_recovers_its_frequencies_and_damping():
+    truth = duffing_chain(5, alpha=0.0)
+    K, C = chain_matrix(5, 1.0), chain_matrix(5, 0.9)
+    A = np.eye(5) + 0.3 * RNG.normal(size=(5, 5))
+    rom = _linear_rom_of(truth, K, C, A)
+    (eq_rom,) = equilibria(rom, region=(-3, 3), starts=8)
+    (eq_true,) = equilibria(truth, starts=8)
+    np.testing.assert_allclose(eq_rom.q, 0, atol=1e-12)
+    ss_rom, _ = linearize(rom, eq_rom.x)
+    ss_true, _ = linearize(truth, eq_true.x)
+    m_rom, m_true = modes(ss_rom), modes(ss_true)
+    np.testing.assert_allclose(m_rom.wn, m_true.wn, rtol=1e-10)
+    np.testing.assert_allclose(m_rom.zeta, m_true.zeta, rtol=1e-10)
+    # closed form for K = tridiag(-1, 2, -1): wn = 2 sin(k pi / (2 (n + 1))); C = 0.9 K: zeta = 0.45 wn
+    k = np.arange(1, 6)
+    wn = 2 * np.sin(k * np.pi / 12)
+    np.testing.assert_allclose(m_true.wn, wn, rtol=1e-12)
+    np.testing.assert_allclose(m_true.zeta, 0.45 * wn, rtol=1e-12)
+    # outputs are physical: the ROM's transfer function from F_q5 to q5 equals the truth's
+    w = np.array([0.3, 1.0, 2.0])
+    np.testing.assert_allclose(ss_rom(1j * w)[4, 4], ss_true(1j * w)[4, 4], rtol=1e-10)
