@@ -195,6 +195,9 @@ def test_save_load_roundtrip(small, tmp_path):
         np.testing.assert_array_equal(getattr(back, name), value)
     assert back.meta == small.meta and back.meta["system"] == "five-dof"
     assert json.loads(str(np.load(path)["meta"][()]))["package_version"]
+    with pytest.raises(DatasetError, match=r"cannot write dataset file .*sub"):
+        small.save(path.parent)  # a directory is in the way
+    assert [p.name for p in path.parent.iterdir()] == ["data.npz"]
 
 
 def test_user_data_without_forcing_and_meta_loads(small, tmp_path):
@@ -230,8 +233,10 @@ def _nan_at(a, index):
     (dict(qdot=np.zeros((3, 11, 4))),
      r"bad\.npz: array qdot has shape \(3, 11, 4\), expected \(3, 11, 5\)"),
     (dict(t=np.zeros(11)), r"array t has shape \(11,\), expected \(S, N\)"),
-    (dict(forcing_omega=np.zeros((2, 5))), r"array forcing_omega has shape \(2, 5\), expected \(3, 5\)"),
-    (dict(q=np.zeros((3, 11))), r"array q has shape \(3, 11\), expected \(S, N, n\) = \(3, 11, n\)"),
+    (dict(forcing_omega=np.zeros((2, 5))),
+     r"array forcing_omega has shape \(2, 5\), expected \(3, 5\)"),
+    (dict(q=np.zeros((3, 11))),
+     r"array q has shape \(3, 11\), expected \(S, N, n\) = \(3, 11, n\)"),
 ])
 def test_shape_errors_name_file_and_array(small, tmp_path, change, message):
     with pytest.raises(DatasetError, match=message):
@@ -241,7 +246,7 @@ def test_shape_errors_name_file_and_array(small, tmp_path, change, message):
 def test_nan_error_names_array_and_series(small, tmp_path):
     path = _bad(small, tmp_path, f=_nan_at(small.f, (2, 7, 4)))
     with pytest.raises(DatasetError, match=r"bad\.npz: array f has a non-finite value \(nan\) at "
-                                           r"index \[2, 7, 4\], in series 2"):
+                                           r"index \[2, 7, 4\], in series 2 \(1 series affected\)"):
         load_dataset(path)
 
 
@@ -287,6 +292,7 @@ def test_bad_meta_and_non_numeric_arrays(small, tmp_path):
     (dict(recipe="wild"), "unknown recipe 'wild' for five-dof; expected one of paper, noisy"),
     (dict(series=0), "--series must be at least 1"),
     (dict(noise=-0.1), "--noise must be >= 0"),
+    (dict(seed=-1), "--seed must be a non-negative integer"),
     (dict(duration=1.005), "not a whole number of steps"),
 ])
 def test_generate_rejects_bad_arguments(kwargs, message):

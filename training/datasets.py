@@ -183,16 +183,24 @@ class Dataset:
         """Write the dataset as one .npz file (atomically: a temporary file, then a rename).
 
         ``meta`` is stored as a 0-d string array holding its JSON text.
+
+        Raises
+        ------
+        DatasetError
+            If the file cannot be written (the message names it and the reason).
         """
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
             with open(tmp, "xb") as fh:
                 np.savez(fh, **self.arrays(), meta=np.array(json.dumps(self.meta)))
             os.replace(tmp, path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise DatasetError(f"cannot write dataset file {path}: {exc.strerror or exc}") from None
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise
 
 
@@ -240,6 +248,8 @@ def generate(
         raise UserError(f"--series must be at least 1, got {series}")
     if noise < 0:
         raise UserError(f"--noise must be >= 0, got {noise}")
+    if int(seed) != seed or seed < 0:
+        raise UserError(f"--seed must be a non-negative integer, got {seed}")
     if not (dt > 0 and duration > 0):
         raise UserError(f"duration and dt must be positive, got duration={duration}, dt={dt}")
     steps = int(round(duration / dt))
@@ -271,11 +281,11 @@ def generate(
             source=rec.source,
             forcing="f_i(t) = F_i sin(omega_i t), F_i and omega_i uniform per series",
         ),
-        seed=seed,
+        seed=int(seed),
         series=S,
         samples=t.size,
-        dt=dt,
-        duration=duration,
+        dt=float(dt),
+        duration=float(duration),
         initial_state="rest",
         integrator="classical RK4, forcing evaluated at the stage times",
         noise=0.0,
@@ -484,10 +494,10 @@ def _checked(arrays: dict, source: str) -> dict:
         bad = ~np.isfinite(value)
         if bad.any():
             index = tuple(int(i) for i in np.argwhere(bad)[0])
+            affected = int(bad.reshape(bad.shape[0], -1).any(axis=1).sum())
             raise DatasetError(
                 f"{source}: array {name} has a non-finite value ({value[index]}) at index "
-                f"{list(index)}, in series {index[0]} ({int(bad.any(axis=tuple(range(1, bad.ndim))).sum())} "
-                f"series affected)"
+                f"{list(index)}, in series {index[0]} ({affected} series affected)"
             )
     dt = np.diff(t, axis=1)
     if (dt <= 0).any():
