@@ -103,7 +103,7 @@ def _recipe(system_name: str, recipe: str) -> Recipe:
 
 
 # --------------------------------------------------------------------------- the dataset
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)  # arrays: compare them with numpy, not ==
 class Dataset:
     """S time series of an n-DOF forced system.
 
