@@ -150,7 +150,8 @@ def _solve_all(system, balance, u, pts, newton_tol, max_iter) -> list[np.ndarray
     r = ca.Function("r", [z], [balance(z, ca.DM(u))[0]])
     solver = ca.rootfinder(
         "static_balance", "newton", r,
-        {"abstol": newton_tol, "max_iter": max_iter, "error_on_fail": False},
+        {"abstol": newton_tol, "max_iter": max_iter, "error_on_fail": False,
+         "show_eval_warnings": False},  # diverging starts are expected and discarded
     )
     roots = []
     for p in pts:

@@ -142,3 +142,132 @@ def test_rom_of_a_linear_system_recovers_its_frequencies_and_damping():
     # outputs are physical: the ROM's transfer function from F_q5 to q5 equals the truth's
     w = np.array([0.3, 1.0, 2.0])
     np.testing.assert_allclose(ss_rom(1j * w)[4, 4], ss_true(1j * w)[4, 4], rtol=1e-10)
+
+
+# --------------------------------------------------------------------------- comparison and CLI
+def test_compare_a_linear_rom_with_its_truth_by_number(tmp_path):
+    from llnn_sym.compare import compare, energy_grids, format_comparison, plot_energy_contours
+
+    truth = duffing_chain(3, alpha=0.0)
+    K, C = chain_matrix(3, 1.0), chain_matrix(3, 0.9)
+    rom = _linear_rom_of(truth, K, C, np.eye(3) + 0.3 * RNG.normal(size=(3, 3)))
+    result = compare(rom, truth, rom_region=(-5, 5), starts=4)
+    (match,) = result.matches
+    assert match.distance < 1e-10 and not result.unmatched
+    np.testing.assert_allclose(match.rom_modes.wn, match.truth_modes.wn, rtol=1e-10)
+    assert "modes at equilibrium 0" in format_comparison(result)
+    grids = energy_grids(rom, truth, resolution=11)
+    assert [g.dofs for g in grids] == [(0, 1), (1, 2)]
+    assert max(g.relative_rms(w) for g in grids for w in "VT") < 1e-10
+    plot_energy_contours(grids, "V", tmp_path / "v.png")
+    assert (tmp_path / "v.png").stat().st_size > 1000
+    # a different system is seen as different
+    other = energy_grids(two_dof(L0x=1.2), two_dof(), resolution=11)[0]
+    assert other.relative_rms("V") > 0.05 and other.relative_rms("T") < 1e-12
+
+
+def test_relative_errors_are_algorithm_2_step_20():
+    from llnn_sym.compare import relative_errors
+    from llnn_sym.integrate import Trajectory
+
+    t = np.linspace(0, 1, 5)
+    ref_y = np.c_[np.sin(t) + 1, np.cos(t)]
+    ref = Trajectory(t, ref_y, ref_y, np.zeros((5, 1)))
+    traj = Trajectory(t, ref_y * [1.1, 0.5], ref_y * [1.1, 0.5], np.zeros((5, 1)))
+    e_q, e_qd = relative_errors(traj, ref)
+    np.testing.assert_allclose([e_q[0], e_qd[0]], [0.1, 0.5])
+
+
+def _json_of(capsys, argv):
+    import json
+
+    from llnn_sym.cli import main
+
+    assert main(argv) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_cli_equilibria_linearize_simulate_compare(capsys, tmp_path):
+    eqs = _json_of(capsys, ["equilibria", "truth:two-dof", "--json"])
+    assert [e["stability"] for e in eqs] == ["stable", "stable", "saddle", "saddle", "saddle"]
+    assert set(eqs[0]) == {"q", "z", "stability", "V"}
+    lin = _json_of(capsys, ["linearize", "truth:five-dof", "--at", "0", "--inputs", "5", "--json"])
+    np.testing.assert_allclose(np.array(lin["A"])[5:, :5], -chain_matrix(5, 1.0), atol=1e-14)
+    assert lin["inputs"] == ["F_q5"]
+    sim = _json_of(capsys, ["simulate", "truth:two-dof", "--case", "paper", "--truth", "two-dof",
+                            "--dt", "0.1", "--json"])
+    assert len(sim["t"]) == 101 and max(sim["e_q"] + sim["e_qdot"]) < 1e-12
+    np.testing.assert_allclose(sim["y"][0], [0.3, 0.4, 0, 0])
+    case = tmp_path / "case.npz"
+    np.savez(case, t=np.linspace(0, 1, 11), f=np.ones((11, 2)), q0=np.zeros(2))
+    sim = _json_of(capsys, ["simulate", "truth:two-dof", "--case", str(case), "--json"])
+    assert sim["y"][-1][0] > 0
+    from llnn_sym.cli import main
+
+    assert main(["compare", "truth:two-dof", "--truth", "two-dof", "--out", str(tmp_path / "c")]) == 0
+    assert {p.name for p in (tmp_path / "c").iterdir()} == {
+        "comparison.txt", "comparison.json", "energy_V.png", "energy_T.png"}
+    assert main(["linearize", "truth:two-dof", "--at", "7"]) == 2
+    assert "two-dof has 5 equilibria" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------- a learned ROM
+def _tiny_run_folder(path, n=2, m=2):
+    """A run folder with random weights in the layout of training.model (no torch needed)."""
+    from safetensors.numpy import save_file
+
+    from llnn_sym.architecture import ModelConfig
+
+    cfg = ModelConfig(n=n, m=m, encoder_width=8, decoder_width=8, potential_depth=1,
+                      potential_width=8, kinetic_width=8)
+    rng = np.random.default_rng(3)
+    arrays = {}
+    for net in ("encoder", "decoder", "potential", "kinetic"):
+        sizes = cfg.layer_sizes(net)
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            arrays[f"{net}.layers.{i}.weight"] = rng.normal(size=(b, a)) / np.sqrt(a)
+            arrays[f"{net}.layers.{i}.bias"] = 0.1 * rng.normal(size=b)
+    arrays["normalization.q_shift"] = np.array([-0.4, -0.3])
+    arrays["normalization.q_scale"] = np.array([0.5, 0.6])
+    arrays["normalization.energy_scale"] = np.array(1.0)
+    arrays["damping.alpha"], arrays["damping.beta"] = np.array(0.1), np.array(0.05)
+    path.mkdir()
+    save_file(arrays, str(path / "model.safetensors"))
+    lines = [f"{k} = {v!r}" if isinstance(v, (int, float)) else f'{k} = "{v}"'
+             for k, v in cfg.to_dict().items()]
+    (path / "config.toml").write_text("[model]\n" + "\n".join(lines) + "\n")
+    return path
+
+
+def test_rom_run_folder_equilibria_and_exact_linearization(tmp_path, capsys):
+    pytest.importorskip("llnn_sym.rom")
+    from llnn_sym.specs import load_model
+
+    rom = load_model(_tiny_run_folder(tmp_path / "run"))
+    np.testing.assert_allclose(rom.params["q_scale"], [0.5, 0.6])
+    lo, hi = default_region(rom)
+    z_data = np.array(rom.encode_function([-0.4, -0.3]), float).ravel()
+    assert np.all(lo < z_data) and np.all(z_data < hi)
+    # a force that makes a chosen latent point an equilibrium, from finite differences:
+    # grad V(z*) = J_dec(z*)^T u
+    z_star = z_data + [0.05, -0.1]
+    grad = fd_gradient(lambda z: float(rom.potential_function(z)), z_star)
+    J_dec = fd_jacobian(lambda z: np.array(rom.decode_function(z), float).ravel(), z_star)
+    u_star = np.linalg.solve(J_dec.T, grad)
+    found = equilibria(rom, u=u_star, starts=16)
+    assert min(np.max(np.abs(e.z - z_star)) for e in found) < 1e-6
+    for e in found:
+        np.testing.assert_allclose(e.q, np.array(rom.decode_function(e.z), float).ravel())
+        balance = fd_gradient(lambda z: float(rom.potential_function(z)), e.z)
+        J = fd_jacobian(lambda z: np.array(rom.decode_function(z), float).ravel(), e.z)
+        np.testing.assert_allclose(balance, J.T @ u_star, atol=1e-6)
+    x0, u0 = np.r_[z_data, 0.3, -0.2], np.array([0.2, -0.1])
+    ss, _ = linearize(rom, x0, u0)
+    f = lambda x, u: np.array(rom.ode(x, u), float).ravel()  # noqa: E731
+    np.testing.assert_allclose(ss.A, fd_jacobian(lambda x: f(x, u0), x0, 1e-6), atol=1e-6)
+    np.testing.assert_allclose(ss.B, fd_jacobian(lambda u: f(x0, u), u0, 1e-6), atol=1e-6)
+    g = lambda x: np.array(rom.output(x), float).ravel()  # noqa: E731
+    np.testing.assert_allclose(ss.C, fd_jacobian(g, x0, 1e-6), atol=1e-6)
+    force = [repr(float(v)) for v in u_star]
+    eqs = _json_of(capsys, ["equilibria", str(tmp_path / "run"), "--starts", "16", "--force", *force, "--json"])
+    assert len(eqs) == len(found)

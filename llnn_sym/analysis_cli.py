@@ -1,0 +1,231 @@
+"""``llnn equilibria | linearize | simulate | compare``: analysis of a ROM or a true system.
+
+SPEC is ``truth:NAME``, a run folder, ``pretrained:NAME`` or an exported ROM
+folder (:func:`llnn_sym.specs.load_model`). With ``--json`` the last line of
+the output is one JSON document.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .errors import UserError
+
+
+# --------------------------------------------------------------------------- shared arguments
+def _add_model(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", metavar="SPEC",
+                        help="truth:NAME, a run folder, pretrained:NAME or an exported ROM folder")
+
+
+def _add_search(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--force", type=float, nargs="+", default=[0.0], metavar="F",
+                        help="constant physical force: one value for every DOF or n values (default 0)")
+    parser.add_argument("--region", type=float, nargs=2, metavar=("LO", "HI"),
+                        help="search box in generalized (latent) coordinates, the same for each")
+    parser.add_argument("--starts", type=int, default=64, help="Newton starts (default 64)")
+
+
+def _force(system, values) -> np.ndarray:
+    if len(values) not in (1, system.n):
+        raise UserError(f"--force: give 1 or n = {system.n} values, got {len(values)}")
+    return np.broadcast_to(np.asarray(values, float), (system.n,)).copy()
+
+
+def _equilibria(system, args):
+    from .equilibria import equilibria
+
+    return equilibria(system, _force(system, args.force), args.region, args.starts)
+
+
+def _load(spec):
+    from .specs import load_model
+
+    return load_model(spec)
+
+
+def _vec(v) -> str:
+    return "[" + ", ".join(f"{x:+.6f}" for x in np.ravel(v)) + "]"
+
+
+# --------------------------------------------------------------------------- equilibria
+def add_equilibria_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_model(parser)
+    _add_search(parser)
+    parser.add_argument("--json", action="store_true",
+                        help='last line: [{"q", "z", "stability", "V"}, ...]')
+
+
+def main_equilibria(args) -> int:
+    system = _load(args.spec)
+    found = _equilibria(system, args)
+    print(f"{len(found)} equilibria of {system.name} under u = {_vec(_force(system, args.force))}")
+    for i, e in enumerate(found):
+        latent = "" if system.encoder is None else f"  z = {_vec(e.z)}"
+        print(f"{i:>3}  {e.stability:<8}  V = {e.V:+.6f}  q = {_vec(e.q)}{latent}")
+    if args.json:
+        print(json.dumps([e.to_dict() for e in found]))
+    return 0
+
+
+# --------------------------------------------------------------------------- linearize
+def add_linearize_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_model(parser)
+    parser.add_argument("--at", type=int, required=True, metavar="INDEX",
+                        help="index into the list `llnn equilibria` prints (same --force, --region, --starts)")
+    _add_search(parser)
+    parser.add_argument("--inputs", type=int, nargs="+", metavar="DOF",
+                        help="actuated physical DOFs, 1-based (default: all)")
+    parser.add_argument("--json", action="store_true",
+                        help="last line: A, B, C, D, names, operating point, wn, zeta")
+
+
+def main_linearize(args) -> int:
+    from .linearize import linearize, modes
+
+    system = _load(args.spec)
+    found = _equilibria(system, args)
+    if not 0 <= args.at < len(found):
+        raise UserError(f"--at {args.at}: {system.name} has {len(found)} equilibria (0..{len(found) - 1})")
+    eq = found[args.at]
+    B = None
+    if args.inputs:
+        if any(not 1 <= k <= system.n for k in args.inputs):
+            raise UserError(f"--inputs: DOFs are 1..{system.n}, got {args.inputs}")
+        B = np.eye(system.n)[:, [k - 1 for k in args.inputs]]
+    ss, point = linearize(system, eq.x, eq.u, B)
+    md = modes(ss)
+    print(f"{system.name} linearized at equilibrium {args.at} ({eq.stability}), q = {_vec(eq.q)}")
+    print(ss)
+    print(f"{'wn':>10} {'zeta':>10}  pole")
+    for w, z, p in zip(md.wn, md.zeta, md.poles):
+        print(f"{w:10.6f} {z:10.6f}  {p:.6f}")
+    if args.json:
+        print(json.dumps({
+            "A": ss.A.tolist(), "B": ss.B.tolist(), "C": ss.C.tolist(), "D": ss.D.tolist(),
+            "states": ss.state_labels, "inputs": ss.input_labels, "outputs": ss.output_labels,
+            "x0": point.x.tolist(), "u0": point.u.tolist(), "y0": point.y.tolist(),
+            "wn": md.wn.tolist(), "zeta": md.zeta.tolist(),
+        }))
+    return 0
+
+
+# --------------------------------------------------------------------------- simulate
+def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_model(parser)
+    parser.add_argument("--case", required=True, metavar="paper|FILE",
+                        help="`paper` (the paper's validation case for n = 2 or 5) or an .npz with "
+                             "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval")
+    parser.add_argument("--method", default="cvodes", choices=["cvodes", "idas", "rk", "collocation"])
+    parser.add_argument("--dt", type=float, default=0.01, help="output step of --case paper (default 0.01)")
+    parser.add_argument("--truth", metavar="NAME",
+                        help="also simulate truth:NAME and print Algorithm 2's relative errors")
+    parser.add_argument("--plot", metavar="FILE.png", help="plot q(t) and qdot(t)")
+    parser.add_argument("--json", action="store_true", help="last line: t, y (and errors with --truth)")
+
+
+def _case_from_file(path: Path, n: int):
+    from .compare import Case
+
+    try:
+        data = np.load(path)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"--case {path}: not a readable .npz file ({exc})") from None
+    for key in ("t", "f", "q0"):
+        if key not in data:
+            raise UserError(f"--case {path}: array {key} is missing (need t, f, q0; qdot0 optional)")
+    t, f, q0 = (np.asarray(data[k], float) for k in ("t", "f", "q0"))
+    qd0 = np.asarray(data["qdot0"], float) if "qdot0" in data else np.zeros(n)
+    if t.ndim != 1 or f.shape != (t.size, n) or q0.shape != (n,) or qd0.shape != (n,):
+        raise UserError(f"--case {path}: expected t (N,), f (N, {n}), q0 ({n},), qdot0 ({n},); got "
+                        f"t {t.shape}, f {f.shape}, q0 {q0.shape}, qdot0 {qd0.shape}")
+    return Case(path.name, t, f, q0, qd0)
+
+
+def main_simulate(args) -> int:
+    from .compare import paper_case, relative_errors
+    from .integrate import simulate
+
+    system = _load(args.spec)
+    case = paper_case(system.n, args.dt) if args.case == "paper" else _case_from_file(Path(args.case), system.n)
+    run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method)  # noqa: E731
+    traj = run(system)
+    print(f"{system.name}: {case.name}, {case.t.size} samples to t = {case.t[-1]:g}, {args.method}")
+    print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")
+    out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
+    ref = None
+    if args.truth:
+        ref = run(_load(f"truth:{args.truth}"))
+        e_q, e_qd = relative_errors(traj, ref)
+        print(f"relative errors vs truth:{args.truth} (Algorithm 2)")
+        for i in range(system.n):
+            print(f"  {system.physical_names[i]:>6}: e_q = {e_q[i]:.4f}  e_qdot = {e_qd[i]:.4f}")
+        out.update(e_q=e_q.tolist(), e_qdot=e_qd.tolist())
+    if args.plot:
+        _plot_response(traj, ref, system, args.plot)
+        print(f"wrote {args.plot}")
+    if args.json:
+        print(json.dumps(out))
+    return 0
+
+
+def _plot_response(traj, ref, system, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = system.n
+    fig, axes = plt.subplots(n, 2, figsize=(10, 1.8 * n + 1), sharex=True, squeeze=False)
+    for i in range(n):
+        for col, (data, label) in enumerate(((traj.q, "q"), (traj.qdot, "qdot"))):
+            ax = axes[i, col]
+            if ref is not None:
+                ref_data = ref.q if col == 0 else ref.qdot
+                ax.plot(ref.t, ref_data[:, i], "k-", lw=1.2, label="truth")
+            ax.plot(traj.t, data[:, i], "C1--", lw=1.2, label=system.name)
+            ax.set_ylabel(f"{label}{i + 1}")
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --------------------------------------------------------------------------- compare
+def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
+    _add_model(parser)
+    parser.add_argument("--truth", required=True, metavar="NAME", help="the true system (two-dof, five-dof, ...)")
+    parser.add_argument("--out", type=Path, metavar="DIR",
+                        help="write comparison.txt, comparison.json, energy_V.png, energy_T.png here")
+    parser.add_argument("--force", type=float, nargs="+", default=[0.0], metavar="F",
+                        help="constant physical force for both (default 0)")
+    parser.add_argument("--starts", type=int, default=64, help="Newton starts (default 64)")
+
+
+def main_compare(args) -> int:
+    from .compare import compare, energy_grids, format_comparison, plot_energy_contours
+
+    rom, truth = _load(args.spec), _load(f"truth:{args.truth}")
+    result = compare(rom, truth, _force(truth, args.force), starts=args.starts)
+    text = format_comparison(result)
+    grids = energy_grids(rom, truth)
+    text += "\n\nenergies in physical coordinates, relative RMS difference learned vs true\n"
+    text += "\n".join(f"  slice q{g.dofs[0] + 1}-q{g.dofs[1] + 1}: V {g.relative_rms('V'):.4f}  "
+                      f"T {g.relative_rms('T'):.4f}" for g in grids)
+    print(text)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "comparison.txt").write_text(text + "\n")
+        doc = result.to_dict()
+        doc["energy_relative_rms"] = [{"dofs": list(g.dofs), "V": g.relative_rms("V"),
+                                       "T": g.relative_rms("T")} for g in grids]
+        (args.out / "comparison.json").write_text(json.dumps(doc, indent=1) + "\n")
+        for which in ("V", "T"):
+            plot_energy_contours(grids, which, args.out / f"energy_{which}.png")
+        print(f"wrote {args.out}/comparison.txt, comparison.json, energy_V.png, energy_T.png")
+    return 0
