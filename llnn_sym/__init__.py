@@ -4,9 +4,13 @@ Importable without torch. The public API:
 
 - :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`
 - benchmark systems: :func:`two_dof`, :func:`five_dof`, :func:`duffing_chain`, :func:`get_system`
+- integration: :func:`simulate`, :class:`Trajectory`, :func:`discretize` (equilibria,
+  linearization and comparison live in ``llnn_sym.equilibria``, ``llnn_sym.linearize``
+  and ``llnn_sym.compare``, which import python-control and scipy)
 """
 from .errors import ConfigError, DatasetError, ModelFolderError, UserError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
+from .integrate import Trajectory, discretize, simulate
 from .systems import duffing_chain, five_dof, get_system, two_dof
 
 __version__ = "0.1.0"
@@ -18,10 +22,13 @@ __all__ = [
     "MechanicalSystem",
     "ModelFolderError",
     "RayleighDamping",
+    "Trajectory",
     "UserError",
     "__version__",
+    "discretize",
     "duffing_chain",
     "five_dof",
     "get_system",
+    "simulate",
     "two_dof",
 ]
