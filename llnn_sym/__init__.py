@@ -4,12 +4,14 @@ Importable without torch. The public API:
 
 - :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`
 - benchmark systems: :func:`two_dof`, :func:`five_dof`, :func:`duffing_chain`, :func:`get_system`
+- learned ROMs: :func:`rom_from_arrays`, :func:`rom_from_run`, :func:`load_rom`, :func:`rom_functions`
 - integration: :func:`simulate`, :class:`Trajectory`, :func:`discretize` (equilibria,
   linearization and comparison live in ``llnn_sym.equilibria``, ``llnn_sym.linearize``
   and ``llnn_sym.compare``, which import python-control and scipy)
 """
 from .errors import ConfigError, DatasetError, ModelFolderError, UserError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
+from .rom import load_rom, rom_from_arrays, rom_from_run, rom_functions
 from .integrate import Trajectory, discretize, simulate
 from .systems import duffing_chain, five_dof, get_system, two_dof
 
@@ -29,6 +31,10 @@ __all__ = [
     "duffing_chain",
     "five_dof",
     "get_system",
+    "load_rom",
+    "rom_from_arrays",
+    "rom_from_run",
+    "rom_functions",
     "simulate",
     "two_dof",
 ]

@@ -29,6 +29,10 @@ import casadi as ca
 
 Expr = Any  # casadi.SX or casadi.MX
 
+#: Function options: merge repeated subexpressions (e.g. V and its gradient, which
+#: the potential and damping terms each build) so every network is evaluated once.
+_OPTIONS = {"cse": True}
+
 
 # --------------------------------------------------------------------------- damping laws
 @dataclasses.dataclass(frozen=True)
@@ -188,7 +192,7 @@ class MechanicalSystem:
         return [self.S.sym(name, size) for name, size in specs]
 
     def _function(self, name: str, inputs, outputs, in_names, out_names) -> ca.Function:
-        return ca.Function(name, inputs, outputs, in_names, out_names)
+        return ca.Function(name, inputs, outputs, in_names, out_names, _OPTIONS)
 
     @functools.cached_property
     def kinetic_function(self) -> ca.Function:
@@ -253,7 +257,7 @@ class MechanicalSystem:
         q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
         rhs = self._generalized_input(q, u) - self._bias_expr(q, qd)
         qdd = _solve(self._mass_expr(q, qd), rhs)
-        inner = ca.Function("ode_qv", [q, qd, u], [ca.vertcat(qd, qdd)])
+        inner = ca.Function("ode_qv", [q, qd, u], [ca.vertcat(qd, qdd)], _OPTIONS)
         return self._on_state("ode", inner, ["x", "u"], ["xdot"])
 
     @functools.cached_property
@@ -262,7 +266,7 @@ class MechanicalSystem:
         q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
         v, a = self._syms(("v", self.m), ("a", self.m))  # xdot = [v; a]
         res = ca.vertcat(v - qd, self._force_expr(q, qd, a) - self._generalized_input(q, u))
-        inner = ca.Function("ode_implicit_qv", [q, qd, u, v, a], [res])
+        inner = ca.Function("ode_implicit_qv", [q, qd, u, v, a], [res], _OPTIONS)
         x, u_, xd = self._syms(("x", 2 * self.m), ("u", self.n), ("xdot", 2 * self.m))
         m = self.m
         out = inner(x[:m], x[m:], u_, xd[:m], xd[m:])
@@ -273,7 +277,7 @@ class MechanicalSystem:
         """``energy(x) -> [E, T, V]``: total, kinetic and potential energy."""
         q, qd = self._syms(("q", self.m), ("qdot", self.m))
         T, V = self._kinetic_expr(q, qd), self.potential(q)
-        inner = ca.Function("energy_qv", [q, qd], [T + V, T, V])
+        inner = ca.Function("energy_qv", [q, qd], [T + V, T, V], _OPTIONS)
         return self._on_state("energy", inner, ["x"], ["E", "T", "V"])
 
     @functools.cached_property
@@ -300,7 +304,7 @@ class MechanicalSystem:
         """``output(x) -> [y(q); J_dec(q) qdot]`` (2n,) (Algorithm 2, step 16)."""
         q, qd = self._syms(("q", self.m), ("qdot", self.m))
         y = self._decode_expr(q)
-        inner = ca.Function("output_qv", [q, qd], [ca.vertcat(y, ca.jtimes(y, q, qd))])
+        inner = ca.Function("output_qv", [q, qd], [ca.vertcat(y, ca.jtimes(y, q, qd))], _OPTIONS)
         return self._on_state("output", inner, ["x"], ["y"])
 
     @functools.cached_property
@@ -335,5 +339,5 @@ class MechanicalSystem:
 def _solve(A: Expr, b: Expr) -> Expr:
     """A^-1 b for a small symmetric positive definite A, code-generation friendly."""
     if isinstance(A, ca.MX) or isinstance(b, ca.MX):
-        return ca.solve(A, b, "symbolicqr")
+        return ca.solve(A, b, "qr")
     return ca.solve(A, b)

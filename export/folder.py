@@ -1,0 +1,191 @@
+"""``export_rom``: a run folder -> a verified ROM folder (the contract of DESIGN.md).
+
+    ROM_DIR/NAME.casadi   one per contract function (``llnn_sym.rom.CONTRACT``)
+    ROM_DIR/rom.json      n, m, alpha, beta, kinetic variant, names, versions,
+                          sha256 of the weights and of every file, verification
+    ROM_DIR/c/            rom.c, rom.h and librom.so
+
+Nothing is written unless every function agrees with the torch model.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from tqdm.auto import tqdm
+
+import llnn_sym
+from llnn_sym.rom import (
+    CONTRACT,
+    ROM_FILE,
+    file_sha256,
+    read_model_config,
+    read_weights,
+    rom_from_arrays,
+    rom_functions,
+    weights_sha256,
+)
+from llnn_sym.specs import resolve_run_dir
+
+from .codegen import CBuild, generate_c, load_library
+from .verify import LIBRARY_RTOL, TORCH_RTOL, compare, evaluate_casadi, latent_samples, physical_samples
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportResult:
+    """What :func:`export_rom` wrote and measured.
+
+    Attributes
+    ----------
+    rom_dir : Path
+    torch_difference : dict of str to float
+        Max relative difference of each function to torch.
+    library_difference : dict of str to float
+        Same for the compiled library against the CasADi functions (empty if not compiled).
+    c : CBuild or None
+        None with ``c=False``.
+    seconds : dict of str to float
+        Wall time of each stage: rebuild, verify, save, codegen_compile, library_check.
+    """
+
+    rom_dir: Path
+    torch_difference: dict
+    library_difference: dict
+    c: CBuild | None
+    seconds: dict
+
+
+def export_rom(
+    run: str | Path,
+    out: str | Path,
+    *,
+    dataset=None,
+    c: bool = True,
+    samples: int = 64,
+    seed: int = 0,
+    torch_rtol: float = TORCH_RTOL,
+    library_rtol: float = LIBRARY_RTOL,
+    progress: bool = True,
+) -> ExportResult:
+    """Rebuild a trained run as CasADi functions, verify them, save them and their C code.
+
+    Parameters
+    ----------
+    run : str or Path
+        A run folder or ``pretrained:NAME``.
+    out : str or Path
+        The ROM folder to write (created; existing contract files are replaced).
+    dataset : training.datasets.Dataset, optional
+        Samples for the verification; default: the normalization's range.
+    c : bool
+        Generate, compile and check C code.
+    samples : int
+        Number of verification samples.
+
+    Raises
+    ------
+    VerificationError
+        If a function differs from torch by more than ``torch_rtol`` (nothing is
+        written) or the compiled library from CasADi by more than ``library_rtol``.
+    """
+    from .reference import TorchReference, torch_model
+
+    seconds = {}
+    stages = tqdm(total=5 if c else 3, desc="export", unit="stage", disable=not progress)
+    tic = time.perf_counter()
+    run_dir = resolve_run_dir(run)
+    config, arrays = read_model_config(run_dir), read_weights(run_dir)
+    system = rom_from_arrays(config, arrays, "MX", name=run_dir.name)
+    functions = rom_functions(system)
+    seconds["rebuild"] = _lap(stages, tic)
+
+    tic = time.perf_counter()
+    reference = TorchReference(torch_model(config, arrays))
+    batch = latent_samples(reference.evaluate, *physical_samples(arrays, samples, seed, dataset))
+    flat = lambda name, args: reference.evaluate(name, *args).reshape(args[0].shape[0], -1)  # noqa: E731
+    torch_difference = compare(functions, flat, batch, torch_rtol, "CasADi rebuild vs torch")
+    seconds["verify"] = _lap(stages, tic)
+
+    tic = time.perf_counter()
+    rom_dir = Path(out)
+    rom_dir.mkdir(parents=True, exist_ok=True)
+    for name, f in functions.items():
+        f.save(str(rom_dir / f"{name}.casadi"))
+    seconds["save"] = _lap(stages, tic)
+
+    build, library_difference = None, {}
+    if c:
+        tic = time.perf_counter()
+        build = generate_c(functions, rom_dir / "c")
+        seconds["codegen_compile"] = _lap(stages, tic)
+        tic = time.perf_counter()
+        if build.library is not None:
+            loaded = load_library(build.library, functions)
+            symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
+            library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
+        seconds["library_check"] = _lap(stages, tic)
+    stages.close()
+
+    meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
+    meta["files"] = {p.relative_to(rom_dir).as_posix(): file_sha256(p) for p in _written(rom_dir, build)}
+    (rom_dir / ROM_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+    return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
+
+
+def _lap(bar, tic: float) -> float:
+    bar.update()
+    return time.perf_counter() - tic
+
+
+def _written(rom_dir: Path, build: CBuild | None) -> list[Path]:
+    files = [rom_dir / f"{name}.casadi" for name in CONTRACT]
+    if build is not None:
+        files += [p for p in (build.source, build.header, build.library) if p is not None]
+    return files
+
+
+def _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset) -> dict:
+    import torch
+
+    return {
+        "name": system.name,
+        "n": system.n,
+        "m": system.m,
+        "alpha": system.params["alpha"],
+        "beta": system.params["beta"],
+        "kinetic": config.kinetic,
+        "activation": config.activation,
+        "mass_epsilon": config.mass_epsilon,
+        "model": config.to_dict(),
+        "coordinate_names": list(system.coordinate_names),
+        "physical_names": list(system.physical_names),
+        "functions": {k: {"inputs": list(i), "outputs": list(o)} for k, (i, o) in CONTRACT.items()},
+        "state": "x = [z; zdot] (2m); u = physical force (n), mapped by J_dec^T",
+        "source_run": str(run_dir.resolve()),
+        "weights_sha256": weights_sha256(run_dir),
+        "versions": {
+            "llnn_sym": llnn_sym.__version__,
+            "casadi": ca.__version__,
+            "numpy": np.__version__,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        "verification": {
+            "samples": "dataset rows" if dataset is not None else "q_shift +- 2 q_scale",
+            "torch_max_relative_difference": torch_difference,
+            "library_max_relative_difference": library_difference,
+        },
+        "c": None if build is None else {
+            "source": build.source.name,
+            "header": build.header.name,
+            "library": None if build.library is None else build.library.name,
+            "compiler": build.compiler,
+            "command": build.command,
+            "message": build.message,
+        },
+    }

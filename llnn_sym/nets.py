@@ -1,0 +1,133 @@
+"""Multilayer perceptrons as CasADi expressions, rebuilt from plain weight arrays.
+
+Each network is ``Linear -> act -> ... -> Linear`` exactly as in ``training.model``:
+the activation follows every hidden layer, none follows the last. The activations
+reproduce torch's definitions (``nn.GELU(approximate="none")``, ``nn.ELU()``,
+``nn.Softplus()`` with beta = 1 and threshold = 20, ``nn.Tanh()``) so that the
+symbolic networks agree with the trained ones to rounding.
+
+Weights enter as constant matrices, so with MX every layer stays one matrix-vector
+product (small graphs, compact C); with SX they are expanded into scalar operations.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .errors import ModelFolderError
+
+Expr = Any  # casadi.SX or casadi.MX
+
+_SOFTPLUS_THRESHOLD = 20.0  # torch.nn.Softplus default: linear above beta * x > 20
+
+
+def gelu(x: Expr) -> Expr:
+    """Exact GELU, 0.5 x (1 + erf(x / sqrt 2))."""
+    return 0.5 * x * (1 + ca.erf(x * (1 / math.sqrt(2))))
+
+
+def elu(x: Expr) -> Expr:
+    """ELU with alpha = 1: x for x > 0, exp(x) - 1 otherwise (no overflow in either branch)."""
+    return ca.if_else(x > 0, x, ca.expm1(ca.fmin(x, 0)), False)
+
+
+def softplus(x: Expr) -> Expr:
+    """log(1 + exp(x)), and x itself above torch's threshold of 20."""
+    return ca.if_else(
+        x > _SOFTPLUS_THRESHOLD, x, ca.log1p(ca.exp(ca.fmin(x, _SOFTPLUS_THRESHOLD))), False
+    )
+
+
+def tanh(x: Expr) -> Expr:
+    return ca.tanh(x)
+
+
+ACTIVATIONS: dict[str, Callable[[Expr], Expr]] = {
+    "gelu": gelu,
+    "elu": elu,
+    "softplus": softplus,
+    "tanh": tanh,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class MLP:
+    """A dense network ``x -> W_k act(... act(W_0 x + b_0) ...) + b_k``.
+
+    Parameters
+    ----------
+    weights : tuple of (out_i, in_i) ndarray
+    biases : tuple of (out_i,) ndarray
+    activation : str
+        A key of :data:`ACTIVATIONS`.
+    """
+
+    weights: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    activation: str
+
+    @property
+    def sizes(self) -> list[int]:
+        """Layer widths ``[in, hidden..., out]``."""
+        return [self.weights[0].shape[1], *(w.shape[0] for w in self.weights)]
+
+    @property
+    def n_multiply_adds(self) -> int:
+        """Multiply-adds of one evaluation (the matrix-vector products)."""
+        return int(sum(w.size for w in self.weights))
+
+    @functools.cached_property
+    def _mx_layers(self) -> list[tuple[ca.MX, ca.MX]]:
+        """Per layer (W^T, b^T) as MX nodes shared by every call, W^T as a transpose of W.
+
+        Row vectors times W^T read W^T contiguously in the generated C, and the
+        transpose of the shared node ``W^T`` that reverse-mode AD needs is W itself,
+        so each weight matrix is transposed once per evaluation instead of once
+        per use.
+        """
+        return [(ca.MX(ca.DM(w)).T, ca.MX(ca.DM(b)).T) for w, b in zip(self.weights, self.biases)]
+
+    def __call__(self, x: Expr) -> Expr:
+        act = ACTIVATIONS[self.activation]
+        if isinstance(x, ca.MX):
+            layers = self._mx_layers
+        else:
+            layers = [(ca.DM(w.T), ca.DM(b).T) for w, b in zip(self.weights, self.biases)]
+        last = len(layers) - 1
+        h = x.T
+        for i, (wt, bt) in enumerate(layers):
+            h = ca.mtimes(h, wt) + bt
+            if i < last:
+                h = act(h)
+        return h.T
+
+
+def mlp_from_arrays(
+    arrays: Mapping[str, np.ndarray], prefix: str, sizes: list[int], activation: str
+) -> MLP:
+    """The network whose layers are ``{prefix}.layers.{i}.weight`` / ``.bias``.
+
+    Raises
+    ------
+    ModelFolderError
+        If an array is missing or its shape does not match ``sizes``.
+    """
+    weights, biases = [], []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        for kind, shape, store in (("weight", (n_out, n_in), weights), ("bias", (n_out,), biases)):
+            key = f"{prefix}.layers.{i}.{kind}"
+            if key not in arrays:
+                raise ModelFolderError(f"weights: array {key} is missing")
+            value = np.asarray(arrays[key], dtype=float)
+            if value.shape != shape:
+                raise ModelFolderError(
+                    f"weights: array {key} has shape {value.shape}, the config implies {shape}"
+                )
+            store.append(value)
+    return MLP(tuple(weights), tuple(biases), activation)
