@@ -5,8 +5,10 @@ An equilibrium of ``ode(x, u)`` has qdot = 0 and the static balance
     f(q, 0, 0) = B(q) u          (f = ``force_function``, B = ``input_map_function``)
 
 which is grad V(q) = B(q) u whenever T has no static gradient (every quadratic
-T). ``equilibria`` solves it by multi-start Newton (CasADi ``rootfinder``) over
-a box of generalized coordinates, deduplicates the roots and classifies each
+T). ``equilibria`` solves it by multi-start damped Newton over a box of
+generalized coordinates (each step from the exact CasADi Jacobian; a Python
+loop, because it can drop a start the moment it leaves the box and is ~40x
+faster than ``casadi.rootfinder("newton")`` on a network ROM), deduplicates the roots and classifies each
 from its static stiffness K_s = d(f - B u)/dq (= d2V/dq2 at zero force) and
 the eigenvalues of the damped linearization (``llnn_sym.linearize``).
 """
@@ -121,13 +123,15 @@ def _starts(starts, lo, hi, m) -> np.ndarray:
     return pts
 
 
-def _balance_function(system: MechanicalSystem) -> ca.Function:
-    """``balance(z, u) -> (r, K_s)``: static residual f(z, 0, 0) - B(z) u and its Jacobian."""
+def _balance_functions(system: MechanicalSystem) -> tuple[ca.Function, ca.Function]:
+    """``balance(z, u) -> (r, K_s)`` and ``residual(z, u) -> r``: static residual
+    f(z, 0, 0) - B(z) u and its Jacobian, the static stiffness."""
     S = system.S
     z, u = S.sym("z", system.m), S.sym("u", system.n)
     zero = ca.DM.zeros(system.m)
     r = system.force_function(z, zero, zero) - ca.mtimes(system.input_map_function(z), u)
-    return ca.Function("balance", [z, u], [r, ca.jacobian(r, z)], ["z", "u"], ["r", "K_s"])
+    return (ca.Function("balance", [z, u], [r, ca.jacobian(r, z)], ["z", "u"], ["r", "K_s"]),
+            ca.Function("residual", [z, u], [r], ["z", "u"], ["r"]))
 
 
 def _classify(stiffness_eigs, eigs, tol) -> str:
@@ -145,22 +149,39 @@ def _classify(stiffness_eigs, eigs, tol) -> str:
     return "unstable"
 
 
-def _solve_all(system, balance, u, pts, newton_tol, max_iter) -> list[np.ndarray]:
-    z, = (system.S.sym("z", system.m),)
-    r = ca.Function("r", [z], [balance(z, ca.DM(u))[0]])
-    solver = ca.rootfinder(
-        "static_balance", "newton", r,
-        {"abstol": newton_tol, "max_iter": max_iter, "error_on_fail": False,
-         "show_eval_warnings": False},  # diverging starts are expected and discarded
-    )
-    roots = []
-    for p in pts:
+def _newton(balance: ca.Function, residual: ca.Function, z, u, lo, hi, tol, max_iter):
+    """Damped Newton from ``z`` (backtracking on |r|); None once it leaves the widened box.
+
+    Each iteration evaluates the residual and its exact Jacobian in one CasADi call.
+    """
+    width = hi - lo
+    for _ in range(max_iter):
+        r, K = (np.array(v, float) for v in balance(z, u))
+        r = r.ravel()
+        if not np.all(np.isfinite(r)) or not np.all(np.isfinite(K)):
+            return None
+        norm = np.linalg.norm(r)
+        if np.max(np.abs(r)) <= tol:
+            return z
         try:
-            root = np.array(solver(p), float).ravel()
-        except RuntimeError:  # a start where the balance is not defined (e.g. a spring of length 0)
-            continue
-        roots.append(root)
-    return roots
+            step = np.linalg.solve(K, -r)
+        except np.linalg.LinAlgError:
+            return None
+        t = 1.0
+        for _ in range(12):  # halve the step until |r| decreases
+            trial = z + t * step
+            r_trial = np.array(residual(trial, u), float).ravel()
+            if np.all(np.isfinite(r_trial)) and np.linalg.norm(r_trial) < (1 - 1e-4 * t) * norm:
+                break
+            t /= 2
+        else:
+            return z  # no decrease possible: a root to rounding, or a stationary point of |r|
+        if np.max(np.abs(trial - z)) <= 1e-15 * (1 + np.max(np.abs(z))):
+            return trial
+        z = trial
+        if np.any(z < lo - width) or np.any(z > hi + width):
+            return None
+    return z
 
 
 def equilibria(
@@ -200,11 +221,14 @@ def equilibria(
     """
     u = np.broadcast_to(np.asarray(u, float), (system.n,)).copy()
     lo, hi = _region(system, region)
-    balance = _balance_function(system)
+    balance, residual_only = _balance_functions(system)
     jac = jacobian_function(system)
     width = np.max(hi - lo)
     found: list[Equilibrium] = []
-    for z in _solve_all(system, balance, u, _starts(starts, lo, hi, system.m), newton_tol, max_iter):
+    for start in _starts(starts, lo, hi, system.m):
+        z = _newton(balance, residual_only, start, u, lo, hi, newton_tol, max_iter)
+        if z is None:
+            continue
         r, Ks = (np.array(v, float) for v in balance(z, u))
         residual = float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else np.inf
         if not residual < residual_tol or np.any(z < lo) or np.any(z > hi):
