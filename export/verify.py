@@ -114,7 +114,14 @@ def compare(
     report = {}
     for name, f in functions.items():
         args = samples.arguments(name)
-        report[name] = relative_difference(evaluate_casadi(f, args), reference(name, args))
+        try:
+            got = evaluate_casadi(f, args)
+        except RuntimeError as exc:
+            raise VerificationError(
+                f"{what}: function {name} failed on the samples (a singular mass matrix?):"
+                f" {str(exc).strip().splitlines()[-1]}"
+            ) from None
+        report[name] = relative_difference(got, reference(name, args))
     worst = max(report, key=report.get)
     if not report[worst] <= rtol:
         raise VerificationError(

@@ -259,14 +259,31 @@ def read_rom_json(rom_dir: Path) -> dict:
     return meta
 
 
-def load_function(rom_dir: Path, name: str, meta: dict) -> ca.Function:
-    """``rom_dir/NAME.casadi``, checked against its sha256 in rom.json and its contract."""
+def check_files(rom_dir: Path, meta: dict) -> None:
+    """Every contract function's file and every file listed in rom.json exists and is intact.
+
+    Raises
+    ------
+    ModelFolderError
+        Naming the first file that is missing or whose sha256 differs from rom.json.
+    """
+    rom_dir = Path(rom_dir)
+    listed = dict(meta["files"])
+    for name in CONTRACT:
+        listed.setdefault(f"{name}.casadi", None)
+    for relative, expected in listed.items():
+        path = rom_dir / relative
+        if not path.is_file():
+            raise ModelFolderError(f"{path} is missing")
+        if expected is not None and file_sha256(path) != expected:
+            raise ModelFolderError(f"{path} is corrupted: its sha256 differs from the one in {ROM_FILE}")
+
+
+def load_function(rom_dir: Path, name: str) -> ca.Function:
+    """``rom_dir/NAME.casadi``, checked to be loadable and to follow the contract."""
     path = Path(rom_dir) / f"{name}.casadi"
     if not path.is_file():
         raise ModelFolderError(f"{path} is missing")
-    expected = meta["files"].get(path.name)
-    if expected is not None and file_sha256(path) != expected:
-        raise ModelFolderError(f"{path} is corrupted: its sha256 differs from the one in {ROM_FILE}")
     try:
         f = ca.Function.load(str(path))
     except RuntimeError as exc:
@@ -294,27 +311,25 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
         Naming the file that is missing or corrupted.
     """
     path = Path(str(spec))
-    if not str(spec).startswith("pretrained:") and not (path / ROM_FILE).is_file() and (
-        path / WEIGHTS_FILE
-    ).is_file():
-        return rom_from_run(path, sym)
-    if str(spec).startswith("pretrained:"):
+    is_run = not (path / ROM_FILE).is_file() and (path / WEIGHTS_FILE).is_file()
+    if str(spec).startswith("pretrained:") or is_run:
         return rom_from_run(spec, sym)
     if not path.is_dir():
         raise ModelFolderError(f"ROM folder {path} does not exist")
     meta = read_rom_json(path)
+    check_files(path, meta)
     n, m = int(meta["n"]), int(meta["m"])
-    f = {k: load_function(path, k, meta) for k in ("encode", "decode", "potential")}
+    f = {k: load_function(path, k) for k in ("encode", "decode", "potential")}
     kinetic = mass = None
     if meta["kinetic"] == "structured":
-        mass_fn = load_function(path, "mass", meta)
+        mass_fn = load_function(path, "mass")
         zero = ca.DM.zeros(m)
 
         def mass(z):
             return mass_fn(z, zero)
 
     else:
-        kinetic_fn = load_function(path, "kinetic", meta)
+        kinetic_fn = load_function(path, "kinetic")
 
         def kinetic(z, zdot):
             return kinetic_fn(z, zdot)

@@ -1,0 +1,154 @@
+"""`llnn export`: verified ROM folders, their C code and the standalone C example."""
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+from safetensors.numpy import save_file  # noqa: E402
+
+from export.codegen import find_compiler  # noqa: E402
+from export.folder import export_rom  # noqa: E402
+from export.verify import VerificationError  # noqa: E402
+from llnn_sym import ModelFolderError, load_rom, rom_from_run, rom_functions, simulate  # noqa: E402
+from llnn_sym.architecture import ModelConfig  # noqa: E402
+from llnn_sym.cli import main as llnn  # noqa: E402
+from llnn_sym.rom import CONTRACT  # noqa: E402
+from training.model import LLNN, weight_arrays  # noqa: E402
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "c"
+TINY = dict(encoder_width=5, decoder_width=5, potential_depth=2, potential_width=6, kinetic_width=6)
+needs_cc = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
+
+
+def make_run(folder: Path, kinetic: str, n=2, m=2, seed=0) -> Path:
+    """A run folder of a random model: config.toml with a [model] table, model.safetensors."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation="gelu", **TINY)
+    model = LLNN(cfg).double()
+    model.set_normalization(rng.normal(size=n) * 0.1, rng.uniform(0.5, 2, size=n), 2.0)
+    with torch.no_grad():
+        model.alpha_raw.fill_(-1.0)
+        model.beta_raw.fill_(-2.0)
+    folder.mkdir(parents=True)
+    save_file(weight_arrays(model), str(folder / "model.safetensors"))
+    table = "".join(f"{k} = {v}\n" for k, v in TINY.items())
+    (folder / "config.toml").write_text(f'[model]\nn = {n}\nm = {m}\nkinetic = "{kinetic}"\n{table}')
+    return folder
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """One exported structured ROM (with C) and one mlp ROM (without C)."""
+    root = tmp_path_factory.mktemp("export")
+    out = {}
+    for kinetic, c in (("structured", find_compiler() is not None), ("mlp", False)):
+        run = make_run(root / f"run-{kinetic}", kinetic)
+        out[kinetic] = (run, export_rom(run, root / f"rom-{kinetic}", c=c, samples=16, progress=False))
+    return out
+
+
+def test_folder_holds_the_contract(exported):
+    run, result = exported["structured"]
+    meta = json.loads((result.rom_dir / "rom.json").read_text())
+    assert (meta["n"], meta["m"], meta["kinetic"]) == (2, 2, "structured")
+    assert meta["alpha"] == pytest.approx(np.log1p(np.exp(-1.0)))
+    assert meta["versions"]["casadi"] == ca.__version__ and len(meta["weights_sha256"]) == 64
+    for name, (ins, outs) in CONTRACT.items():
+        f = ca.Function.load(str(result.rom_dir / f"{name}.casadi"))  # plain CasADi load
+        assert (tuple(f.name_in()), tuple(f.name_out())) == (ins, outs)
+    assert max(result.torch_difference.values()) < 1e-12
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_load_rom_round_trip_reproduces_every_function(exported, kinetic):
+    run, result = exported[kinetic]
+    loaded, rebuilt = rom_functions(load_rom(result.rom_dir)), rom_functions(rom_from_run(run))
+    rng = np.random.default_rng(2)
+    for name, f in rebuilt.items():
+        args = [rng.normal(size=f.size_in(i)) * 0.5 for i in range(f.n_in())]
+        np.testing.assert_allclose(np.array(loaded[name](*args)), np.array(f(*args)),
+                                   rtol=1e-12, atol=1e-14, err_msg=name)
+
+
+@needs_cc
+def test_compiled_library_was_checked(exported):
+    _, result = exported["structured"]
+    assert result.c.library.is_file() and result.c.header.is_file()
+    assert set(result.library_difference) == set(CONTRACT)
+    assert max(result.library_difference.values()) < 1e-12
+    ode = ca.external("ode", str(result.c.library))
+    x, u = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.5, -0.5])
+    f = ca.Function.load(str(result.rom_dir / "ode.casadi"))
+    np.testing.assert_allclose(np.array(ode(x, u)), np.array(f(x, u)), rtol=1e-13)
+
+
+def test_missing_and_corrupted_files_are_named(exported, tmp_path):
+    _, result = exported["mlp"]
+    rom = tmp_path / "rom"
+    shutil.copytree(result.rom_dir, rom)
+    (rom / "stiffness.casadi").unlink()
+    with pytest.raises(ModelFolderError, match=r"stiffness\.casadi is missing"):
+        load_rom(rom)
+    shutil.copy(result.rom_dir / "stiffness.casadi", rom)
+    data = bytearray((rom / "potential.casadi").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (rom / "potential.casadi").write_bytes(bytes(data))
+    with pytest.raises(ModelFolderError, match=r"potential\.casadi is corrupted"):
+        load_rom(rom)
+    (rom / "rom.json").write_text("{not json")
+    with pytest.raises(ModelFolderError, match=r"rom\.json is corrupted"):
+        load_rom(rom)
+
+
+def test_truncated_function_file_without_hash_is_named(exported, tmp_path):
+    _, result = exported["mlp"]
+    rom = tmp_path / "rom"
+    shutil.copytree(result.rom_dir, rom)
+    meta = json.loads((rom / "rom.json").read_text())
+    del meta["files"]["decode.casadi"]
+    (rom / "rom.json").write_text(json.dumps(meta))
+    (rom / "decode.casadi").write_bytes((rom / "decode.casadi").read_bytes()[:100])
+    with pytest.raises(ModelFolderError, match=r"decode\.casadi is corrupted"):
+        load_rom(rom)
+
+
+def test_verification_refuses_to_write(tmp_path):
+    run = make_run(tmp_path / "run", "structured")
+    with pytest.raises(VerificationError, match=r"function \w+ differs by .* more than 1e-30"):
+        export_rom(run, tmp_path / "rom", c=False, samples=4, torch_rtol=1e-30, progress=False)
+    assert not (tmp_path / "rom").exists()
+
+
+def test_cli_no_c_and_missing_compiler(tmp_path, monkeypatch, capsys):
+    run = make_run(tmp_path / "run", "mlp", n=3, m=2)
+    assert llnn(["export", str(run), "--out", str(tmp_path / "a"), "--no-c", "--samples", "4"]) == 0
+    assert not (tmp_path / "a" / "c").exists() and (tmp_path / "a" / "ode.casadi").is_file()
+    monkeypatch.setenv("CC", "no-such-compiler-anywhere")
+    assert llnn(["export", str(run), "--out", str(tmp_path / "b"), "--samples", "4"]) == 0
+    assert "no C compiler found" in capsys.readouterr().out
+    assert (tmp_path / "b" / "c" / "rom.c").is_file() and not (tmp_path / "b" / "c" / "librom.so").exists()
+    assert llnn(["export", str(tmp_path / "nowhere"), "--out", str(tmp_path / "c")]) == 2
+
+
+@needs_cc
+def test_c_example_matches_python_simulation(exported, tmp_path):
+    _, result = exported["structured"]
+    shutil.copy(EXAMPLE / "simulate_rom.c", tmp_path)
+    shutil.copy(EXAMPLE / "Makefile", tmp_path)
+    subprocess.run(["make", "-s", f"ROM_DIR={result.rom_dir}", "CFLAGS=-O1"], cwd=tmp_path, check=True)
+    dt, steps, omega, y0, F = 0.01, 200, 1.3, [0.2, -0.1, 0.0, 0.3], [0.8, -0.4]
+    cmd = [str(tmp_path / "simulate_rom"), str(dt), str(steps), str(omega), *map(str, y0 + F)]
+    table = np.loadtxt(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines())
+    t = np.arange(steps + 1) * dt
+    np.testing.assert_allclose(table[:, 0], t, atol=1e-12)
+    system = load_rom(result.rom_dir)
+    traj = simulate(system, t=t, u=lambda s: np.array(F) * np.sin(omega * s), y0=(y0[:2], y0[2:]),
+                    rtol=1e-11, atol=1e-12)
+    assert np.ptp(traj.y[:, 0]) > 1e-3  # the force moves the model
+    np.testing.assert_allclose(table[:, 1:], traj.y, atol=1e-7)

@@ -1,0 +1,155 @@
+"""The CasADi rebuild of an L-LNN against the torch model and against finite differences."""
+import casadi as ca
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export.reference import TorchReference  # noqa: E402
+from export.verify import compare, latent_samples, physical_samples  # noqa: E402
+from llnn_sym import ModelFolderError, load_rom, rom_from_arrays, rom_functions  # noqa: E402
+from llnn_sym.architecture import ACTIVATION_NAMES, ModelConfig  # noqa: E402
+from llnn_sym.nets import ACTIVATIONS  # noqa: E402
+from training.model import ACTIVATIONS as TORCH_ACTIVATIONS  # noqa: E402
+from training.model import LLNN, weight_arrays  # noqa: E402
+
+TINY = dict(encoder_width=6, decoder_width=6, potential_depth=2, potential_width=8, kinetic_width=16)
+
+
+def random_model(kinetic="structured", activation="gelu", n=3, m=2, seed=0):
+    """A random LLNN with non-trivial normalization and damping, and its arrays."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, **TINY)
+    model = LLNN(cfg).double()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))  # nonzero biases, off-init weights
+    model.set_normalization(rng.normal(size=n), rng.uniform(0.5, 2.0, size=n), rng.uniform(0.5, 3))
+    return cfg, model, weight_arrays(model)
+
+
+def fd_jacobian(f, x, h=1e-6):
+    cols = []
+    for i in range(x.size):
+        e = np.zeros_like(x)
+        e[i] = h
+        cols.append((np.ravel(f(x + e)) - np.ravel(f(x - e))) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+@pytest.mark.parametrize("activation", ACTIVATION_NAMES)
+def test_activations_match_torch_including_thresholds(activation):
+    x = np.r_[np.linspace(-30, 30, 241), -1e-9, 0.0, 1e-9, 19.999, 20.001, 700.0, -700.0]
+    ref = TORCH_ACTIVATIONS[activation]()(torch.as_tensor(x)).numpy()
+    got = np.array(ca.Function("a", [s := ca.MX.sym("x", x.size)], [ACTIVATIONS[activation](s)])(x)).ravel()
+    np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-16)
+
+
+@pytest.mark.parametrize("activation", ACTIVATION_NAMES)
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_every_function_matches_torch(kinetic, activation):
+    cfg, model, arrays = random_model(kinetic, activation)
+    ref = TorchReference(model)
+    batch = latent_samples(ref.evaluate, *physical_samples(arrays, 12, seed=1))
+    flat = lambda name, args: ref.evaluate(name, *args).reshape(12, -1)  # noqa: E731
+    report = compare(rom_functions(rom_from_arrays(cfg, arrays)), flat, batch, 1e-11, "test")
+    assert set(report) == {"encode", "decode", "kinetic", "potential", "mass", "stiffness", "damping",
+                           "latent_force", "force_q", "ode", "ode_implicit", "lift", "output"}
+
+
+def test_sx_rebuild_equals_mx_rebuild():
+    cfg, _, arrays = random_model("mlp", "elu")
+    mx, sx = (rom_functions(rom_from_arrays(cfg, arrays, sym)) for sym in ("MX", "SX"))
+    x, u = np.array([0.2, -0.3, 0.5, 0.1]), np.array([0.4, -1.0, 0.3])
+    np.testing.assert_allclose(np.array(sx["ode"](x, u)), np.array(mx["ode"](x, u)), rtol=1e-13)
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_derivatives_of_ode_and_potential_by_finite_differences(kinetic):
+    cfg, _, arrays = random_model(kinetic, "softplus")
+    F = rom_functions(rom_from_arrays(cfg, arrays))
+    rng = np.random.default_rng(3)
+    x, u, z = rng.normal(size=4) * 0.5, rng.normal(size=3), rng.normal(size=2) * 0.5
+    xs, us, zs = ca.MX.sym("x", 4), ca.MX.sym("u", 3), ca.MX.sym("z", 2)
+    xdot = F["ode"](xs, us)
+    jac = ca.Function("ode_jacobian", [xs, us], [ca.jacobian(xdot, xs), ca.jacobian(xdot, us)])
+    J_x, J_u = (np.array(a) for a in jac(x, u))
+    np.testing.assert_allclose(J_x, fd_jacobian(lambda v: F["ode"](v, u), x), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(J_u, fd_jacobian(lambda v: F["ode"](x, v), u), rtol=1e-6, atol=1e-7)
+    # Hessian of one ode component (second derivatives through the mass solve and the nets)
+    w = rng.normal(size=4)
+    hess = ca.Function("h", [xs, us], [ca.hessian(ca.dot(w, xdot), xs)[0]])
+    grad = lambda v: np.array(jac(v, u)[0]).T @ w  # noqa: E731
+    np.testing.assert_allclose(np.array(hess(x, u)), fd_jacobian(grad, x, 1e-5), rtol=1e-5, atol=1e-6)
+    # stiffness = Hessian of the potential
+    V = F["potential"]
+    g = lambda v: fd_jacobian(lambda p: V(p), v, 1e-5).ravel()  # noqa: E731
+    H = np.array(ca.Function("H", [zs], [ca.hessian(V(zs), zs)[0]])(z))
+    np.testing.assert_allclose(H, fd_jacobian(g, z, 1e-4), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.array(F["stiffness"](z)), H, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_ode_is_consistent_with_latent_force_and_implicit_residual(kinetic):
+    cfg, _, arrays = random_model(kinetic, "tanh")
+    F = rom_functions(rom_from_arrays(cfg, arrays))
+    rng = np.random.default_rng(4)
+    x, u = rng.normal(size=4) * 0.5, rng.normal(size=3)
+    xdot = np.array(F["ode"](x, u)).ravel()
+    np.testing.assert_allclose(xdot[:2], x[2:])
+    B = np.array(ca.Function("B", [z := ca.MX.sym("z", 2)], [ca.jacobian(F["decode"](z), z)])(x[:2])).T
+    f_z = np.array(F["latent_force"](x[:2], x[2:], xdot[2:])).ravel()
+    np.testing.assert_allclose(f_z, B @ u, rtol=1e-10, atol=1e-12)  # M zddot + bias = J_dec^T u
+    np.testing.assert_allclose(np.array(F["ode_implicit"](xdot, x, u)).ravel(), 0, atol=1e-11)
+
+
+def test_structured_mass_is_positive_definite_even_for_large_weights():
+    cfg, _, arrays = random_model("structured", "gelu", n=4, m=3)
+    arrays = {k: v * (5 if k.startswith("kinetic") else 1) for k, v in arrays.items()}
+    F = rom_functions(rom_from_arrays(cfg, arrays))
+    for z in np.random.default_rng(5).normal(size=(50, 3)) * 3:
+        M = np.array(F["mass"](z, np.zeros(3)))
+        np.testing.assert_allclose(M, M.T, atol=1e-14)
+        assert np.linalg.eigvalsh(M).min() > 0
+    # closed form mass = Hessian of the kinetic energy
+    z, zd = ca.MX.sym("z", 3), ca.MX.sym("zd", 3)
+    H = ca.Function("H", [z, zd], [ca.hessian(F["kinetic"](z, zd), zd)[0]])
+    p = np.array([0.3, -0.2, 0.9])
+    np.testing.assert_allclose(np.array(H(p, p)), np.array(F["mass"](p, p)), rtol=1e-12)
+
+
+def test_metadata_and_names():
+    cfg, model, arrays = random_model("mlp", "elu")
+    s = rom_from_arrays(cfg, arrays, name="r")
+    assert (s.n, s.m, s.params["kinetic"]) == (3, 2, "mlp")
+    assert s.params["alpha"] == pytest.approx(float(model.alpha.detach())) and s.params["beta"] > 0
+    F = rom_functions(s)
+    assert F["mass"].name_in() == ["z", "zdot"] and F["force_q"].name_out() == ["f_q"]
+    assert F["ode"].name_in() == ["x", "u"] and F["ode_implicit"].name_in() == ["xdot", "x", "u"]
+
+
+def test_missing_or_misshapen_arrays_are_named():
+    cfg, _, arrays = random_model()
+    broken = {k: v for k, v in arrays.items() if k != "potential.layers.1.bias"}
+    with pytest.raises(ModelFolderError, match=r"potential\.layers\.1\.bias is missing"):
+        rom_from_arrays(cfg, broken)
+    arrays["encoder.layers.0.weight"] = arrays["encoder.layers.0.weight"][:, :2]
+    with pytest.raises(ModelFolderError, match=r"encoder\.layers\.0\.weight has shape"):
+        rom_from_arrays(cfg, arrays)
+
+
+def test_run_folder_round_trip(tmp_path):
+    from safetensors.numpy import save_file
+
+    cfg, _, arrays = random_model("structured", "gelu")
+    save_file(arrays, str(tmp_path / "model.safetensors"))
+    (tmp_path / "config.toml").write_text(
+        "[model]\nn = 3\nm = 2\n" + "".join(f"{k} = {v}\n" for k, v in TINY.items())
+    )
+    s = load_rom(tmp_path)
+    x, u = np.array([0.1, 0.2, -0.3, 0.4]), np.array([1.0, 0.0, -1.0])
+    np.testing.assert_array_equal(np.array(s.ode(x, u)), np.array(rom_from_arrays(cfg, arrays).ode(x, u)))
+    (tmp_path / "config.toml").write_text("[model]\nn = 3\nm = 2\n")  # widths no longer match
+    with pytest.raises(ModelFolderError, match="has shape"):
+        load_rom(tmp_path)
