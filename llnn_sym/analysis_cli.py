@@ -88,6 +88,9 @@ def main_linearize(args) -> int:
 
     system = _load(args.spec)
     found = _equilibria(system, args)
+    if not found:
+        raise UserError(f"--at {args.at}: {system.name} has no equilibria in the search box "
+                        "(widen it with --region, or add --starts)")
     if not 0 <= args.at < len(found):
         raise UserError(f"--at {args.at}: {system.name} has {len(found)} equilibria (0..{len(found) - 1})")
     eq = found[args.at]

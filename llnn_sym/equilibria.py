@@ -217,7 +217,8 @@ def equilibria(
     Returns
     -------
     list of Equilibrium
-        Stable first, then by V.
+        Stable first, then saddles, then unstable; within a class by V (to 1e-10),
+        then by z.
     """
     u = np.broadcast_to(np.asarray(u, float), (system.n,)).copy()
     lo, hi = _region(system, region)
@@ -250,4 +251,5 @@ def equilibria(
             eigenvalues=eigs,
             residual=residual,
         ))
-    return sorted(found, key=lambda e: (e.stability != "stable", e.V))
+    order = {"stable": 0, "saddle": 1, "unstable": 2}
+    return sorted(found, key=lambda e: (order[e.stability], round(e.V, 10), tuple(np.round(e.z, 8))))
