@@ -1,0 +1,96 @@
+"""The fast derivative path against the literal Algorithm 1 and finite differences."""
+import numpy as np
+import pytest
+import torch
+
+from llnn_sym.architecture import ModelConfig
+from training.loss import (LossScales, decode_state, latent_input, latent_kinematics,
+                           latent_mass, loss_terms, physical_force, physical_force_literal)
+from training.model import ACTIVATIONS, LLNN
+
+torch.set_default_dtype(torch.float64)
+
+
+def tiny(kinetic, activation="gelu", n=3, m=2, seed=0):
+    torch.manual_seed(seed)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, encoder_width=8,
+                      decoder_width=8, potential_depth=2, potential_width=8, kinetic_width=8)
+    model = LLNN(cfg).double()
+    model.set_normalization(torch.linspace(-0.3, 0.2, n), torch.linspace(0.7, 2.0, n), 2.5)
+    with torch.no_grad():  # alpha, beta away from their initial values, distinct
+        model.alpha_raw.fill_(0.3)
+        model.beta_raw.fill_(-0.8)
+    return model
+
+
+def batch(n, B=6, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return [torch.randn(B, n, generator=g) for _ in range(4)]
+
+
+@pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_fast_path_equals_literal_algorithm_1(kinetic, activation):
+    model = tiny(kinetic, activation)
+    q, qd, qdd, f = batch(3)
+    qh_fast, f_fast = physical_force(model, q, qd, qdd)
+    qh_lit, f_lit = physical_force_literal(model, q, qd, qdd)
+    assert f_lit.abs().max() > 0.1
+    torch.testing.assert_close(f_fast, f_lit, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(qh_fast, qh_lit, rtol=1e-12, atol=1e-12)
+    # and the parameter gradients of the loss (what training uses)
+    scales = LossScales(torch.tensor([1.0, 2.0, 0.5]), 1.7)
+    params = list(model.parameters())
+    g = [torch.autograd.grad(loss_terms(model, q, qd, qdd, f, 0.3, scales, literal=lit).total,
+                             params, allow_unused=True, materialize_grads=True)  # V's last bias
+         for lit in (False, True)]
+    for a, b in zip(*g):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_latent_kinematics_match_finite_differences_along_a_curve(kinetic):
+    model = tiny(kinetic)
+    q, qd, qdd, _ = batch(3, B=2)
+    z, zd, zdd, _ = latent_kinematics(model, q, qd, qdd)
+    curve = lambda t: model.encode(q + qd * t + 0.5 * qdd * t * t)
+    h = 1e-4
+    torch.testing.assert_close(zd, (curve(h) - curve(-h)) / (2 * h), rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(zdd, (curve(h) - 2 * curve(0.0) + curve(-h)) / h**2, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(z, model.encode(q))
+
+
+def test_mass_matrix_W_is_symmetric_positive_definite():
+    model = tiny("structured", m=4, n=5)
+    z = 3.0 * torch.randn(200, 4)
+    W = model.W(z)
+    torch.testing.assert_close(W, W.transpose(-1, -2))
+    eig = torch.linalg.eigvalsh(W)
+    assert eig.min() >= 0.999 * model.cfg.mass_epsilon * model.energy_scale
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_latent_mass_and_decoder_maps_match_torch_func(kinetic):
+    model = tiny(kinetic)
+    z, zd = torch.randn(2, 4, 2)
+    H_ref = torch.stack([torch.func.hessian(lambda v: model.T(z[b], v))(zd[b]) for b in range(4)])
+    torch.testing.assert_close(latent_mass(model, z, zd), H_ref, rtol=1e-12, atol=1e-12)
+    J = torch.stack([torch.func.jacrev(model.decode)(z[b]) for b in range(4)])
+    q, qd = decode_state(model, z, zd)
+    torch.testing.assert_close(q, model.decode(z))
+    torch.testing.assert_close(qd, torch.einsum("bij,bj->bi", J, zd))
+    f = torch.randn(4, 3)
+    torch.testing.assert_close(latent_input(model, z, f), torch.einsum("bij,bi->bj", J, f))
+
+
+def test_loss_terms_are_the_normalized_eq_17():
+    model = tiny("structured")
+    q, qd, qdd, f = batch(3)
+    scales = LossScales(torch.tensor([1.0, 2.0, 0.5]), 1.7)
+    t = loss_terms(model, q, qd, qdd, f, 0.3, scales)
+    q_hat, f_q = physical_force_literal(model, q, qd, qdd)
+    recon = np.mean(((q_hat - q) / scales.q_scale).detach().numpy() ** 2)
+    force = np.mean(((f_q - f).detach().numpy() / 1.7) ** 2)
+    assert t.recon.item() == pytest.approx(recon, rel=1e-12)
+    assert t.force.item() == pytest.approx(force, rel=1e-10)
+    assert t.total.item() == pytest.approx(recon + 0.3 * force, rel=1e-10)
