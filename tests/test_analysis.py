@@ -271,3 +271,27 @@ def test_rom_run_folder_equilibria_and_exact_linearization(tmp_path, capsys):
     force = [repr(float(v)) for v in u_star]
     eqs = _json_of(capsys, ["equilibria", str(tmp_path / "run"), "--starts", "16", "--force", *force, "--json"])
     assert len(eqs) == len(found)
+
+
+def test_rom_folder_spec_loads_and_analyses_like_its_run(tmp_path):
+    rom_module = pytest.importorskip("llnn_sym.rom")
+    import json
+
+    from llnn_sym.specs import load_model
+
+    run = _tiny_run_folder(tmp_path / "run")
+    from_run = load_model(run)
+    folder = tmp_path / "rom"
+    folder.mkdir()
+    for name, f in rom_module.rom_functions(from_run).items():
+        f.save(str(folder / f"{name}.casadi"))
+    meta = dict(n=2, m=2, alpha=0.1, beta=0.05, kinetic="structured", files={},
+                q_shift=[-0.4, -0.3], q_scale=[0.5, 0.6])
+    (folder / "rom.json").write_text(json.dumps(meta))
+    from_folder = load_model(folder)
+    np.testing.assert_allclose(from_folder.params["q_scale"], [0.5, 0.6])
+    for a, b in zip(default_region(from_folder), default_region(from_run)):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+    x0 = np.array([0.1, -0.2, 0.3, 0.1])
+    A_run = linearize(from_run, x0, [0.2, 0.1])[0].A
+    np.testing.assert_allclose(linearize(from_folder, x0, [0.2, 0.1])[0].A, A_run, rtol=1e-10, atol=1e-12)
