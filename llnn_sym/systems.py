@@ -47,7 +47,12 @@ def two_dof(
 
 
 def chain_matrix(n: int, value: float) -> np.ndarray:
-    """Fixed-free tridiagonal matrix ``value * tridiag(-1, 2, -1)``, shape (n, n), as in A.2."""
+    """``value * tridiag(-1, 2, -1)``, shape (n, n), exactly as written in the paper's A.2.
+
+    Every diagonal entry is 2, so the last mass is also tied to ground (fixed-fixed
+    in effect, natural frequencies 2 sin(k pi / (2n + 2)) for unit m and k); the
+    paper's figure suggests a free end, but we follow its equations.
+    """
     return value * (2 * np.eye(n) - np.eye(n, k=1) - np.eye(n, k=-1))
 
 
