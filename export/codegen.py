@@ -4,6 +4,15 @@ One translation unit ``NAME.c`` with header ``NAME.h`` holds every function unde
 its contract name (``ode``, ``encode``, ...; CasADi's calling convention, see the
 header), compiled to the shared library ``libNAME.so`` that ``casadi.external``
 loads and C programs link.
+
+The networks' cost is in CasADi's dense matrix product kernel
+``casadi_mtimes_dense``, whose generic loops accumulate into memory through a
+run-time stride and do not vectorize. :func:`generate_c` replaces that one
+kernel's body by an equivalent one (same arguments, same result up to the order
+of summation) that accumulates in registers over contiguous memory, with
+``omp simd`` reductions that ``-fopenmp-simd`` turns into vector instructions
+(without it the pragmas are ignored). Every compiled library is checked against
+the CasADi functions before it is accepted (``export.folder``).
 """
 from __future__ import annotations
 
@@ -18,7 +27,54 @@ from pathlib import Path
 import casadi as ca
 
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
-DEFAULT_CFLAGS = "-O3 -march=native"
+DEFAULT_CFLAGS = "-O3 -march=native -fopenmp-simd"
+
+_KERNEL_SIGNATURE = (
+    "void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,\n"
+    "    const casadi_real* y, casadi_int ncol_y, casadi_real* z, casadi_int tr) {\n"
+)
+_KERNEL_BODY = """  casadi_int i, j, k;
+  casadi_real s;
+  /* llnn-sym: z += x y (tr = 0) or z += x' y (tr = 1), dense column-major */
+  if (tr) {
+    for (i=0; i<ncol_y; ++i) {
+      for (j=0; j<ncol_x; ++j) {
+        const casadi_real *xj = x + j*nrow_x, *yi = y + i*nrow_x;
+        s = 0;
+        _Pragma("omp simd reduction(+:s)")
+        for (k=0; k<nrow_x; ++k) s += xj[k] * yi[k];
+        z[j + i*ncol_x] += s;
+      }
+    }
+  } else if (nrow_x == 1) {
+    for (i=0; i<ncol_y; ++i) {
+      const casadi_real *yi = y + i*ncol_x;
+      s = 0;
+      _Pragma("omp simd reduction(+:s)")
+      for (k=0; k<ncol_x; ++k) s += x[k] * yi[k];
+      z[i] += s;
+    }
+  } else {
+    for (i=0; i<ncol_y; ++i) {
+      casadi_real *zi = z + i*nrow_x;
+      for (k=0; k<ncol_x; ++k) {
+        const casadi_real *xk = x + k*nrow_x, a = y[k + i*ncol_x];
+        for (j=0; j<nrow_x; ++j) zi[j] += xk[j] * a;
+      }
+    }
+  }
+}
+"""
+
+
+def tune_dense_product(source: str) -> tuple[str, bool]:
+    """``source`` with the body of ``casadi_mtimes_dense`` replaced; False if it was not found."""
+    start = source.find(_KERNEL_SIGNATURE)
+    if start < 0:
+        return source, False
+    body = start + len(_KERNEL_SIGNATURE)
+    end = source.index("\n}\n", body) + 3
+    return source[:body] + _KERNEL_BODY + source[end:], True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,9 +109,15 @@ def find_compiler() -> str | None:
 
 
 def generate_c(
-    functions: Mapping[str, ca.Function], c_dir: Path, name: str = "rom", compile: bool = True
+    functions: Mapping[str, ca.Function],
+    c_dir: Path,
+    name: str = "rom",
+    compile: bool = True,
+    tune: bool = True,
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
+
+    With ``tune``, the dense product kernel is replaced (see the module docstring).
 
     Raises
     ------
@@ -69,6 +131,9 @@ def generate_c(
         cg.add(f)
     cg.generate(str(c_dir) + os.sep)
     source, header = c_dir / f"{name}.c", c_dir / f"{name}.h"
+    if tune:
+        text, _ = tune_dense_product(source.read_text())
+        source.write_text(text)
     if not compile:
         return CBuild(source, header, None, None, "", "C sources written; compilation skipped")
     compiler = find_compiler()

@@ -32,6 +32,9 @@ Expr = Any  # casadi.SX or casadi.MX
 #: Function options: merge repeated subexpressions (e.g. V and its gradient, which
 #: the potential and damping terms each build) so every network is evaluated once.
 _OPTIONS = {"cse": True}
+#: Internal helpers (expressions built on pure symbols, then composed) are inlined
+#: where they are called, so the public functions are flat graphs without call nodes.
+_INNER = {"cse": True, "always_inline": True}
 
 
 # --------------------------------------------------------------------------- damping laws
@@ -257,7 +260,7 @@ class MechanicalSystem:
         q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
         rhs = self._generalized_input(q, u) - self._bias_expr(q, qd)
         qdd = _solve(self._mass_expr(q, qd), rhs)
-        inner = ca.Function("ode_qv", [q, qd, u], [ca.vertcat(qd, qdd)], _OPTIONS)
+        inner = ca.Function("ode_qv", [q, qd, u], [ca.vertcat(qd, qdd)], _INNER)
         return self._on_state("ode", inner, ["x", "u"], ["xdot"])
 
     @functools.cached_property
@@ -266,7 +269,7 @@ class MechanicalSystem:
         q, qd, u = self._syms(("q", self.m), ("qdot", self.m), ("u", self.n))
         v, a = self._syms(("v", self.m), ("a", self.m))  # xdot = [v; a]
         res = ca.vertcat(v - qd, self._force_expr(q, qd, a) - self._generalized_input(q, u))
-        inner = ca.Function("ode_implicit_qv", [q, qd, u, v, a], [res], _OPTIONS)
+        inner = ca.Function("ode_implicit_qv", [q, qd, u, v, a], [res], _INNER)
         x, u_, xd = self._syms(("x", 2 * self.m), ("u", self.n), ("xdot", 2 * self.m))
         m = self.m
         out = inner(x[:m], x[m:], u_, xd[:m], xd[m:])
@@ -277,7 +280,7 @@ class MechanicalSystem:
         """``energy(x) -> [E, T, V]``: total, kinetic and potential energy."""
         q, qd = self._syms(("q", self.m), ("qdot", self.m))
         T, V = self._kinetic_expr(q, qd), self.potential(q)
-        inner = ca.Function("energy_qv", [q, qd], [T + V, T, V], _OPTIONS)
+        inner = ca.Function("energy_qv", [q, qd], [T + V, T, V], _INNER)
         return self._on_state("energy", inner, ["x"], ["E", "T", "V"])
 
     @functools.cached_property
@@ -304,7 +307,7 @@ class MechanicalSystem:
         """``output(x) -> [y(q); J_dec(q) qdot]`` (2n,) (Algorithm 2, step 16)."""
         q, qd = self._syms(("q", self.m), ("qdot", self.m))
         y = self._decode_expr(q)
-        inner = ca.Function("output_qv", [q, qd], [ca.vertcat(y, ca.jtimes(y, q, qd))], _OPTIONS)
+        inner = ca.Function("output_qv", [q, qd], [ca.vertcat(y, ca.jtimes(y, q, qd))], _INNER)
         return self._on_state("output", inner, ["x"], ["y"])
 
     @functools.cached_property
@@ -318,7 +321,8 @@ class MechanicalSystem:
         q = self._encode_expr(y)
         qd = ca.jtimes(q, y, yd)
         qdd = ca.jtimes(q, y, ydd) + ca.jtimes(ca.jtimes(q, y, yd), y, yd)
-        f = self.force_function(q, qd, qdd)
+        force = self._syms(("q", self.m), ("qdot", self.m), ("qddot", self.m))
+        f = ca.Function("force_qv", force, [self._force_expr(*force)], _INNER)(q, qd, qdd)
         fy = ca.jtimes(q, y, f, True)
         return self._function("force_q", [y, yd, ydd], [fy], ["q", "qdot", "qddot"], ["f_q"])
 

@@ -86,10 +86,10 @@ class MLP:
     def _mx_layers(self) -> list[tuple[ca.MX, ca.MX]]:
         """Per layer (W^T, b^T) as MX nodes shared by every call, W^T as a transpose of W.
 
-        Row vectors times W^T read W^T contiguously in the generated C, and the
-        transpose of the shared node ``W^T`` that reverse-mode AD needs is W itself,
-        so each weight matrix is transposed once per evaluation instead of once
-        per use.
+        Row vectors times W^T read W^T contiguously in the generated C; the
+        transpose of ``W^T`` that reverse-mode AD needs simplifies to the constant
+        W, and sharing the nodes lets common subexpressions merge across calls.
+        (``llnn_sym.rom`` folds the remaining transpose of W into a constant.)
         """
         return [(ca.MX(ca.DM(w)).T, ca.MX(ca.DM(b)).T) for w, b in zip(self.weights, self.biases)]
 

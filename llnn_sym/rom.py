@@ -213,10 +213,26 @@ def rom_from_run(run_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
 
 # --------------------------------------------------------------------------- contract
 def _renamed(f: ca.Function, name: str) -> ca.Function:
-    """``f`` inlined under the contract's function, input and output names."""
+    """``f`` inlined under the contract's names, transposes of constant weights folded.
+
+    Reverse-mode derivatives of ``h W^T`` need W, which MX would transpose at run
+    time on every evaluation; here each transpose of a constant becomes the
+    transposed constant.
+    """
     ins, outs = CONTRACT[name]
-    args = f.mx_in() if f.is_a("MXFunction") else f.sx_in()
-    return ca.Function(name, args, f.call(args, True, False), list(ins), list(outs))
+    if not f.is_a("MXFunction"):
+        args = f.sx_in()
+        return ca.Function(name, args, f.call(args, True, False), list(ins), list(outs))
+    args = f.mx_in()
+    nodes = [
+        node
+        for k in range(f.n_instructions())
+        if f.instruction_id(k) == ca.OP_TRANSPOSE and (node := f.instruction_MX(k)).dep(0).is_constant()
+    ]
+    out = f.call(args, True, False)
+    if nodes:
+        out = ca.graph_substitute(out, nodes, [ca.MX(ca.evalf(node)) for node in nodes])
+    return ca.Function(name, args, out, list(ins), list(outs), {"cse": True})
 
 
 def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:
