@@ -16,7 +16,9 @@ from :class:`MechanicalSystem`. :func:`rom_functions` names them as the exported
 folder's contract (``encode(q) -> z``, ``ode(x, u) -> xdot``, ...), and
 :func:`load_rom` rebuilds a system from an exported folder's ``.casadi`` files.
 The system's ``params`` hold the metadata: ``alpha``, ``beta``, ``kinetic``
-(variant), ``activation``, ``mass_epsilon``.
+(variant), ``activation``, ``mass_epsilon`` and the training normalization
+``q_shift``, ``q_scale`` ((n,) arrays, the range the model was trained on) and
+``energy_scale``.
 """
 from __future__ import annotations
 
@@ -53,6 +55,8 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 ROM_FILE = "rom.json"
+#: scalar metadata a ROM folder's rom.json carries into ``MechanicalSystem.params``
+_PARAMS = ("alpha", "beta", "kinetic", "activation", "mass_epsilon", "energy_scale")
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.toml"
 
@@ -158,17 +162,16 @@ def rom_from_arrays(
         sym=sym,
         coordinate_names=tuple(f"z{i + 1}" for i in range(m)),
         physical_names=tuple(f"q{i + 1}" for i in range(n)),
-        params=_metadata(config, alpha, beta),
-    )
-
-
-def _metadata(config: ModelConfig, alpha: float, beta: float) -> dict:
-    return dict(
-        alpha=alpha,
-        beta=beta,
-        kinetic=config.kinetic,
-        activation=config.activation,
-        mass_epsilon=config.mass_epsilon,
+        params=dict(
+            alpha=alpha,
+            beta=beta,
+            kinetic=config.kinetic,
+            activation=config.activation,
+            mass_epsilon=config.mass_epsilon,
+            q_shift=shift,
+            q_scale=scale,
+            energy_scale=energy_scale,
+        ),
     )
 
 
@@ -350,7 +353,8 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
         def kinetic(z, zdot):
             return kinetic_fn(z, zdot)
 
-    params = {k: meta[k] for k in ("alpha", "beta", "kinetic", "activation", "mass_epsilon") if k in meta}
+    params = {k: meta[k] for k in _PARAMS if k in meta}
+    params.update({k: np.asarray(meta[k], float) for k in ("q_shift", "q_scale") if k in meta})
     return MechanicalSystem(
         name=meta.get("name", path.name),
         m=m,

@@ -2,6 +2,7 @@
 import json
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import casadi as ca
@@ -59,6 +60,9 @@ def test_folder_holds_the_contract(exported):
     assert (meta["n"], meta["m"], meta["kinetic"]) == (2, 2, "structured")
     assert meta["alpha"] == pytest.approx(np.log1p(np.exp(-1.0)))
     assert meta["versions"]["casadi"] == ca.__version__ and len(meta["weights_sha256"]) == 64
+    params = load_rom(result.rom_dir).params
+    np.testing.assert_array_equal(params["q_scale"], rom_from_run(run).params["q_scale"])
+    assert params["kinetic"] == "structured" and params["energy_scale"] == 2.0
     for name, (ins, outs) in CONTRACT.items():
         f = ca.Function.load(str(result.rom_dir / f"{name}.casadi"))  # plain CasADi load
         assert (tuple(f.name_in()), tuple(f.name_out())) == (ins, outs)
@@ -152,3 +156,14 @@ def test_c_example_matches_python_simulation(exported, tmp_path):
                     rtol=1e-11, atol=1e-12)
     assert np.ptp(traj.y[:, 0]) > 1e-3  # the force moves the model
     np.testing.assert_allclose(table[:, 1:], traj.y, atol=1e-7)
+
+
+def test_load_rom_needs_no_torch(exported):
+    _, result = exported["mlp"]
+    code = (
+        "import sys, numpy as np, llnn_sym\n"
+        f"s = llnn_sym.load_rom({str(result.rom_dir)!r})\n"
+        "print(float(np.array(s.ode(np.ones(4) * 0.1, np.ones(2))).sum()))\n"
+        "assert 'torch' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)

@@ -1,0 +1,189 @@
+"""How fast the exported ROM is: ``ode`` through torch, the CasADi VM and compiled C.
+
+    python benchmarks/export_speed.py [--run RUN_DIR] [--json]
+
+For the shipped two-dof networks (``pretrained:two-dof``; a randomly initialized
+model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
+1 x 64, structured T 1 x 128, n = m = 2) this measures
+
+* the per-call time of ``ode(x, u)`` on one state through (a) torch (the
+  trainer's hand-written derivative path ``training.loss``, and the autograd
+  reference ``export.reference``), (b) the CasADi virtual machine, (c) the
+  compiled library via ``casadi.external``, (d) the compiled library mapped
+  over 10,000 states (per state); (c) also with CasADi's own dense kernel;
+* the wall time of ``llnn export`` (rebuild + torch verification + save +
+  codegen + compile + library check) and the size of the C sources;
+* the FLOPs of one ``ode`` evaluation, counted from its instructions (matrix
+  products 2 n m k, every other operation one per element), and the rate (d)
+  achieves.
+
+Every timing is single-threaded (``torch.set_num_threads(1)``; one state per
+call gains nothing from threads). With ``--json`` the last line is one JSON object (``ode_call_speedup_vs_torch``
+= (a) / (c), ``export_compile_s``, ...).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+import timeit
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+from tqdm.auto import tqdm
+
+STATES = 10_000
+
+
+def best_time(call, number: int, repeat: int = 5) -> float:
+    """Best per-call wall time of ``call`` in seconds."""
+    call()
+    return min(timeit.repeat(call, number=number, repeat=repeat)) / number
+
+
+def random_two_dof_run(folder: Path) -> Path:
+    """A run folder holding a randomly initialized model of the paper's two-dof size."""
+    import torch
+    from safetensors.numpy import save_file
+
+    from llnn_sym.architecture import ModelConfig
+    from training.model import LLNN, weight_arrays
+
+    torch.manual_seed(0)
+    model = LLNN(ModelConfig(n=2, m=2)).double()
+    model.set_normalization([0.0, 0.0], [0.5, 0.5], 1.0)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file(weight_arrays(model), str(folder / "model.safetensors"))
+    (folder / "config.toml").write_text("[model]\nn = 2\nm = 2\n")
+    return folder
+
+
+def ode_flops(f: ca.Function) -> dict:
+    """Operation counts of one evaluation of an MX function without call nodes."""
+    matmul = elementwise = 0
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER):
+            continue
+        node = f.instruction_MX(k)
+        if op == ca.OP_MTIMES:
+            x, y = node.dep(1), node.dep(2)
+            matmul += 2 * x.size1() * x.size2() * y.size2()
+        elif op not in (ca.OP_RESHAPE, ca.OP_SUBREF, ca.OP_SUBASSIGN, ca.OP_HORZCAT, ca.OP_VERTCAT,
+                        ca.OP_GETNONZEROS, ca.OP_SETNONZEROS, ca.OP_ADDNONZEROS, ca.OP_TRANSPOSE,
+                        ca.OP_HORZSPLIT, ca.OP_VERTSPLIT, ca.OP_ASSIGN):
+            elementwise += node.nnz()
+    return {"matmul": matmul, "elementwise": elementwise, "total": matmul + elementwise}
+
+
+def torch_ode_callables(run_dir: Path):
+    """(name, callable) pairs evaluating the torch model's ode on one state."""
+    import torch
+
+    from export.reference import TorchReference, torch_model
+    from llnn_sym.rom import read_model_config, read_weights
+
+    model = torch_model(read_model_config(run_dir), read_weights(run_dir)).eval()
+    m = model.cfg.m
+    x = torch.tensor([[0.1, -0.2, 0.3, 0.1]], dtype=torch.float64)
+    u = torch.tensor([[0.5, -0.3]], dtype=torch.float64)
+    reference = TorchReference(model)
+    out = [("autograd reference", lambda: reference._ode(x[0], u[0]))]
+    try:
+        from training.loss import latent_force, latent_input, latent_mass
+    except ImportError:
+        return out
+
+    def fast():
+        z, zd = x[:, :m], x[:, m:]
+        rhs = latent_input(model, z, u) - latent_force(model, z, zd, torch.zeros_like(z))
+        return torch.cat([zd, torch.linalg.solve(latent_mass(model, z, zd), rhs)], -1)
+
+    with torch.no_grad():
+        np.testing.assert_allclose(fast().numpy()[0], reference._ode(x[0], u[0]).numpy(), rtol=1e-10)
+    return [("training.loss fast path", fast)] + out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", help="run folder or pretrained:NAME (default: pretrained:two-dof"
+                                      " if shipped, else a random model of that size)")
+    parser.add_argument("--json", action="store_true", help="print one JSON line last")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    torch.set_num_threads(1)  # one state per call: threads only add overhead; C runs on one core too
+    from export.codegen import generate_c, load_library
+    from export.folder import export_rom
+    from llnn_sym.rom import rom_functions, rom_from_run
+    from llnn_sym.specs import pretrained_names, resolve_run_dir
+
+    tmp = Path(tempfile.mkdtemp(prefix="llnn-export-speed-"))
+    if args.run:
+        run, source = args.run, args.run
+    elif "two-dof" in pretrained_names():
+        run, source = "pretrained:two-dof", "pretrained:two-dof"
+    else:
+        run, source = random_two_dof_run(tmp / "run"), "random two-dof-size model (no pretrained:two-dof yet)"
+    bar = tqdm(total=6, desc="export_speed", unit="step")
+
+    tic = time.perf_counter()
+    result = export_rom(run, tmp / "rom", progress=False)
+    export_s = time.perf_counter() - tic
+    bar.update()
+    c_dir = tmp / "rom" / "c"
+    c_bytes = sum(p.stat().st_size for p in c_dir.glob("rom.[ch]"))
+
+    x, u = ca.DM([0.1, -0.2, 0.3, 0.1]), ca.DM([0.5, -0.3])
+    with torch.no_grad():
+        torch_times = {name: best_time(f, 20) for name, f in torch_ode_callables(resolve_run_dir(run))}
+    bar.update()
+    vm = ca.Function.load(str(result.rom_dir / "ode.casadi"))
+    vm_s = best_time(lambda: vm(x, u), 200)
+    bar.update()
+    ext = load_library(result.c.library, ["ode"])["ode"]
+    ext_s = best_time(lambda: ext(x, u), 2000)
+    X = ca.DM(np.random.default_rng(0).uniform(-0.5, 0.5, (4, STATES)))
+    U = ca.DM(np.random.default_rng(1).uniform(-1, 1, (2, STATES)))
+    mapped = ext.map(STATES)
+    map_s = best_time(lambda: mapped(X, U), 1, repeat=5) / STATES
+    bar.update()
+    plain = generate_c({"ode": rom_functions(rom_from_run(run))["ode"]}, tmp / "plain", name="plain", tune=False)
+    plain_s = best_time(lambda: load_library(plain.library, ["ode"])["ode"](x, u), 300)
+    bar.update()
+    flops = ode_flops(vm)
+    bar.update()
+    bar.close()
+
+    torch_s = min(torch_times.values())
+    report = {
+        "model": source,
+        "export_compile_s": round(export_s, 2),
+        "export_stages_s": {k: round(v, 2) for k, v in result.seconds.items()},
+        "c_source_bytes": c_bytes,
+        "torch_ode_us": {k: round(v * 1e6, 1) for k, v in torch_times.items()},
+        "casadi_vm_ode_us": round(vm_s * 1e6, 1),
+        "c_external_ode_us": round(ext_s * 1e6, 2),
+        "c_external_ode_casadi_kernel_us": round(plain_s * 1e6, 2),
+        "c_mapped_ode_us_per_state": round(map_s * 1e6, 2),
+        "ode_n_instructions": vm.n_instructions(),
+        "ode_flops": flops,
+        "achieved_gflops_mapped": round(flops["total"] / map_s / 1e9, 2),
+        "ode_call_speedup_vs_torch": round(torch_s / ext_s, 1),
+        "ode_call_speedup_vs_torch_autograd": round(torch_times["autograd reference"] / ext_s, 1),
+        "max_relative_difference_torch": max(result.torch_difference.values()),
+        "max_relative_difference_library": max(result.library_difference.values()),
+        "compile_command": result.c.command,
+    }
+    for key, value in report.items():
+        print(f"{key:40s} {value}")
+    if args.json:
+        print(json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
