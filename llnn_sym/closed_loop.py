@@ -1,0 +1,289 @@
+"""MPC in closed loop with the TRUE plant, and the documented control scenarios.
+
+Each control period :func:`run_closed_loop` measures the true physical state
+(q, qdot), lifts it to the prediction model's state with ``model.lift``
+(encoder and its Jacobian for a ROM), solves the MPC, applies the first input
+to the true plant, which cvodes integrates over the period (with the
+disturbance as an exact function of time), and records everything. A failed
+solve never stops the loop: the fallback input (the last applied one, or zero)
+is applied and the failure is counted.
+
+Scenarios (:data:`SCENARIOS`, run by :func:`run_scenario` and ``llnn mpc``):
+
+``snap-through``           two-dof: from rest at q = (0, 0) to the other stable
+                           equilibrium q = (-1, -1) and hold, |F_i| <= 2 on both DOFs.
+``vibration-suppression``  five-dof: a multi-sine force on DOF 5; the controller
+                           pushes DOF 5 only, |F| <= 0.5, to cut mass 5's RMS
+                           displacement relative to no control.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import casadi as ca
+import numpy as np
+
+from .errors import UserError
+from .integrate import simulate
+from .mechanics import MechanicalSystem
+from .mpc import MPC, MPCSettings, actuation_matrix
+from .systems import get_system
+
+FALLBACKS = ("hold", "zero")
+
+
+@dataclasses.dataclass(frozen=True)
+class MultiSine:
+    """A force sum_i a_i sin(w_i t + phi_i) on one physical DOF.
+
+    Parameters
+    ----------
+    dof : int
+        0-based index of the physical coordinate pushed.
+    amplitudes, frequencies, phases : tuple of float
+        a_i, w_i (rad/s), phi_i (rad); same lengths.
+    """
+
+    dof: int
+    amplitudes: tuple
+    frequencies: tuple
+    phases: tuple
+
+    def force(self, t, n: int):
+        """The (n,) force at time ``t`` (a float or a CasADi symbol)."""
+        value = sum(a * ca.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
+        return ca.vertcat(*[value if i == self.dof else 0 * t for i in range(n)])
+
+    def samples(self, t: np.ndarray, n: int) -> np.ndarray:
+        """(N, n) force on the times ``t`` (N,)."""
+        return np.array([np.array(self.force(float(tk), n), float).ravel() for tk in np.ravel(t)])
+
+
+def plant_step(plant: MechanicalSystem, period: float, disturbance: MultiSine | None = None,
+               rtol: float = 1e-8, atol: float = 1e-10) -> ca.Function:
+    """``step(x, u, t0) -> x_next``: the plant over one period by cvodes.
+
+    u (n,) is the control force, held over [t0, t0 + period]; the disturbance
+    is added as an exact function of time.
+    """
+    sx = plant.with_sym("SX")
+    x, u, t0, tau = ca.SX.sym("x", 2 * sx.m), ca.SX.sym("u", sx.n), ca.SX.sym("t0"), ca.SX.sym("tau")
+    force = u if disturbance is None else u + disturbance.force(t0 + tau, sx.n)
+    dae = {"x": x, "p": ca.vertcat(u, t0), "t": tau, "ode": sx.ode(x, force)}
+    F = ca.integrator("plant", "cvodes", dae, 0.0, period, {"reltol": rtol, "abstol": atol})
+    xm, um, tm = ca.MX.sym("x", 2 * sx.m), ca.MX.sym("u", sx.n), ca.MX.sym("t0")
+    return ca.Function("plant_step", [xm, um, tm], [F(x0=xm, p=ca.vertcat(um, tm))["xf"]],
+                       ["x", "u", "t0"], ["x_next"])
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopResult:
+    """A closed-loop run of K control periods.
+
+    Attributes
+    ----------
+    t : (K+1,) ndarray
+    y : (K+1, 2n) ndarray
+        The TRUE plant's physical state [q; qdot].
+    u : (K, n_u) ndarray
+        Applied controller inputs (physical force = input_matrix @ u).
+    force : (K, n) ndarray
+        Applied physical control force.
+    solve_time_s : (K,) ndarray
+    iterations : (K,) ndarray
+    success : (K,) bool ndarray
+    status : tuple of str
+        IPOPT return status per period.
+    period : float
+    """
+
+    t: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    force: np.ndarray
+    solve_time_s: np.ndarray
+    iterations: np.ndarray
+    success: np.ndarray
+    status: tuple
+    period: float
+
+    @property
+    def q(self) -> np.ndarray:
+        """(K+1, n) true positions."""
+        return self.y[:, : self.force.shape[1]]
+
+    def summary(self) -> dict:
+        """The numbers a report needs (plain floats and lists, JSON-ready)."""
+        median = float(np.median(self.solve_time_s))
+        return dict(
+            steps=int(self.u.shape[0]),
+            control_period_s=self.period,
+            final_q=self.q[-1].tolist(),
+            final_qdot=self.y[-1, self.force.shape[1]:].tolist(),
+            max_abs_u=float(np.max(np.abs(self.u))),
+            solve_time_median_s=median,
+            solve_time_max_s=float(np.max(self.solve_time_s)),
+            real_time_factor=median / self.period,
+            failed_solves=int(np.sum(~self.success)),
+            failed_statuses=sorted({s for s, ok in zip(self.status, self.success) if not ok}),
+        )
+
+
+def run_closed_loop(mpc: MPC, plant: MechanicalSystem, q0, qdot0=None, *, steps: int,
+                    disturbance: MultiSine | None = None, fallback: str = "hold",
+                    progress: bool = False) -> ClosedLoopResult:
+    """Control the TRUE ``plant`` with ``mpc`` for ``steps`` periods.
+
+    Parameters
+    ----------
+    mpc : MPC
+        Built on a prediction model (truth or ROM) with ``model.n == plant.n``.
+    plant : MechanicalSystem
+        The true system, integrated by cvodes.
+    q0, qdot0 : (n,) array_like
+        Initial physical state (qdot0 default zero).
+    steps : int
+    disturbance : MultiSine, optional
+        Unmeasured force on the plant (the MPC does not know it).
+    fallback : {"hold", "zero"}
+        Input applied after a failed solve: the last applied input, or zero.
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    ClosedLoopResult
+    """
+    if fallback not in FALLBACKS:
+        raise UserError(f"fallback {fallback!r}: expected one of {', '.join(FALLBACKS)}")
+    if mpc.model.n != plant.n:
+        raise UserError(f"the MPC model has n = {mpc.model.n} physical coordinates, "
+                        f"the plant {plant.name} has n = {plant.n}")
+    n, period = plant.n, mpc.settings.period
+    q0 = np.asarray(q0, float).ravel()
+    qdot0 = np.zeros(n) if qdot0 is None else np.asarray(qdot0, float).ravel()
+    step = plant_step(plant, period, disturbance)
+    lo, hi = mpc.input_bounds
+    x_true = np.array(plant.lift(q0, qdot0), float).ravel()
+    ys, us, times, iters, oks, statuses = [np.array(plant.output(x_true), float).ravel()], [], [], [], [], []
+    v_last = np.zeros(mpc.n_u)
+    loop = range(steps)
+    if progress:
+        from tqdm import tqdm
+
+        loop = tqdm(loop, desc=f"MPC {plant.name}", unit="step")
+    for k in loop:
+        y = ys[-1]
+        sol = mpc.solve(np.array(mpc.model.lift(y[:n], y[n:]), float).ravel())
+        if sol.success:
+            v = sol.u
+        else:
+            v = v_last if fallback == "hold" else np.zeros(mpc.n_u)
+        v = np.clip(v, lo, hi)  # IPOPT may relax bounds by ~1e-8; the actuator never does
+        x_true = np.array(step(x_true, mpc.B @ v, k * period), float).ravel()
+        v_last = v
+        ys.append(np.array(plant.output(x_true), float).ravel())
+        us.append(v)
+        times.append(sol.solve_time_s)
+        iters.append(sol.iterations)
+        oks.append(sol.success)
+        statuses.append(sol.status)
+    u = np.array(us).reshape(steps, mpc.n_u)
+    return ClosedLoopResult(
+        t=period * np.arange(steps + 1), y=np.array(ys), u=u, force=u @ mpc.B.T,
+        solve_time_s=np.array(times), iterations=np.array(iters), success=np.array(oks, bool),
+        status=tuple(statuses), period=period,
+    )
+
+
+# --------------------------------------------------------------------------- scenarios
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A control task on a true benchmark system, with its documented defaults."""
+
+    name: str
+    plant: str
+    description: str
+    q0: tuple
+    target_q: tuple
+    settings: MPCSettings
+    steps: int
+    input_matrix: tuple | None = None
+    disturbance: MultiSine | None = None
+    rms_dof: int | None = None
+
+
+SCENARIOS = {
+    "snap-through": Scenario(
+        name="snap-through",
+        plant="two-dof",
+        description="from rest at q = (0, 0) to the other stable equilibrium q = (-1, -1), |F_i| <= 2",
+        q0=(0.0, 0.0),
+        target_q=(-1.0, -1.0),
+        # 3 s horizon (about half the well's natural period) at 10 Hz; LQR terminal cost.
+        settings=MPCSettings(horizon=30, period=0.1, Q=(10.0, 10.0, 1.0, 1.0), R=0.1,
+                             terminal="lqr", u_min=-2.0, u_max=2.0),
+        steps=100,
+    ),
+    "vibration-suppression": Scenario(
+        name="vibration-suppression",
+        plant="five-dof",
+        description="multi-sine force on DOF 5; control on DOF 5 only, |F| <= 0.5; RMS of q5",
+        q0=(0.0,) * 5,
+        target_q=(0.0,) * 5,
+        # 4 s horizon at 5 Hz; displacements weighted, mass 5 most.
+        settings=MPCSettings(horizon=20, period=0.2, Q=(1, 1, 1, 1, 10) + (0.1,) * 5, R=0.01,
+                             terminal="lqr", u_min=-0.5, u_max=0.5),
+        steps=300,
+        input_matrix=((0.0,), (0.0,), (0.0,), (0.0,), (1.0,)),
+        disturbance=MultiSine(dof=4, amplitudes=(0.6, 0.4, 0.3), frequencies=(0.3, 0.9, 1.6),
+                              phases=(0.0, 1.0, 2.0)),
+        rms_dof=4,
+    ),
+}
+
+
+def get_scenario(name: str) -> Scenario:
+    """A scenario by name, or a UserError listing the known ones."""
+    if name not in SCENARIOS:
+        raise UserError(f"unknown scenario {name!r}; expected one of {', '.join(SCENARIOS)}")
+    return SCENARIOS[name]
+
+
+def run_scenario(model: MechanicalSystem, name: str, *, progress: bool = False, steps: int | None = None,
+                 **settings) -> tuple[ClosedLoopResult, dict]:
+    """Run a scenario with ``model`` as the MPC's prediction model on the scenario's TRUE plant.
+
+    Parameters
+    ----------
+    model : MechanicalSystem
+        Truth or ROM, with as many physical coordinates as the plant.
+    name : str
+        A key of :data:`SCENARIOS`.
+    steps : int, optional
+        Override the number of control periods.
+    **settings
+        Overrides of the scenario's :class:`MPCSettings` fields.
+
+    Returns
+    -------
+    (ClosedLoopResult, dict)
+        The run and its summary; vibration-suppression adds ``rms_controlled`` and
+        ``rms_uncontrolled`` (mass 5 displacement, over the whole run).
+    """
+    sc = get_scenario(name)
+    plant = get_system(sc.plant)
+    if model.n != plant.n:
+        raise UserError(f"scenario {name} controls {sc.plant} (n = {plant.n}); the model has n = {model.n}")
+    opts = dataclasses.replace(sc.settings, **settings)
+    B = actuation_matrix(plant, sc.input_matrix)
+    mpc = MPC(model, opts, sc.target_q, input_matrix=B)
+    result = run_closed_loop(mpc, plant, sc.q0, steps=steps or sc.steps, disturbance=sc.disturbance,
+                             progress=progress)
+    summary = dict(scenario=name, model=model.name, plant=plant.name, **result.summary())
+    if sc.rms_dof is not None:
+        free = simulate(plant, t=result.t, y0=(sc.q0, np.zeros(plant.n)),
+                        u=lambda t: sc.disturbance.force(t, plant.n))
+        summary["rms_controlled"] = float(np.sqrt(np.mean(result.q[:, sc.rms_dof] ** 2)))
+        summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free.q[:, sc.rms_dof] ** 2)))
+    return result, summary

@@ -1,0 +1,178 @@
+"""MPC on the true plant: truth-model MPC reaches the target, bounds hold, failures fall back,
+the LQR terminal cost is the Riccati solution, the compiled NLP agrees, and the do-mpc and
+acados adapters describe the same dynamics."""
+import warnings
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+from llnn_sym import ConstantDamping, MechanicalSystem, UserError, five_dof, two_dof
+from llnn_sym.adapters import acados_model_expressions, to_do_mpc_model
+from llnn_sym.closed_loop import MultiSine, run_closed_loop, run_scenario
+from llnn_sym.integrate import simulate
+from llnn_sym.mpc import MPC, MPCSettings
+
+RNG = np.random.default_rng(1)
+A_MAP = np.array([[2.0, 0.5], [0.0, 1.0]])
+SNAP = dict(horizon=30, period=0.1, Q=(10.0, 10.0, 1.0, 1.0), R=0.1, u_min=-2.0, u_max=2.0)
+
+
+def mapped_two_dof(sym="SX"):
+    """The true two-dof in other coordinates y = A q: a model with a real encoder/decoder."""
+    base, A = two_dof(), A_MAP
+    return MechanicalSystem(
+        name="mapped-two-dof", m=2, n=2, sym=sym,
+        potential=lambda q: base.potential(ca.mtimes(A, q)),
+        mass=lambda q: ca.DM(A.T @ A),
+        damping=ConstantDamping(A.T @ np.diag([0.1, 0.1]) @ A),
+        encoder=lambda y: ca.mtimes(np.linalg.inv(A), y),
+        decoder=lambda q: ca.mtimes(A, q),
+    )
+
+
+def test_truth_mpc_snaps_through_to_the_other_well_within_bounds():
+    result, summary = run_scenario(two_dof(), "snap-through", steps=80)
+    assert summary["failed_solves"] == 0
+    np.testing.assert_allclose(summary["final_q"], [-1, -1], atol=2e-3)
+    assert np.all(np.abs(result.u) <= 2.0) and summary["max_abs_u"] > 1.0  # saturates, never exceeds
+    assert summary["real_time_factor"] < 0.5
+    # the record is the TRUE plant under the applied inputs: re-simulate independently
+    replay = simulate(two_dof(), t=result.t, y0=(np.zeros(2), np.zeros(2)),
+                      u=np.vstack([result.force, result.force[-1:]]))
+    np.testing.assert_allclose(replay.y, result.y, atol=1e-6)
+
+
+@pytest.mark.parametrize("cost", ["physical", "latent"])
+def test_mpc_on_a_model_with_encoder_decoder_controls_the_true_plant(cost):
+    """Lift (encoder + Jacobian) of the measured state and the decoded cost are exercised."""
+    model = mapped_two_dof("MX")
+    Q = SNAP["Q"] if cost == "physical" else 10.0
+    mpc = MPC(model, MPCSettings(**{**SNAP, "Q": Q, "cost": cost}), [-1.0, -1.0])
+    np.testing.assert_allclose(np.array(mpc.model.lift([-1.0, -1.0], [0, 0])).ravel(), np.r_[np.linalg.solve(A_MAP, [-1, -1]), 0, 0])
+    result = run_closed_loop(mpc, two_dof(), [0.0, 0.0], steps=80)
+    assert not np.any(~result.success)
+    np.testing.assert_allclose(result.q[-1], [-1, -1], atol=5e-3)
+    assert np.all(np.abs(result.u) <= 2.0)
+
+
+def test_failed_solves_are_reported_and_the_loop_goes_on_with_the_fallback():
+    plant = two_dof()
+    # max_iter = 1: every solve fails; "zero" leaves the plant at rest
+    mpc = MPC(plant, MPCSettings(**SNAP, max_iter=1), [-1.0, -1.0])
+    result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=5, fallback="zero")
+    assert result.summary()["failed_solves"] == 5
+    assert set(result.status) == {"Maximum_Iterations_Exceeded"}
+    np.testing.assert_array_equal(result.u, 0.0)
+    np.testing.assert_allclose(result.y, 0.0, atol=1e-12)
+    # a state bound that an unmeasured push of 4 > |u|max makes infeasible: "hold" repeats the last input
+    mpc = MPC(plant, MPCSettings(**{**SNAP, "y_max": (0.3, np.inf, np.inf, np.inf)}), [0.0, 0.0])
+    push = MultiSine(dof=0, amplitudes=(4.0,), frequencies=(0.0,), phases=(np.pi / 2,))
+    result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=30, disturbance=push, fallback="hold")
+    failed = np.flatnonzero(~result.success)
+    assert result.success[0] and failed.size > 0
+    for k in failed:
+        np.testing.assert_array_equal(result.u[k], result.u[k - 1])
+    assert result.q[-1, 0] > 0.3  # the push wins, as it must; the loop ran to the end
+    assert len(result.status) == 30
+
+
+def test_lqr_terminal_cost_is_the_riccati_solution_and_gives_the_lqr_law_near_the_target():
+    plant = two_dof()
+    s = MPCSettings(horizon=3, period=0.1, Q=(10.0, 10.0, 1.0, 1.0), R=0.1)
+    mpc = MPC(plant, s, [-1.0, -1.0])
+    x_ref = np.array([-1.0, -1.0, 0.0, 0.0])
+    h = 1e-6  # finite-difference linearization of the discrete model, independent of CasADi AD
+    F = lambda x, u: np.array(mpc.discrete(x, u), float).ravel()  # noqa: E731
+    A = np.column_stack([(F(x_ref + h * e, np.zeros(2)) - F(x_ref - h * e, np.zeros(2))) / (2 * h) for e in np.eye(4)])
+    B = np.column_stack([(F(x_ref, h * e) - F(x_ref, -h * e)) / (2 * h) for e in np.eye(2)])
+    Qx, R = np.diag(s.Q), 0.1 * np.eye(2)
+    P = scipy.linalg.solve_discrete_are(A, B, Qx, R)
+    np.testing.assert_allclose(mpc.terminal_weight, P, rtol=1e-5, atol=1e-9)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    dx = 1e-4 * RNG.normal(size=4)
+    sol = mpc.solve(x_ref + dx)
+    np.testing.assert_allclose(sol.u, -K @ dx, rtol=2e-3, atol=1e-9)
+
+
+def test_compiled_nlp_limited_memory_and_warm_start_agree_with_the_default():
+    plant = two_dof()
+    x0 = np.array([0.2, -0.1, 0.0, 0.3])
+    s = MPCSettings(**{**SNAP, "horizon": 8})
+    ref = MPC(plant, s, [-1.0, -1.0]).solve(x0)
+    assert ref.success
+    for opts, tol in ((dict(codegen="c"), 1e-6), (dict(expand=True), 1e-6),
+                      (dict(hessian="limited-memory", max_iter=500), 2e-3)):
+        other = MPC(plant, MPCSettings(**{**SNAP, "horizon": 8, **opts}), [-1.0, -1.0]).solve(x0)
+        assert other.success, opts
+        np.testing.assert_allclose(other.U, ref.U, atol=tol, err_msg=str(opts))
+    mpc = MPC(plant, s, [-1.0, -1.0])
+    first = mpc.solve(x0)
+    warm = mpc.solve(x0)  # warm-started from the shifted plan: same optimum
+    mpc.reset()
+    cold = mpc.solve(x0)
+    np.testing.assert_allclose(warm.U, first.U, atol=1e-3)  # same optimum to the IPOPT tolerance
+    np.testing.assert_allclose(cold.U, first.U, atol=1e-8)
+
+
+def test_vibration_suppression_cuts_the_rms_of_mass_5():
+    result, summary = run_scenario(five_dof(), "vibration-suppression", steps=150)
+    assert summary["failed_solves"] == 0
+    assert np.all(np.abs(result.u) <= 0.5)
+    np.testing.assert_array_equal(result.force[:, :4], 0.0)  # DOF 5 only
+    assert summary["rms_controlled"] < 0.6 * summary["rms_uncontrolled"]
+
+
+@pytest.mark.filterwarnings("ignore::FutureWarning")  # do-mpc calls numpy on casadi values
+def test_do_mpc_adapter_runs_a_real_do_mpc_controller():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import do_mpc
+    system = mapped_two_dof()
+    model = to_do_mpc_model(system, input_matrix=np.eye(2))
+    x, u = RNG.normal(size=4) * 0.3, RNG.normal(size=2)
+    rhs = ca.Function("rhs", [model.x, model.u], [model._rhs])
+    np.testing.assert_allclose(np.array(rhs(x, u)).ravel(), np.array(system.ode(x, u)).ravel(), atol=1e-12)
+    mpc = do_mpc.controller.MPC(model)
+    mpc.set_param(n_horizon=20, t_step=0.1, store_full_solution=False,
+                  nlpsol_opts={"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
+    err = model.aux["y"] - ca.DM([-1.0, -1.0, 0.0, 0.0])
+    mpc.set_objective(lterm=ca.sumsqr(err), mterm=10 * ca.sumsqr(err))
+    mpc.set_rterm(u=0.01)
+    mpc.bounds["lower", "_u", "u"] = -2.0
+    mpc.bounds["upper", "_u", "u"] = 2.0
+    mpc.setup()
+    x0 = np.array(system.lift([0.0, 0.0], [0.0, 0.0])).reshape(4, 1)
+    mpc.x0 = x0
+    mpc.set_initial_guess()
+    u0 = mpc.make_step(x0)
+    assert u0.shape == (2, 1) and np.all(np.abs(u0) <= 2.0 + 1e-6) and np.max(np.abs(u0)) > 0.5
+
+
+def test_acados_expressions_evaluate_to_the_ode_and_its_implicit_residual():
+    system = mapped_two_dof()
+    B = np.array([[1.0], [0.5]])
+    d = acados_model_expressions(system, input_matrix=B)
+    assert d["name"] == "mapped_two_dof"
+    assert d["x"].shape == (4, 1) and d["xdot"].shape == (4, 1) and d["u"].shape == (1, 1)
+    f_expl = ca.Function("f", [d["x"], d["u"]], [d["f_expl_expr"]])
+    f_impl = ca.Function("r", [d["xdot"], d["x"], d["u"]], [d["f_impl_expr"]])
+    x, v = RNG.normal(size=4) * 0.3, RNG.normal(size=1)
+    xdot = np.array(system.ode(x, B @ v)).ravel()
+    np.testing.assert_allclose(np.array(f_expl(x, v)).ravel(), xdot, atol=1e-12)
+    np.testing.assert_allclose(np.array(f_impl(xdot, x, v)).ravel(), 0.0, atol=1e-12)
+    assert np.linalg.norm(np.array(f_impl(xdot + 0.1, x, v))) > 1e-2
+
+
+def test_bad_settings_and_shapes_are_user_errors():
+    with pytest.raises(UserError, match="input_matrix has shape"):
+        MPC(two_dof(), MPCSettings(), [0, 0], input_matrix=np.ones((3, 1)))
+    with pytest.raises(UserError, match="hessian"):
+        MPCSettings(hessian="bfgs")
+    with pytest.raises(UserError, match="Q has shape"):
+        MPC(two_dof(), MPCSettings(Q=(1, 2, 3)), [0, 0])
+    with pytest.raises(UserError, match="unknown scenario"):
+        run_scenario(two_dof(), "hover")
+    with pytest.raises(UserError, match="n = 5"):
+        run_scenario(five_dof(), "snap-through")
