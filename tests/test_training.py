@@ -1,0 +1,183 @@
+"""Trainer, config and run folder: tiny real runs (two-dof data, small networks, float64)."""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.numpy import load_file
+
+from llnn_sym.architecture import ModelConfig
+from llnn_sym.errors import ConfigError
+from llnn_sym.systems import chain_matrix
+from training import run_folder as rf
+from training.config import RunConfig, TrainConfig, load_config, parse_override
+from training.datasets import Dataset, generate
+from training.loss import physical_force
+from training.model import LLNN, _inv_softplus, weight_arrays
+from training.trainer import TrainingDiverged, train
+
+TINY_MODEL = dict(n=2, m=2, encoder_width=8, decoder_width=8, potential_depth=1,
+                  potential_width=16, kinetic_width=8)
+
+
+@pytest.fixture(scope="module")
+def two_dof_data():
+    return generate("two-dof", series=5, seed=3, duration=2.0, progress=False)
+
+
+def tiny_config(**train) -> RunConfig:
+    base = dict(epochs=3, batch_size=128, lr=1e-2, dtype="float64", checkpoint_every=2)
+    return RunConfig(ModelConfig(**TINY_MODEL), train=TrainConfig(**{**base, **train}))
+
+
+def test_tiny_run_writes_the_run_folder_and_the_loss_decreases(tmp_path, two_dof_data):
+    result = train(tiny_config(epochs=6), tmp_path, two_dof_data, progress=False)
+    val = [row["val_loss"] for row in result.history]
+    assert val[-1] < 0.8 * val[0]
+    for name in ("config.toml", "model.safetensors", "metrics.json", "history.csv", "resume.pt"):
+        assert (tmp_path / name).is_file()
+    arrays = load_file(str(tmp_path / "model.safetensors"))
+    assert all(a.dtype == np.float64 for a in arrays.values())
+    assert arrays["normalization.energy_scale"].shape == ()
+    np.testing.assert_allclose(arrays["normalization.q_shift"],
+                               result.model.q_shift.numpy(), rtol=0, atol=0)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["epochs"] == 6 and metrics["best_epoch"] == int(np.argmin(val)) + 1
+    assert rf.read_config(tmp_path) == tiny_config(epochs=6)
+    model, _ = rf.load_model(tmp_path)
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(v, rf.read_weights(tmp_path)[k])
+
+
+def _interrupt_at(epoch):
+    def callback(e, model):
+        if e == epoch:
+            raise KeyboardInterrupt
+        return False
+    return callback
+
+
+def test_resume_after_interruption_continues_bitwise(tmp_path, two_dof_data):
+    straight = train(tiny_config(epochs=4), tmp_path / "a", two_dof_data, progress=False)
+    with pytest.raises(KeyboardInterrupt):  # killed in epoch 3, after the checkpoint of epoch 2
+        train(tiny_config(epochs=4), tmp_path / "b", two_dof_data, progress=False,
+              callback=_interrupt_at(3))
+    resumed = train(tiny_config(epochs=4), tmp_path / "b", two_dof_data, progress=False, resume=True)
+    assert [r["epoch"] for r in resumed.history] == [1, 2, 3, 4]
+    for a, b in zip(straight.history, resumed.history):
+        assert {k: v for k, v in a.items() if k != "elapsed_s"} == {
+            k: v for k, v in b.items() if k != "elapsed_s"}
+    wa, wb = (load_file(str(p / "model.safetensors")) for p in (tmp_path / "a", tmp_path / "b"))
+    for k in wa:
+        np.testing.assert_array_equal(wa[k], wb[k])
+
+
+def test_same_seed_same_result_other_seed_other_result(tmp_path, two_dof_data):
+    runs = [train(tiny_config(epochs=1, seed=s), tmp_path / str(i), two_dof_data, progress=False)
+            for i, s in enumerate((0, 0, 1))]
+    losses = [r.history[0]["train_loss"] for r in runs]
+    assert losses[0] == losses[1] != losses[2]
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_last_checkpoint(tmp_path, two_dof_data):
+    def poison(epoch, model):
+        if epoch == 2:  # right after the checkpoint of epoch 2
+            with torch.no_grad():
+                model.potential[0].weight.fill_(float("nan"))
+        return False
+
+    with pytest.raises(TrainingDiverged, match=r"loss became nan in epoch 3.*epoch 2"):
+        train(tiny_config(epochs=4), tmp_path, two_dof_data, progress=False, callback=poison)
+    state = rf.read_resume(tmp_path)
+    assert state["epoch"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+    assert all(np.isfinite(a).all() for a in rf.read_weights(tmp_path).values())
+
+
+def test_alpha_beta_learned_on_a_system_with_known_rayleigh_damping(tmp_path):
+    """The truth is an L-LNN 'teacher' with alpha = 0.4, beta = 0.3, so its damping is
+    exactly Rayleigh, C = alpha H_T + beta H_V. The student starts from the teacher's
+    networks perturbed by 0.5 % noise and alpha = beta = 0.05, and must find both.
+    (From scratch, errors of ~1e-3 in the learned M and K leak into alpha and beta
+    more than a tight tolerance allows within a test's time.)"""
+    teacher_cfg = ModelConfig(**TINY_MODEL)
+    torch.manual_seed(5)
+    teacher = LLNN(teacher_cfg).double()
+    with torch.no_grad():
+        teacher.alpha_raw.fill_(_inv_softplus(0.4))
+        teacher.beta_raw.fill_(_inv_softplus(0.3))
+    rng = np.random.default_rng(0)
+    S, N = 6, 500
+    q, qd, qdd = (rng.normal(size=(S, N, 2)) for _ in range(3))
+    with torch.no_grad():
+        _, f = physical_force(teacher, *(torch.as_tensor(x.reshape(-1, 2)) for x in (q, qd, qdd)))
+    data = Dataset(t=np.tile(np.arange(N) * 0.01, (S, 1)), q=q, qdot=qd, qddot=qdd,
+                   f=f.numpy().reshape(S, N, 2), forcing_amplitude=np.zeros((S, 2)),
+                   forcing_omega=np.zeros((S, 2)), meta={"system": "two-dof"})
+    start = weight_arrays(teacher)
+    for k, v in start.items():
+        if ".layers." in k:
+            start[k] = v * (1 + 0.005 * rng.normal(size=v.shape))
+    start["damping.alpha"] = start["damping.beta"] = np.array(0.05)
+    cfg = RunConfig(teacher_cfg, train=TrainConfig(
+        epochs=20, batch_size=100, lr=1e-4, damping_lr=5e-2, dtype="float64", checkpoint_every=20,
+        normalize=False, lambda_=1e3))  # the teacher's decoder is no inverse of its encoder
+    metrics = train(cfg, tmp_path, data, progress=False, initial_weights=start).metrics
+    assert metrics["alpha"] == pytest.approx(0.4, abs=0.01)
+    assert metrics["beta"] == pytest.approx(0.3, abs=0.01)
+
+
+# --------------------------------------------------------------------------- errors
+def write(tmp_path, text):
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    return path
+
+
+def test_bad_config_keys_and_values_name_the_key(tmp_path):
+    good = "[model]\nn = 2\nm = 2\n"
+    assert load_config(write(tmp_path, good)).train == TrainConfig()
+    cases = {
+        good + "[train]\nlearning_rate = 1e-3\n": r"\[train\]: unknown key\(s\) learning_rate",
+        good + "[train]\nlr = 'fast'\n": r"train.lr = 'fast' must be of type float",
+        good + "[train]\nbatch_size = 0\n": r"train.batch_size must be an integer >= 1",
+        good + "[train]\ndtype = 'float16'\n": r"train.dtype = 'float16'",
+        good + "[optim]\nlr = 1\n": r"unknown table\(s\) optim",
+        "[model]\nn = 2\nm = 2\nactivation = 'relu'\n": r"relu.*Hessian is zero",
+        "[model]\nn = 2\nm = 2\nwidth = 3\n": r"unknown key\(s\) width",
+        "[data]\nsystem = 'two-dof'\n": r"missing the \[model\] table",
+        "[model\nn = 2": r"not valid TOML",
+    }
+    for text, pattern in cases.items():
+        with pytest.raises(ConfigError, match=pattern):
+            load_config(write(tmp_path, text))
+    with pytest.raises(ConfigError, match=r"train.lr must be in \(0"):
+        load_config(write(tmp_path, good), ["train.lr=-1"])
+    with pytest.raises(ConfigError, match="TABLE.KEY=VALUE"):
+        load_config(write(tmp_path, good), ["lr=1"])
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_overrides_and_resolved_config_round_trip(tmp_path):
+    path = write(tmp_path, "[model]\nn = 2\nm = 2\n[train]\nlambda = 0.5\n")
+    cfg = load_config(path, ["train.lr=3e-3", "data.system=five-dof", "train.normalize=false"])
+    assert (cfg.train.lr, cfg.train.lambda_, cfg.data.system, cfg.train.normalize) == (
+        0.003, 0.5, "five-dof", False)
+    assert parse_override("data.recipe='noisy'") == ("data", "recipe", "noisy")
+    assert load_config(write(tmp_path, cfg.to_toml())) == cfg
+
+
+def test_dataset_model_dimension_mismatch_is_a_clear_error(tmp_path):
+    data = generate("five-dof", series=2, duration=0.5, progress=False)
+    with pytest.raises(ConfigError, match=r"n = 5 DOFs.*model.n = 2"):
+        train(tiny_config(), tmp_path, data, progress=False)
+
+
+def test_resume_refuses_another_model(tmp_path, two_dof_data):
+    train(tiny_config(epochs=2), tmp_path, two_dof_data, progress=False)
+    other = dataclasses.replace(tiny_config(epochs=4),
+                                model=ModelConfig(**{**TINY_MODEL, "encoder_width": 9}))
+    with pytest.raises(ConfigError, match=r"\[model\] table differs"):
+        train(other, tmp_path, two_dof_data, progress=False, resume=True)

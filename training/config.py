@@ -1,0 +1,250 @@
+"""Training configuration: a TOML file with ``[model]``, ``[data]`` and ``[train]`` tables.
+
+``[model]`` holds exactly the fields of :class:`llnn_sym.architecture.ModelConfig`.
+Every other key has a default (:class:`DataConfig`, :class:`TrainConfig`), the
+paper's Table 2 values where it gives them. ``--set table.key=value`` overrides a
+key, the value read as a TOML value (``--set train.lr=1e-3``,
+``--set data.system='"five-dof"'`` or simply ``--set data.system=five-dof``).
+
+Torch-free: the symbolic side reads run folders' config.toml with it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+
+from llnn_sym.architecture import ModelConfig
+from llnn_sym.errors import ConfigError
+
+DTYPES = ("float32", "float64")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """The ``[data]`` table: the dataset generated when no file is given, and the split.
+
+    ``system``, ``series``, ``recipe``, ``noise`` and ``seed`` are the arguments of
+    :func:`training.datasets.generate`; ``validation_fraction`` of the series
+    (chosen with ``seed``) is held out for validation, early stopping and the
+    learning-rate schedule.
+    """
+
+    system: str = "two-dof"
+    series: int = 50
+    recipe: str = "paper"
+    noise: float = 0.0
+    seed: int = 0
+    validation_fraction: float = 0.2
+
+    def __post_init__(self):
+        _check_positive_int(self, "data", "series")
+        _check_int(self, "data", "seed", 0)
+        _check_range(self, "data", "noise", 0.0, math.inf)
+        _check_range(self, "data", "validation_fraction", 0.0, 1.0, open_=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The ``[train]`` table.
+
+    Attributes
+    ----------
+    lambda_ : float
+        Weight of the force term in eq. 17 (TOML key ``lambda``).
+    lr, batch_size, epochs : learning rate of Adam, samples per step, maximum epochs.
+    damping_lr : float
+        Learning rate of the raw alpha, beta parameters (0: ``lr``). Adam moves every
+        parameter by about lr per step, so at lr = 1e-4 the damping scalars need
+        thousands of steps to move by O(1); their own rate lets them converge with
+        the networks.
+    dtype : {"float32", "float64"}
+    seed : int
+        Seeds torch (initialization, shuffling) and numpy.
+    scheduler_factor, scheduler_patience, min_lr :
+        ReduceLROnPlateau on the validation loss.
+    early_stopping_patience : int
+        Stop after this many epochs without a better validation loss (0: never).
+    time_budget_s : float
+        Stop after this much training wall time, summed over resumed segments (0: none).
+    checkpoint_every : int
+        Write the resume file (and weights, history, metrics) every this many epochs.
+    normalize : bool
+        Fit q_shift, q_scale, energy_scale to the training data (part of the saved
+        model) and divide the residuals of eq. 17 by q_scale and the force RMS
+        (see :class:`training.loss.LossScales`). ``false``: eq. 17 in physical units.
+    threads : int
+        torch intra-op threads (0: torch's default). 1 is the default: these nets are
+        small, and on a shared 2-core CPU one thread ran a training step 5-15x faster
+        than two.
+    """
+
+    lambda_: float = 1.0
+    lr: float = 1e-4
+    damping_lr: float = 0.0
+    batch_size: int = 256
+    epochs: int = 1000
+    dtype: str = "float32"
+    seed: int = 0
+    scheduler_factor: float = 0.5
+    scheduler_patience: int = 10
+    min_lr: float = 1e-6
+    early_stopping_patience: int = 50
+    time_budget_s: float = 0.0
+    checkpoint_every: int = 10
+    normalize: bool = True
+    threads: int = 1
+
+    def __post_init__(self):
+        _check_range(self, "train", "lambda_", 0.0, math.inf)
+        _check_range(self, "train", "lr", 0.0, math.inf, open_=True)
+        _check_range(self, "train", "min_lr", 0.0, math.inf)
+        _check_range(self, "train", "damping_lr", 0.0, math.inf)
+        _check_range(self, "train", "scheduler_factor", 0.0, 1.0, open_=True)
+        _check_range(self, "train", "time_budget_s", 0.0, math.inf)
+        for key in ("batch_size", "epochs", "checkpoint_every"):
+            _check_positive_int(self, "train", key)
+        for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads"):
+            _check_int(self, "train", key, 0)
+        if self.dtype not in DTYPES:
+            raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
+
+
+_TOML_NAMES = {"lambda_": "lambda"}  # field -> TOML key, where Python reserves the key
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """A whole training configuration (the resolved config.toml of a run folder)."""
+
+    model: ModelConfig
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, dict]:
+        """``{"model": {...}, "data": {...}, "train": {...}}`` with TOML key names."""
+        return {name: {_TOML_NAMES.get(k, k): v for k, v in dataclasses.asdict(getattr(self, name)).items()}
+                for name in ("model", "data", "train")}
+
+    def to_toml(self) -> str:
+        """The config as TOML text (every key, resolved)."""
+        out = []
+        for table, values in self.to_dict().items():
+            out.append(f"[{table}]")
+            out.extend(f"{key} = {_toml_value(v)}" for key, v in values.items())
+            out.append("")
+        return "\n".join(out)
+
+
+_TABLES = {"data": DataConfig, "train": TrainConfig}
+
+
+def config_from_dict(doc: dict, source: str = "config") -> RunConfig:
+    """Build a :class:`RunConfig` from parsed TOML, naming unknown tables and keys."""
+    unknown = sorted(set(doc) - {"model", *_TABLES})
+    if unknown:
+        raise ConfigError(f"{source}: unknown table(s) {', '.join(unknown)}; expected model, data, train")
+    if "model" not in doc:
+        raise ConfigError(f"{source}: missing the [model] table (n, m and the network sizes)")
+    model = ModelConfig.from_dict(dict(doc["model"]), source=f"{source} [model]")
+    parts = {}
+    for table, cls in _TABLES.items():
+        parts[table] = _from_table(cls, table, dict(doc.get(table, {})), source)
+    return RunConfig(model=model, **parts)
+
+
+def load_config(path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
+    """Read a config TOML file and apply ``table.key=value`` overrides.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable file, invalid TOML, unknown table or key, a value of the wrong
+        type or out of range; the message names the file and the key.
+    """
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    for item in overrides:
+        table, key, value = parse_override(item)
+        doc.setdefault(table, {})[key] = value
+    return config_from_dict(doc, source=str(path))
+
+
+def parse_override(item: str) -> tuple[str, str, object]:
+    """``"train.lr=1e-3"`` -> ``("train", "lr", 0.001)``; a non-TOML value is a string."""
+    if "=" not in item or "." not in item.split("=", 1)[0]:
+        raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. train.lr=1e-3")
+    lhs, raw = item.split("=", 1)
+    table, key = lhs.strip().split(".", 1)
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return table, key, value
+
+
+# --------------------------------------------------------------------------- helpers
+def _from_table(cls, table: str, values: dict, source: str):
+    fields = {_TOML_NAMES.get(f.name, f.name): f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{source} [{table}]: unknown key(s) {', '.join(unknown)}; expected some of "
+            f"{', '.join(fields)}"
+        )
+    kwargs = {}
+    for key, value in values.items():
+        f = fields[key]
+        default = f.default
+        if isinstance(default, bool):
+            ok = isinstance(value, bool)
+        elif isinstance(default, int):
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif isinstance(default, float):
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        else:
+            ok = isinstance(value, str)
+        if not ok:
+            raise ConfigError(
+                f"{source}: {table}.{key} = {value!r} must be of type {type(default).__name__}"
+            )
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+def _check_int(obj, table, key, low):
+    v = getattr(obj, key)
+    if not isinstance(v, int) or isinstance(v, bool) or v < low:
+        raise ConfigError(f"{table}.{_TOML_NAMES.get(key, key)} must be an integer >= {low}, got {v!r}")
+
+
+def _check_positive_int(obj, table, key):
+    _check_int(obj, table, key, 1)
+
+
+def _check_range(obj, table, key, low, high, open_=False):
+    v = getattr(obj, key)
+    name = f"{table}.{_TOML_NAMES.get(key, key)}"
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) or v == math.inf
+    if ok:
+        ok = (low < v < high) if open_ else (low <= v <= high)
+    if not ok:
+        brackets = ("(", ")") if open_ else ("[", "]")
+        raise ConfigError(f"{name} must be in {brackets[0]}{low}, {high}{brackets[1]}, got {v!r}")
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'

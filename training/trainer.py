@@ -1,0 +1,301 @@
+"""Training an L-LNN (paper Algorithm 1) into a run folder.
+
+:func:`train` seeds torch and numpy, splits the dataset by series, fits the
+model's normalization to the training series, and runs Adam on the loss of
+eq. 17 (:func:`training.loss.loss_terms`) with ReduceLROnPlateau on the
+validation loss, early stopping and a time budget. Every
+``train.checkpoint_every`` epochs it writes the resume file, the best weights so
+far, history.csv and metrics.json, so an interrupted run resumes
+(``resume=True``) losing at most one checkpoint interval; the continuation is the
+same as without the interruption. A non-finite loss stops the run with
+:class:`TrainingDiverged` and leaves the last good checkpoint in place.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from llnn_sym.errors import ConfigError, UserError
+
+from . import run_folder as rf
+from .config import RunConfig
+from .datasets import Dataset, generate
+from .loss import LossScales, loss_terms
+from .model import LLNN, load_weight_arrays, weight_arrays
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+class TrainingDiverged(UserError):
+    """The loss became NaN or infinite."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What :func:`train` returns: the best-validation model and the run's summary."""
+
+    model: LLNN
+    metrics: dict
+    history: list[dict]
+    run_dir: Path
+
+
+#: ``callback(epoch, model) -> stop?`` called after every epoch (e.g. to measure accuracy).
+EpochCallback = Callable[[int, LLNN], bool]
+
+
+def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> Dataset:
+    """The given dataset, checked against the model's n, or the config's default one."""
+    if data is None:
+        d = cfg.data
+        data = generate(d.system, series=d.series, recipe=d.recipe, noise=d.noise, seed=d.seed,
+                        progress=progress)
+    if data.n != cfg.model.n:
+        raise ConfigError(
+            f"the dataset has n = {data.n} DOFs (last axis of q) but the config's model.n = "
+            f"{cfg.model.n}; use a dataset of that system or --set model.n={data.n}"
+        )
+    return data
+
+
+def fingerprint(data: Dataset) -> str:
+    """SHA-256 of the dataset's signal arrays (to refuse resuming on other data)."""
+    h = hashlib.sha256()
+    for name in ("t", "q", "qdot", "qddot", "f"):
+        h.update(np.ascontiguousarray(getattr(data, name), dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _flat(ds: Dataset, dtype) -> tuple[torch.Tensor, ...]:
+    return tuple(torch.as_tensor(getattr(ds, k).reshape(-1, ds.n), dtype=dtype)
+                 for k in ("q", "qdot", "qddot", "f"))
+
+
+def fit_normalization(q: np.ndarray, f: np.ndarray) -> dict:
+    """q_shift = mean(q), q_scale = std(q) per DOF, energy_scale = rms(f) * rms(q_scale).
+
+    Parameters
+    ----------
+    q, f : (N, n) ndarray
+        Training samples.
+    """
+    q_scale = q.std(axis=0)
+    q_scale = np.maximum(q_scale, 1e-6 * max(q_scale.max(), 1e-12))
+    f_rms = float(np.sqrt(np.mean(f**2)))
+    f_rms = f_rms if f_rms > 0 else 1.0
+    return dict(q_shift=q.mean(axis=0), q_scale=q_scale, f_scale=f_rms,
+                energy_scale=f_rms * float(np.sqrt(np.mean(q_scale**2))))
+
+
+def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
+    """Mean loss terms over a whole split, without gradients (the fast path needs none)."""
+    total = recon = force = 0.0
+    N = tensors[0].shape[0]
+    with torch.no_grad():
+        for i in range(0, N, chunk):
+            part = [x[i: i + chunk] for x in tensors]
+            t = loss_terms(model, *part, cfg.train.lambda_, scales)
+            w = part[0].shape[0] / N
+            total, recon, force = total + w * t.total.item(), recon + w * t.recon.item(), force + w * t.force.item()
+    return total, recon, force
+
+
+def train(
+    cfg: RunConfig,
+    run_dir,
+    data: Dataset | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    callback: EpochCallback | None = None,
+    initial_weights: dict | None = None,
+) -> TrainResult:
+    """Train a model per ``cfg`` into ``run_dir``.
+
+    Parameters
+    ----------
+    cfg : RunConfig
+    run_dir : path
+        Created if needed. With ``resume=False`` an existing checkpoint there is
+        overwritten.
+    data : Dataset, optional
+        Default: ``training.datasets.generate`` with the ``[data]`` table.
+    resume : bool
+        Continue from ``run_dir/resume.pt``; ``[model]`` and ``[data]`` and the
+        dataset must be those of the checkpoint (``[train]`` may change, e.g.
+        more epochs).
+    callback : EpochCallback, optional
+        Called after every epoch; returning True stops the run.
+    initial_weights : dict of ndarray, optional
+        Start from these arrays (:func:`training.model.weight_arrays` form, e.g. another
+        run's model.safetensors) instead of a seeded initialization; their
+        normalization is kept.
+
+    Raises
+    ------
+    ConfigError
+        Dataset and model dimensions differ.
+    TrainingDiverged
+        A non-finite loss.
+    """
+    run_dir = Path(run_dir)
+    tc = cfg.train
+    dtype = _DTYPES[tc.dtype]
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    data = dataset_for(cfg, data, progress)
+    train_ds, val_ds = data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
+    train_t, val_t = _flat(train_ds, dtype), _flat(val_ds, dtype)
+
+    torch.manual_seed(tc.seed)
+    np.random.seed(tc.seed)
+    model = LLNN(cfg.model).to(dtype)
+    n = cfg.model.n
+    if tc.normalize:
+        norm = fit_normalization(train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
+        model.set_normalization(norm["q_shift"], norm["q_scale"], norm["energy_scale"])
+        scales = LossScales(torch.as_tensor(norm["q_scale"], dtype=dtype), norm["f_scale"])
+    else:
+        scales = LossScales.unit(n, dtype)
+    if initial_weights is not None:
+        load_weight_arrays(model, initial_weights)
+    damping = [model.alpha_raw, model.beta_raw]
+    networks = [p for p in model.parameters() if all(p is not d for d in damping)]
+    optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
+                                 lr=tc.lr)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+        optimizer, factor=tc.scheduler_factor, patience=tc.scheduler_patience, min_lr=tc.min_lr
+    )
+    shuffle = torch.Generator().manual_seed(tc.seed)
+    data_id = fingerprint(data)
+    state = dict(epoch=0, history=[], best_val=math.inf, best_epoch=0, best_weights=None,
+                 elapsed=0.0)
+    if resume:
+        ckpt = rf.read_resume(run_dir)
+        saved = ckpt["config"]
+        for table in ("model", "data"):
+            if saved[table] != cfg.to_dict()[table]:
+                raise ConfigError(
+                    f"cannot resume {run_dir}: its [{table}] table differs from this config's; "
+                    "only [train] keys may change on --resume"
+                )
+        if ckpt["data_fingerprint"] != data_id:
+            raise ConfigError(f"cannot resume {run_dir}: it was trained on a different dataset")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        shuffle.set_state(ckpt["shuffle_rng"])
+        torch.set_rng_state(ckpt["torch_rng"])
+        np.random.set_state(ckpt["numpy_rng"])
+        state.update({k: ckpt[k] for k in state})
+    run_dir.mkdir(parents=True, exist_ok=True)
+    rf.write_config(run_dir, cfg)
+
+    def checkpoint(stop_reason=None):
+        best = state["best_weights"] or weight_arrays(model)
+        rf.write_weights(run_dir, best, {"format": "llnn-sym weights", "epoch": str(state["best_epoch"])})
+        rf.write_history(run_dir, state["history"])
+        rf.write_metrics(run_dir, _metrics(cfg, state, len(train_t[0]), stop_reason))
+        rf.write_resume(run_dir, dict(
+            model=model.state_dict(), optimizer=optimizer.state_dict(),
+            scheduler=scheduler.state_dict(), shuffle_rng=shuffle.get_state(),
+            torch_rng=torch.get_rng_state(), numpy_rng=np.random.get_state(),
+            config=cfg.to_dict(), data_fingerprint=data_id, **state,
+        ))
+
+    N = train_t[0].shape[0]
+    stop_reason = "epochs"
+    bar = tqdm(total=tc.epochs, initial=state["epoch"], desc="train", unit="epoch",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        while state["epoch"] < tc.epochs:
+            if tc.time_budget_s and state["elapsed"] >= tc.time_budget_s:
+                stop_reason = "time budget"
+                break
+            if tc.early_stopping_patience and state["epoch"] - state["best_epoch"] >= tc.early_stopping_patience:
+                stop_reason = "early stopping"
+                break
+            t0 = time.perf_counter()
+            epoch = state["epoch"] + 1
+            perm = torch.randperm(N, generator=shuffle)
+            sums = np.zeros(3)
+            for i in range(0, N, tc.batch_size):
+                idx = perm[i: i + tc.batch_size]
+                terms = loss_terms(model, *(x[idx] for x in train_t), tc.lambda_, scales)
+                if not torch.isfinite(terms.total):
+                    raise TrainingDiverged(
+                        f"the training loss became {terms.total.item()} in epoch {epoch}; "
+                        f"the last good checkpoint (epoch {_last_checkpoint(state, tc)}) is kept "
+                        f"in {run_dir}; try a smaller train.lr or train.dtype = 'float64'"
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                terms.total.backward()
+                optimizer.step()
+                w = idx.numel() / N
+                sums += w * np.array([terms.total.item(), terms.recon.item(), terms.force.item()])
+            val = _evaluate(model, val_t, cfg, scales)
+            if not math.isfinite(val[0]):
+                raise TrainingDiverged(
+                    f"the validation loss became {val[0]} in epoch {epoch}; the last good "
+                    f"checkpoint (epoch {_last_checkpoint(state, tc)}) is kept in {run_dir}"
+                )
+            scheduler.step(val[0])
+            state["elapsed"] += time.perf_counter() - t0
+            state["epoch"] = epoch
+            if val[0] < state["best_val"]:
+                state.update(best_val=val[0], best_epoch=epoch, best_weights=weight_arrays(model))
+            row = dict(epoch=epoch, train_loss=sums[0], train_recon=sums[1], train_force=sums[2],
+                       val_loss=val[0], val_recon=val[1], val_force=val[2],
+                       lr=optimizer.param_groups[0]["lr"], alpha=model.alpha.item(),
+                       beta=model.beta.item(), elapsed_s=state["elapsed"])
+            state["history"].append(row)
+            bar.update(1)
+            bar.set_postfix(train=f"{sums[0]:.3g}", val=f"{val[0]:.3g}", lr=f"{row['lr']:.2g}",
+                            alpha=f"{row['alpha']:.3g}", beta=f"{row['beta']:.3g}")
+            if epoch % tc.checkpoint_every == 0:
+                checkpoint()
+            if callback is not None and callback(epoch, model):
+                stop_reason = "callback"
+                break
+    finally:
+        bar.close()
+    checkpoint(stop_reason)
+    metrics = _metrics(cfg, state, N, stop_reason)
+    best = LLNN(cfg.model).to(dtype)
+    load_weight_arrays(best, state["best_weights"] or weight_arrays(model))
+    return TrainResult(best, metrics, state["history"], run_dir)
+
+
+def _last_checkpoint(state, tc) -> int:
+    return (state["epoch"] // tc.checkpoint_every) * tc.checkpoint_every
+
+
+def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason) -> dict:
+    hist = state["history"]
+    last = hist[-1] if hist else {}
+    best = state["best_weights"]
+    epochs = len(hist)
+    return dict(  # alpha, beta: of the saved (best-validation) weights
+        epochs=state["epoch"],
+        best_epoch=state["best_epoch"],
+        best_val_loss=state["best_val"] if hist else None,
+        final_train_loss=last.get("train_loss"),
+        final_val_loss=last.get("val_loss"),
+        alpha=float(best["damping.alpha"]) if best else None,
+        beta=float(best["damping.beta"]) if best else None,
+        lr=last.get("lr"),
+        train_seconds=state["elapsed"],
+        train_samples=n_train,
+        samples_per_second=(n_train * epochs / state["elapsed"]) if state["elapsed"] else None,
+        stop_reason=stop_reason,
+        dtype=cfg.train.dtype,
+        torch_version=torch.__version__,
+    )

@@ -1,0 +1,275 @@
+"""Algorithm 2: simulate a trained L-LNN against the true system and compare.
+
+The learned model is integrated in its latent space, in torch float64:
+
+    z(0) = encode(q0),  zdot(0) = J_enc(q0) qdot0                        (steps 1-3)
+    H_T zddot = J_dec(z)^T f_q(t) - f_z(z, zdot, 0)                      (steps 5-13)
+    q = decode(z),  qdot = J_dec(z) zdot                                  (step 16)
+
+with f_z of eq. 13 (:func:`training.loss.latent_force`, at zero acceleration),
+by ``scipy.integrate.solve_ivp`` (DOP853, rtol 1e-8, atol 1e-10). The truth is
+``llnn_sym.systems.get_system(name).ode`` by DOP853 with rtol 1e-11, atol 1e-12.
+Both are sampled every ``dt`` on [0, t_end]; the relative errors of step 20 are
+
+    e_q_i = ||q_i_true - q_i_NN|| / ||q_i_true||   (and likewise e_v_i for qdot_i).
+
+A :class:`Case` holds the force history and initial state. ``paper_case`` gives
+the paper's validation cases; :func:`parse_force` turns a comma-separated list of
+expressions in ``t`` (numpy functions only) into a force.
+"""
+from __future__ import annotations
+
+import ast
+import copy
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from llnn_sym.errors import UserError
+from llnn_sym.systems import get_system
+
+#: Integrator settings (documented in the module docstring and the README).
+MODEL_TOLERANCES = dict(method="DOP853", rtol=1e-8, atol=1e-10)
+TRUTH_TOLERANCES = dict(method="DOP853", rtol=1e-11, atol=1e-12)
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """A validation experiment.
+
+    Attributes
+    ----------
+    force : callable ``t -> (n,) ndarray``
+        Physical force history.
+    q0, qdot0 : (n,) ndarray
+        Initial state.
+    t_end, dt : float
+        Simulated time and sampling step.
+    description : str
+    """
+
+    force: Callable[[float], np.ndarray]
+    q0: np.ndarray
+    qdot0: np.ndarray
+    t_end: float = 10.0
+    dt: float = 0.01
+    description: str = "custom"
+
+    @property
+    def n(self) -> int:
+        return len(self.q0)
+
+    @property
+    def t(self) -> np.ndarray:
+        """Sample times (N,)."""
+        return np.linspace(0.0, self.t_end, int(round(self.t_end / self.dt)) + 1)
+
+
+def paper_case(system: str) -> Case:
+    """The paper's validation case of ``two-dof`` (section 4.1) or ``five-dof`` (section 4.2)."""
+    if system == "two-dof":
+        return Case(
+            force=lambda t: np.array([0.5, 1.0]) * (np.sin(2 * t) + np.sin(4 * t)),
+            q0=np.array([0.3, 0.4]), qdot0=np.zeros(2),
+            description="paper section 4.1: F = (0.5, 1)(sin 2t + sin 4t), q0 = (0.3, 0.4)",
+        )
+    if system in ("five-dof", "duffing-5"):
+        return Case(
+            force=lambda t: np.array([0, 0, 0, 0, sum(np.sin(2 * k * t) for k in range(1, 5))]),
+            q0=np.array([0.1, 0.2, 0.3, 0.4, 0.5]), qdot0=np.zeros(5),
+            description="paper section 4.2: F5 = sum_k=1..4 sin(2kt), q0 = (0.1, ..., 0.5)",
+        )
+    raise UserError(f"there is no paper validation case for {system!r} (only two-dof and "
+                    "five-dof); give a force and initial state (--force, --q0)")
+
+
+# --------------------------------------------------------------------------- force expressions
+_NAMES = {name: getattr(np, name) for name in (
+    "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "sinh", "cosh", "arctan",
+    "sign", "heaviside", "minimum", "maximum", "where", "clip", "pi", "e")}
+_NODES = (ast.Expression, ast.Tuple, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
+          ast.Constant, ast.Compare, ast.operator, ast.unaryop, ast.cmpop)
+
+
+def parse_force(text: str, n: int) -> Callable[[float], np.ndarray]:
+    """A force ``t -> (n,)`` from n comma-separated expressions in ``t``.
+
+    Only numbers, ``t``, arithmetic, comparisons and the numpy functions and
+    constants of ``_NAMES`` (sin, cos, exp, where, pi, ...) are allowed, e.g.
+    ``"0.5*(sin(2*t)+sin(4*t)), sin(2*t)+sin(4*t)"``.
+    """
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as exc:
+        raise UserError(f"--force {text!r} is not a valid expression list: {exc.msg}") from None
+    for node in ast.walk(tree):
+        if not isinstance(node, _NODES):
+            raise UserError(f"--force {text!r}: {type(node).__name__} is not allowed "
+                            "(only arithmetic, t and numpy functions)")
+        if isinstance(node, ast.Name) and node.id != "t" and node.id not in _NAMES:
+            raise UserError(f"--force {text!r}: unknown name {node.id!r}; allowed: t, "
+                            + ", ".join(sorted(_NAMES)))
+        if isinstance(node, ast.Call) and not isinstance(node.func, ast.Name):
+            raise UserError(f"--force {text!r}: only calls of plain function names are allowed")
+    parts = tree.body.elts if isinstance(tree.body, ast.Tuple) else [tree.body]
+    if len(parts) != n:
+        raise UserError(f"--force {text!r} has {len(parts)} component(s); the system has n = {n}")
+    code = compile(tree, "<force>", "eval")
+
+    def force(t: float) -> np.ndarray:
+        value = eval(code, {"__builtins__": {}}, {**_NAMES, "t": t})  # names checked above
+        return np.array(np.broadcast_to(np.asarray(value, dtype=float), (n,)))
+
+    force(0.0)
+    return force
+
+
+def parse_vector(text: str, n: int, name: str) -> np.ndarray:
+    """``"0.3,0.4"`` -> array (n,), naming the argument on error."""
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise UserError(f"{name} {text!r}: expected {n} comma-separated numbers") from None
+    if v.size != n:
+        raise UserError(f"{name} {text!r} has {v.size} value(s); the system has n = {n}")
+    return v
+
+
+# --------------------------------------------------------------------------- simulation
+@dataclasses.dataclass(frozen=True)
+class ValidationResult:
+    """Trajectories (N, n) sampled at t (N,) and the relative errors (n,) of Algorithm 2."""
+
+    t: np.ndarray
+    q_true: np.ndarray
+    qdot_true: np.ndarray
+    q_pred: np.ndarray
+    qdot_pred: np.ndarray
+    e_q: np.ndarray
+    e_v: np.ndarray
+    case: Case
+
+    def to_json(self) -> dict:
+        return {"e_q": self.e_q.tolist(), "e_v": self.e_v.tolist()}
+
+
+class SimulationFailed(UserError):
+    """The integrator did not reach t_end (e.g. a learned model that blows up)."""
+
+
+def simulate_latent(model, case: Case) -> tuple[np.ndarray, np.ndarray]:
+    """The trained model's latent response (Algorithm 2, steps 1-15): z, zdot (N, m)."""
+    import torch
+
+    model = _float64(model)
+    m = model.cfg.m
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one-sample evaluations: extra threads only add overhead
+    try:
+        return _integrate_latent(model, case, m)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _integrate_latent(model, case: Case, m: int):
+    import torch
+
+    from .loss import latent_force, latent_input, latent_kinematics, latent_mass
+
+    as_t = lambda a: torch.as_tensor(np.asarray(a, dtype=float)[None, :])
+    with torch.no_grad():
+        z0, zd0, _, _ = latent_kinematics(model, as_t(case.q0), as_t(case.qdot0), as_t(np.zeros(case.n)))
+
+        def rhs(t, x):
+            z, zd = as_t(x[:m]), as_t(x[m:])
+            f_in = latent_input(model, z, as_t(case.force(t)))
+            rest = latent_force(model, z, zd, torch.zeros_like(z))
+            zdd = torch.linalg.solve(latent_mass(model, z, zd), f_in - rest)
+            return np.concatenate([x[m:], zdd[0].numpy()])
+
+        sol = _solve(rhs, torch.cat([z0, zd0], -1)[0].numpy(), case, MODEL_TOLERANCES, "the learned model")
+    return sol[:, :m], sol[:, m:]
+
+
+def simulate_model(model, case: Case) -> tuple[np.ndarray, np.ndarray]:
+    """The trained model's decoded response (Algorithm 2, steps 1-16): q, qdot (N, n)."""
+    import torch
+
+    from .loss import decode_state
+
+    model = _float64(model)
+    z, zd = simulate_latent(model, case)
+    with torch.no_grad():
+        q, qd = decode_state(model, torch.as_tensor(z), torch.as_tensor(zd))
+    return q.numpy(), qd.numpy()
+
+
+def _float64(model):
+    """The model itself if float64, else a float64 copy (the caller's model is untouched)."""
+    import torch
+
+    if model.q_scale.dtype == torch.float64:
+        return model
+    return copy.deepcopy(model).to(torch.float64)
+
+
+def simulate_truth(system: str, case: Case) -> tuple[np.ndarray, np.ndarray]:
+    """The true system's response: q, qdot (N, n)."""
+    sysm = get_system(system)
+    if sysm.n != case.n:
+        raise UserError(f"the case has n = {case.n}, the system {system} has n = {sysm.n}")
+    ode = sysm.ode
+    sol = _solve(lambda t, x: np.asarray(ode(x, case.force(t))).ravel(),
+                 np.concatenate([case.q0, case.qdot0]), case, TRUTH_TOLERANCES, f"the true {system}")
+    return sol[:, : sysm.m], sol[:, sysm.m:]
+
+
+def _solve(rhs, x0, case: Case, tolerances: dict, what: str) -> np.ndarray:
+    t = case.t
+    sol = solve_ivp(rhs, (0.0, t[-1]), x0, t_eval=t, **tolerances)
+    if sol.status != 0 or sol.y.shape[1] != t.size or not np.all(np.isfinite(sol.y)):
+        raise SimulationFailed(f"simulating {what} failed before t = {t[-1]}: {sol.message}")
+    return sol.y.T
+
+
+def relative_errors(true: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """||true_i - pred_i|| / ||true_i|| per column, (N, n) -> (n,)."""
+    return np.linalg.norm(true - pred, axis=0) / np.linalg.norm(true, axis=0)
+
+
+def validate(model, system: str, case: Case) -> ValidationResult:
+    """Algorithm 2 for a trained model and a true system name."""
+    if model.cfg.n != case.n:
+        raise UserError(f"the case has n = {case.n} DOFs, the model has n = {model.cfg.n}")
+    q_true, v_true = simulate_truth(system, case)
+    q_pred, v_pred = simulate_model(model, case)
+    return ValidationResult(case.t, q_true, v_true, q_pred, v_pred,
+                            relative_errors(q_true, q_pred), relative_errors(v_true, v_pred), case)
+
+
+def plot(result: ValidationResult, path) -> None:
+    """True vs predicted q_i and qdot_i per DOF (the paper's Figs. 4-5), saved to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = result.q_true.shape[1]
+    fig, axes = plt.subplots(2, n, figsize=(3.2 * n + 1, 5.5), squeeze=False, sharex=True)
+    rows = (("q", result.q_true, result.q_pred, result.e_q),
+            ("qdot", result.qdot_true, result.qdot_pred, result.e_v))
+    for r, (label, true, pred, err) in enumerate(rows):
+        for i in range(n):
+            ax = axes[r, i]
+            ax.plot(result.t, true[:, i], "k-", lw=1.5, label="true")
+            ax.plot(result.t, pred[:, i], "r--", lw=1.2, label="L-LNN")
+            ax.set_title(f"{label}{i + 1}: e = {err[i]:.3g}", fontsize=9)
+            if r == 1:
+                ax.set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(result.case.description, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
