@@ -17,9 +17,11 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
   products 2 n m k, every other operation one per element), and the rate (d)
   achieves.
 
-Every timing is single-threaded (``torch.set_num_threads(1)``; one state per
-call gains nothing from threads). With ``--json`` the last line is one JSON object (``ode_call_speedup_vs_torch``
-= (a) / (c), ``export_compile_s``, ...).
+Per-call times are the calling thread's CPU time (``time.thread_time``, best of
+5), single-threaded on both sides (``torch.set_num_threads(1)``; one state per
+call gains nothing from threads), so other load on a shared machine does not
+inflate them; the export time is wall time. With ``--json`` the last line is one
+JSON object (``ode_call_speedup_vs_torch`` = (a) / (c), ``export_compile_s``, ...).
 """
 from __future__ import annotations
 
@@ -38,9 +40,9 @@ STATES = 10_000
 
 
 def best_time(call, number: int, repeat: int = 5) -> float:
-    """Best per-call wall time of ``call`` in seconds."""
+    """Best per-call CPU time of ``call`` in seconds (this thread's, immune to other load)."""
     call()
-    return min(timeit.repeat(call, number=number, repeat=repeat)) / number
+    return min(timeit.repeat(call, number=number, repeat=repeat, timer=time.thread_time)) / number
 
 
 def random_two_dof_run(folder: Path) -> Path:

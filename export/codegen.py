@@ -27,7 +27,7 @@ from pathlib import Path
 import casadi as ca
 
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
-DEFAULT_CFLAGS = "-O3 -march=native -fopenmp-simd"
+DEFAULT_CFLAGS = "-O3 -march=native -mprefer-vector-width=512 -fopenmp-simd"
 
 _KERNEL_SIGNATURE = (
     "void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,\n"
@@ -47,7 +47,23 @@ _KERNEL_BODY = """  casadi_int i, j, k;
       }
     }
   } else if (nrow_x == 1) {
-    for (i=0; i<ncol_y; ++i) {
+    /* row vector times matrix: four dot products at a time hide the FMA latency */
+    for (i=0; i+4<=ncol_y; i+=4) {
+      const casadi_real *y0 = y + i*ncol_x, *y1 = y0 + ncol_x, *y2 = y1 + ncol_x, *y3 = y2 + ncol_x;
+      casadi_real s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+      _Pragma("omp simd reduction(+:s0,s1,s2,s3)")
+      for (k=0; k<ncol_x; ++k) {
+        s0 += x[k] * y0[k];
+        s1 += x[k] * y1[k];
+        s2 += x[k] * y2[k];
+        s3 += x[k] * y3[k];
+      }
+      z[i] += s0;
+      z[i+1] += s1;
+      z[i+2] += s2;
+      z[i+3] += s3;
+    }
+    for (; i<ncol_y; ++i) {
       const casadi_real *yi = y + i*ncol_x;
       s = 0;
       _Pragma("omp simd reduction(+:s)")
