@@ -72,16 +72,6 @@ class MLP:
     biases: tuple[np.ndarray, ...]
     activation: str
 
-    @property
-    def sizes(self) -> list[int]:
-        """Layer widths ``[in, hidden..., out]``."""
-        return [self.weights[0].shape[1], *(w.shape[0] for w in self.weights)]
-
-    @property
-    def n_multiply_adds(self) -> int:
-        """Multiply-adds of one evaluation (the matrix-vector products)."""
-        return int(sum(w.size for w in self.weights))
-
     @functools.cached_property
     def _mx_layers(self) -> list[tuple[ca.MX, ca.MX]]:
         """Per layer (W^T, b^T) as MX nodes shared by every call, W^T as a transpose of W.

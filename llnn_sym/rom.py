@@ -84,7 +84,7 @@ def _cholesky_factor(out, m: int):
     """Lower-triangular L from the m(m+1)/2 outputs, tril order, diagonal through softplus."""
     rows, cols = np.tril_indices(m)
     entries = {(r, c): (softplus(out[k]) if r == c else out[k]) for k, (r, c) in enumerate(zip(rows, cols))}
-    zero = ca.DM(0) if not isinstance(out, (ca.SX, ca.MX)) else type(out)(1, 1)
+    zero = type(out)(1, 1)  # a structural zero
     return ca.vertcat(*[ca.horzcat(*[entries.get((r, c), zero) for c in range(m)]) for r in range(m)])
 
 

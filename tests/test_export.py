@@ -167,3 +167,21 @@ def test_load_rom_needs_no_torch(exported):
         "assert 'torch' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+
+
+def test_cli_verifies_on_dataset_rows(tmp_path, capsys):
+    from training.datasets import Dataset
+
+    run = make_run(tmp_path / "run", "structured")
+    rng = np.random.default_rng(7)
+    signals = {k: rng.normal(size=(2, 6, 2)) * 0.3 for k in ("q", "qdot", "qddot", "f")}
+    t = np.tile(np.arange(6) * 0.01, (2, 1))
+    Dataset(t=t, forcing_amplitude=np.zeros((2, 2)), forcing_omega=np.zeros((2, 2)), **signals).save(
+        tmp_path / "data.npz")
+    args = ["export", str(run), "--out", str(tmp_path / "rom"), "--no-c", "--data", str(tmp_path / "data.npz")]
+    assert llnn(args) == 0
+    meta = json.loads((tmp_path / "rom" / "rom.json").read_text())
+    assert meta["verification"]["samples"] == "dataset rows"
+    capsys.readouterr()
+    args[-1] = str(tmp_path / "missing.npz")
+    assert llnn(args) == 2 and "missing.npz" in capsys.readouterr().err
