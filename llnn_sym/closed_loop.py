@@ -250,8 +250,8 @@ def get_scenario(name: str) -> Scenario:
     return SCENARIOS[name]
 
 
-def run_scenario(model: MechanicalSystem, name: str, *, progress: bool = False, steps: int | None = None,
-                 **settings) -> tuple[ClosedLoopResult, dict]:
+def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None, fallback: str = "hold",
+                 progress: bool = False, **settings) -> tuple[ClosedLoopResult, dict]:
     """Run a scenario with ``model`` as the MPC's prediction model on the scenario's TRUE plant.
 
     Parameters
@@ -262,28 +262,35 @@ def run_scenario(model: MechanicalSystem, name: str, *, progress: bool = False, 
         A key of :data:`SCENARIOS`.
     steps : int, optional
         Override the number of control periods.
+    fallback, progress
+        As in :func:`run_closed_loop`.
     **settings
         Overrides of the scenario's :class:`MPCSettings` fields.
 
     Returns
     -------
     (ClosedLoopResult, dict)
-        The run and its summary; vibration-suppression adds ``rms_controlled`` and
-        ``rms_uncontrolled`` (mass 5 displacement, over the whole run).
+        The run and its summary; vibration-suppression adds ``rms_dof`` (0-based),
+        ``rms_controlled`` and ``rms_uncontrolled`` (that mass's displacement over
+        the whole run, with the MPC and with no control under the same disturbance).
     """
     sc = get_scenario(name)
     plant = get_system(sc.plant)
     if model.n != plant.n:
         raise UserError(f"scenario {name} controls {sc.plant} (n = {plant.n}); the model has n = {model.n}")
+    unknown = sorted(set(settings) - {f.name for f in dataclasses.fields(MPCSettings)})
+    if unknown:
+        raise UserError(f"unknown MPC setting(s) {', '.join(unknown)}")
     opts = dataclasses.replace(sc.settings, **settings)
     B = actuation_matrix(plant, sc.input_matrix)
     mpc = MPC(model, opts, sc.target_q, input_matrix=B)
     result = run_closed_loop(mpc, plant, sc.q0, steps=steps or sc.steps, disturbance=sc.disturbance,
-                             progress=progress)
+                             fallback=fallback, progress=progress)
     summary = dict(scenario=name, model=model.name, plant=plant.name, **result.summary())
     if sc.rms_dof is not None:
         free = simulate(plant, t=result.t, y0=(sc.q0, np.zeros(plant.n)),
                         u=lambda t: sc.disturbance.force(t, plant.n))
+        summary["rms_dof"] = sc.rms_dof
         summary["rms_controlled"] = float(np.sqrt(np.mean(result.q[:, sc.rms_dof] ** 2)))
         summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free.q[:, sc.rms_dof] ** 2)))
     return result, summary

@@ -207,6 +207,10 @@ class MPC:
     target_qdot, target_u : array_like, optional
         Target velocities (n,), default zero, and the input (n_u,) that holds the
         target, default zero (right for an equilibrium).
+    discrete : casadi.Function, optional
+        A one-period model ``F(x (2m,), u_phys (n,)) -> x_next`` to predict with
+        instead of ``discretize(model, ...)``, e.g. an external library or a
+        ``casadi.Callback``; it must provide the derivatives the Hessian setting needs.
 
     Attributes
     ----------
@@ -216,13 +220,14 @@ class MPC:
     """
 
     def __init__(self, model: MechanicalSystem, settings: MPCSettings, target_q, *,
-                 input_matrix=None, target_qdot=None, target_u=None):
+                 input_matrix=None, target_qdot=None, target_u=None, discrete: ca.Function | None = None):
         self.model = model
         self.settings = settings
         self.B = actuation_matrix(model, input_matrix)
         self.n_u = self.B.shape[1]
         self._predict = model.with_sym(settings.model_sym)
-        self.discrete = discretize(self._predict, settings.period, settings.scheme, settings.substeps)
+        self.discrete = discrete if discrete is not None else discretize(
+            self._predict, settings.period, settings.scheme, settings.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u
         self._cost_dim = 2 * n if s.cost == "physical" else 2 * m
         self._Q = _vector(s.Q, self._cost_dim, "Q")

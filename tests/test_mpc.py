@@ -176,3 +176,21 @@ def test_bad_settings_and_shapes_are_user_errors():
         run_scenario(two_dof(), "hover")
     with pytest.raises(UserError, match="n = 5"):
         run_scenario(five_dof(), "snap-through")
+
+
+def test_cli_prints_the_summary_as_json_last_line_and_plots(tmp_path, capsys):
+    import json
+
+    from llnn_sym.cli import main
+
+    png = tmp_path / "snap.png"
+    assert main(["mpc", "truth:two-dof", "--scenario", "snap-through", "--steps", "40", "--json",
+                 "--plot", str(png)]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for key in ("final_q", "max_abs_u", "solve_time_median_s", "solve_time_max_s", "control_period_s",
+                "steps", "failed_solves", "real_time_factor"):
+        assert key in summary
+    assert summary["steps"] == 40 and summary["failed_solves"] == 0 and summary["max_abs_u"] <= 2.0
+    assert png.stat().st_size > 10_000
+    assert main(["mpc", "truth:five-dof", "--scenario", "snap-through"]) == 2  # one-line UserError
+    assert "n = 5" in capsys.readouterr().err

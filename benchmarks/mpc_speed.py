@@ -1,0 +1,191 @@
+"""MPC solve time: the ROM as native CasADi expressions vs the ROM as a casadi.Callback around torch.
+
+The second is what a user without this project would do: wrap the torch model's
+one-period step (RK4 over the latent ODE, written with the torch functions of
+``training.loss``) in a ``casadi.Callback`` with a torch-autograd Jacobian, and
+hand that to the same MPC. Both run the snap-through scenario in closed loop on
+the true two-dof plant, in the same process, with identical MPC settings
+(latent tracking, LQR terminal cost, L-BFGS Hessian: the Callback has no second
+derivatives), and the median solve time per MPC step is compared. The CasADi
+ROM is also timed with exact Hessians and with the gcc-compiled NLP, which the
+Callback cannot offer.
+
+Without ``--run`` the ROM is a random ``training.model.LLNN`` of the paper's
+two-dof size (Table 2), rebuilt by ``llnn_sym.rom.rom_from_arrays``: solve
+times depend on the network's size, not on how well it was trained.
+
+    python benchmarks/mpc_speed.py [--steps 5] [--horizon 30] [--run RUN_DIR] [--json]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import time
+
+import casadi as ca
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from llnn_sym.architecture import ModelConfig
+from llnn_sym.closed_loop import get_scenario, run_closed_loop
+from llnn_sym.integrate import discretize
+from llnn_sym.mpc import MPC
+from llnn_sym.rom import read_model_config, read_weights, rom_from_arrays
+from llnn_sym.systems import get_system
+from training.loss import latent_force, latent_input, latent_mass
+from training.model import LLNN, load_weight_arrays, weight_arrays
+
+
+def torch_step(net: LLNN, dt: float):
+    """x_next = RK4 over one period of the torch latent ODE, x (2m,), u (n,) -> (2m,)."""
+    m = net.cfg.m
+
+    def ode(x, u):
+        z, zd = x[None, :m], x[None, m:]
+        bias = latent_force(net, z, zd, torch.zeros_like(zd))
+        zdd = torch.linalg.solve(latent_mass(net, z, zd), (latent_input(net, z, u[None]) - bias)[..., None])
+        return torch.cat([zd[0], zdd[0, :, 0]])
+
+    def step(x, u):
+        k1 = ode(x, u)
+        k2 = ode(x + dt / 2 * k1, u)
+        k3 = ode(x + dt / 2 * k2, u)
+        k4 = ode(x + dt * k3, u)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    return step
+
+
+def _t(a) -> torch.Tensor:
+    return torch.as_tensor(np.array(a, float).ravel(), dtype=torch.float64)
+
+
+class TorchStep(ca.Callback):
+    """``F(x, u) -> x_next`` evaluated by torch, with a torch-autograd Jacobian."""
+
+    def __init__(self, name: str, step, nx: int, nu: int, opts=None):
+        ca.Callback.__init__(self)
+        self.step, self.nx, self.nu = step, nx, nu
+        self.construct(name, opts or {})
+
+    def get_n_in(self):
+        return 2
+
+    def get_n_out(self):
+        return 1
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense(self.nx if i == 0 else self.nu, 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(self.nx, 1)
+
+    def eval(self, arg):
+        with torch.no_grad():
+            return [ca.DM(self.step(_t(arg[0]), _t(arg[1])).numpy())]
+
+    def has_jacobian(self):
+        return True
+
+    def get_jacobian(self, name, inames, onames, opts):
+        self._jac = TorchStepJacobian(name, self.step, self.nx, self.nu, opts)
+        return self._jac
+
+
+class TorchStepJacobian(ca.Callback):
+    """(x, u, x_next) -> (dx_next/dx, dx_next/du) by ``torch.autograd.functional.jacobian``."""
+
+    def __init__(self, name, step, nx, nu, opts):
+        ca.Callback.__init__(self)
+        self.step, self.nx, self.nu = step, nx, nu
+        self.construct(name, opts)
+
+    def get_n_in(self):
+        return 3
+
+    def get_n_out(self):
+        return 2
+
+    def get_sparsity_in(self, i):
+        return ca.Sparsity.dense((self.nx, self.nu, self.nx)[i], 1)
+
+    def get_sparsity_out(self, i):
+        return ca.Sparsity.dense(self.nx, self.nx if i == 0 else self.nu)
+
+    def eval(self, arg):
+        jx, ju = torch.autograd.functional.jacobian(self.step, (_t(arg[0]), _t(arg[1])))
+        return [ca.DM(jx.numpy()), ca.DM(ju.numpy())]
+
+
+def random_model(seed: int) -> tuple[ModelConfig, LLNN]:
+    torch.manual_seed(seed)
+    cfg = ModelConfig(n=2, m=2)  # the paper's two-dof sizes are the defaults
+    return cfg, LLNN(cfg).double()
+
+
+def trained_model(run_dir: str) -> tuple[ModelConfig, LLNN]:
+    cfg = read_model_config(run_dir)
+    return cfg, load_weight_arrays(LLNN(cfg).double(), read_weights(run_dir))
+
+
+def time_variant(label, model, settings, steps, discrete=None) -> dict:
+    sc = get_scenario("snap-through")
+    t0 = time.perf_counter()
+    mpc = MPC(model, settings, sc.target_q, discrete=discrete)
+    build = time.perf_counter() - t0
+    res = run_closed_loop(mpc, get_system(sc.plant), sc.q0, steps=steps, progress=True)
+    s = res.summary()
+    return dict(variant=label, build_s=build, solve_time_median_s=s["solve_time_median_s"],
+                solve_time_max_s=s["solve_time_max_s"], real_time_factor=s["real_time_factor"],
+                failed_solves=s["failed_solves"], iterations_median=float(np.median(res.iterations)),
+                final_q=s["final_q"])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=5, help="closed-loop MPC steps per variant")
+    ap.add_argument("--horizon", type=int, default=30)
+    ap.add_argument("--run", help="a trained two-dof run folder instead of a random model")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-extras", action="store_true", help="skip the exact-Hessian and compiled variants")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+
+    cfg, net = trained_model(args.run) if args.run else random_model(args.seed)
+    rom = rom_from_arrays(cfg, weight_arrays(net), sym="MX", name="rom")
+    base = dataclasses.replace(get_scenario("snap-through").settings, horizon=args.horizon, cost="latent",
+                               Q=10.0, hessian="limited-memory", max_iter=500, model_sym="MX")
+    callback = TorchStep("torch_step", torch_step(net, base.period), 2 * cfg.m, cfg.n)
+    x, u = np.array(rom.lift([0.1, -0.2], [0.3, 0.1])).ravel(), np.array([0.5, -1.0])
+    same = np.array(discretize(rom, base.period)(x, u)).ravel()
+    np.testing.assert_allclose(np.array(callback(x, u)).ravel(), same, rtol=1e-9, atol=1e-12)  # one model
+    rows = []
+    for label, settings, discrete in tqdm([
+        ("casadi-rom, L-BFGS", base, None),
+        ("torch-callback, L-BFGS", base, callback),
+        *([] if args.no_extras else [
+            ("casadi-rom, exact Hessian", dataclasses.replace(base, hessian="exact"), None),
+            ("casadi-rom, exact Hessian, compiled C", dataclasses.replace(base, hessian="exact", codegen="c"), None),
+        ]),
+    ], desc="variants", unit="variant"):
+        rows.append(time_variant(label, rom, settings, args.steps, discrete))
+    ratio = rows[1]["solve_time_median_s"] / rows[0]["solve_time_median_s"]
+    out = dict(benchmark="mpc_speed", scenario="snap-through", model="random" if not args.run else args.run,
+               horizon=args.horizon, period_s=base.period, steps=args.steps, variants=rows,
+               callback_over_casadi_median_ratio=ratio, torch_threads=1,
+               machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread")
+    for r in rows:
+        print(f"{r['variant']:42s} median {r['solve_time_median_s'] * 1e3:9.1f} ms  max "
+              f"{r['solve_time_max_s'] * 1e3:9.1f} ms  RTF {r['real_time_factor']:7.2f}  "
+              f"iters {r['iterations_median']:5.0f}  build {r['build_s']:6.1f} s  failed {r['failed_solves']}")
+    print(f"torch Callback / CasADi ROM median solve time: {ratio:.2f}x")
+    if args.json:
+        print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

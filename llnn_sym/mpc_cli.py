@@ -1,0 +1,117 @@
+"""``llnn mpc SPEC --scenario NAME``: closed-loop MPC of the TRUE plant with a model.
+
+SPEC names the prediction model (``truth:two-dof``, a run folder, ``pretrained:NAME``
+or an exported ROM folder); the plant is always the scenario's true system,
+integrated by cvodes. With ``--json`` the last line of output is one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
+from .errors import UserError
+from .mpc import CODEGEN, HESSIANS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("spec", metavar="SPEC",
+                        help="prediction model: truth:NAME, a run folder, pretrained:NAME or a ROM folder")
+    parser.add_argument("--scenario", required=True, choices=sorted(SCENARIOS),
+                        help="control task (its plant is the true benchmark system)")
+    parser.add_argument("--steps", type=int, help="control periods to run (default: the scenario's)")
+    parser.add_argument("--horizon", type=int, help="shooting intervals N (default: the scenario's)")
+    parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
+    parser.add_argument("--hessian", choices=HESSIANS, help="IPOPT Hessian (default exact)")
+    parser.add_argument("--codegen", choices=CODEGEN, help="'c': solve from gcc-compiled generated C")
+    parser.add_argument("--expand", action="store_true", help="expand the whole NLP to SX (small models)")
+    parser.add_argument("--max-iter", type=int, dest="max_iter", help="IPOPT iterations per solve")
+    parser.add_argument("--fallback", choices=FALLBACKS, default="hold",
+                        help="input after a failed solve (default: hold the last one)")
+    parser.add_argument("--show-solver", action="store_true", help="show IPOPT's output")
+    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON (last line)")
+    parser.add_argument("--plot", metavar="FILE.png", help="save positions, inputs and solve times")
+
+
+def _overrides(args) -> dict:
+    out = {k: getattr(args, k) for k in ("horizon", "period", "hessian", "codegen", "max_iter")
+           if getattr(args, k) is not None}
+    if args.expand:
+        out["expand"] = True
+    if args.show_solver:
+        out["verbose"] = True
+    return out
+
+
+def main(args) -> int:
+    from .specs import load_model
+
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps must be >= 1, got {args.steps}")
+    model = load_model(args.spec)
+    result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,
+                                   progress=args.progress, **_overrides(args))
+    summary["spec"] = args.spec
+    if args.plot:
+        plot_closed_loop(result, args.scenario, args.plot)
+        summary["plot"] = args.plot
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def _print_summary(s: dict) -> None:
+    fmt = lambda v: ", ".join(f"{x:+.4f}" for x in v)  # noqa: E731
+    print(f"{s['scenario']}: model {s['model']} ({s['spec']}) on the true {s['plant']}, "
+          f"{s['steps']} periods of {s['control_period_s']:g} s")
+    print(f"  final q        [{fmt(s['final_q'])}]")
+    print(f"  max |u|        {s['max_abs_u']:.4f}")
+    print(f"  solve time     median {1e3 * s['solve_time_median_s']:.2f} ms, max {1e3 * s['solve_time_max_s']:.2f} ms"
+          f"  (real-time factor {s['real_time_factor']:.3f})")
+    print(f"  failed solves  {s['failed_solves']}" + (f"  ({', '.join(s['failed_statuses'])})" if s["failed_statuses"] else ""))
+    if "rms_controlled" in s:
+        print(f"  RMS q{s['rms_dof'] + 1}         controlled {s['rms_controlled']:.4f}, "
+              f"uncontrolled {s['rms_uncontrolled']:.4f}")
+    if "plot" in s:
+        print(f"  plot           {s['plot']}")
+
+
+def plot_closed_loop(result, scenario: str, path: str) -> None:
+    """Save a three-panel figure: true positions (and target), inputs (and bounds), solve times."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sc = get_scenario(scenario)
+    lo, hi = sc.settings.u_min, sc.settings.u_max
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
+    for i in range(result.q.shape[1]):
+        (line,) = ax[0].plot(result.t, result.q[:, i], label=f"q{i + 1}")
+        ax[0].axhline(sc.target_q[i], ls=":", color=line.get_color())
+    ax[0].set_ylabel("true q")
+    ax[0].legend(loc="best", ncol=min(5, result.q.shape[1]))
+    ax[1].step(result.t[:-1], result.u, where="post")
+    for b in (lo, hi):
+        ax[1].axhline(b, ls="--", color="k", lw=0.8)
+    ax[1].set_ylabel("input u")
+    ax[2].semilogy(result.t[:-1], result.solve_time_s * 1e3, ".", label="solve")
+    ax[2].axhline(result.period * 1e3, ls="--", color="k", lw=0.8, label="control period")
+    bad = ~result.success
+    if bad.any():
+        ax[2].semilogy(result.t[:-1][bad], result.solve_time_s[bad] * 1e3, "rx", label="failed")
+    ax[2].set_ylabel("ms")
+    ax[2].set_xlabel("t [s]")
+    ax[2].legend(loc="best")
+    fig.suptitle(f"llnn mpc --scenario {scenario}")
+    fig.tight_layout()
+    try:
+        fig.savefig(path)
+    except OSError as exc:
+        raise UserError(f"--plot {path}: cannot write ({exc})") from None
+    finally:
+        plt.close(fig)
+
