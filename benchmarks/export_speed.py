@@ -9,8 +9,9 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
 * the per-call time of ``ode(x, u)`` on one state through (a) torch (the
   trainer's hand-written derivative path ``training.loss``, and the autograd
   reference ``export.reference``), (b) the CasADi virtual machine, (c) the
-  compiled library via ``casadi.external``, (d) the compiled library mapped
-  over 10,000 states (per state); (c) also with CasADi's own dense kernel;
+  compiled library via ``casadi.external`` (through ``Function.buffer``, and as
+  a plain call with DM arguments), (d) the compiled library mapped over 10,000
+  states (per state); (c) also with CasADi's own dense kernel;
 * the wall time of ``llnn export`` (rebuild + torch verification + save +
   codegen + compile + library check) and the size of the C sources;
 * the FLOPs of one ``ode`` evaluation, counted from its instructions (matrix
@@ -147,7 +148,14 @@ def main(argv=None) -> dict:
     vm_s = best_time(lambda: vm(x, u), 200)
     bar.update()
     ext = load_library(result.c.library, ["ode"])["ode"]
-    ext_s = best_time(lambda: ext(x, u), 2000)
+    ext_dm_s = best_time(lambda: ext(x, u), 2000)
+    x_np, u_np, xdot_np = np.array(x).ravel(), np.array(u).ravel(), np.zeros(4)
+    buffer, evaluate = ext.buffer()  # CasADi's low-overhead calling path: no DM conversions
+    buffer.set_arg(0, memoryview(x_np))
+    buffer.set_arg(1, memoryview(u_np))
+    buffer.set_res(0, memoryview(xdot_np))
+    ext_s = best_time(evaluate, 5000)
+    np.testing.assert_allclose(xdot_np, np.array(ext(x, u)).ravel(), rtol=1e-15)
     X = ca.DM(np.random.default_rng(0).uniform(-0.5, 0.5, (4, STATES)))
     U = ca.DM(np.random.default_rng(1).uniform(-1, 1, (2, STATES)))
     mapped = ext.map(STATES)
@@ -169,6 +177,7 @@ def main(argv=None) -> dict:
         "torch_ode_us": {k: round(v * 1e6, 1) for k, v in torch_times.items()},
         "casadi_vm_ode_us": round(vm_s * 1e6, 1),
         "c_external_ode_us": round(ext_s * 1e6, 2),
+        "c_external_ode_dm_call_us": round(ext_dm_s * 1e6, 2),
         "c_external_ode_casadi_kernel_us": round(plain_s * 1e6, 2),
         "c_mapped_ode_us_per_state": round(map_s * 1e6, 2),
         "ode_n_instructions": vm.n_instructions(),
