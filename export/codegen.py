@@ -26,8 +26,12 @@ from pathlib import Path
 
 import casadi as ca
 
+from llnn_sym.errors import UserError
+
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
 DEFAULT_CFLAGS = "-O3 -march=native -mprefer-vector-width=512 -fopenmp-simd"
+#: the fallback when a compiler rejects DEFAULT_CFLAGS
+PORTABLE_CFLAGS = "-O2"
 
 _KERNEL_SIGNATURE = (
     "void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,\n"
@@ -93,6 +97,10 @@ def tune_dense_product(source: str) -> tuple[str, bool]:
     return source[:body] + _KERNEL_BODY + source[end:], True
 
 
+class CompileError(UserError):
+    """The C compiler failed on the generated sources."""
+
+
 @dataclasses.dataclass(frozen=True)
 class CBuild:
     """The outcome of :func:`generate_c`.
@@ -137,7 +145,7 @@ def generate_c(
 
     Raises
     ------
-    RuntimeError
+    CompileError
         If the compiler rejects the generated code (its error output included).
     """
     c_dir = Path(c_dir)
@@ -159,12 +167,14 @@ def generate_c(
             "no C compiler found (set CC, or install gcc); C sources written, library not compiled",
         )
     library = c_dir / f"lib{name}.so"
-    flags = shlex.split(os.environ.get("CFLAGS", DEFAULT_CFLAGS))
-    cmd = [compiler, *flags, "-fPIC", "-shared", source.name, "-o", library.name, "-lm"]
-    run = subprocess.run(cmd, cwd=c_dir, capture_output=True, text=True)
-    if run.returncode != 0:
-        raise RuntimeError(f"compiling {source} failed ({shlex.join(cmd)}):\n{run.stderr[-4000:]}")
-    return CBuild(source, header, library, compiler, shlex.join(cmd), f"compiled {library.name}")
+    # the default flags are x86-minded; a compiler that rejects them gets a portable -O2
+    attempts = [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [DEFAULT_CFLAGS, PORTABLE_CFLAGS]
+    for flags in attempts:
+        cmd = [compiler, *shlex.split(flags), "-fPIC", "-shared", source.name, "-o", library.name, "-lm"]
+        run = subprocess.run(cmd, cwd=c_dir, capture_output=True, text=True)
+        if run.returncode == 0:
+            return CBuild(source, header, library, compiler, shlex.join(cmd), f"compiled {library.name}")
+    raise CompileError(f"compiling {source} failed ({shlex.join(cmd)}):\n{run.stderr[-4000:]}")
 
 
 def load_library(library: Path, names) -> dict[str, ca.Function]:

@@ -185,3 +185,17 @@ def test_cli_verifies_on_dataset_rows(tmp_path, capsys):
     capsys.readouterr()
     args[-1] = str(tmp_path / "missing.npz")
     assert llnn(args) == 2 and "missing.npz" in capsys.readouterr().err
+
+
+@needs_cc
+def test_compile_errors_are_reported(tmp_path, monkeypatch):
+    from export.codegen import CompileError, generate_c
+
+    x = ca.MX.sym("x", 2)
+    f = {"twice": ca.Function("twice", [x], [2 * x])}
+    monkeypatch.setenv("CFLAGS", "--no-such-flag")
+    with pytest.raises(CompileError, match="--no-such-flag"):
+        generate_c(f, tmp_path / "c", name="twice")
+    monkeypatch.delenv("CFLAGS")
+    build = generate_c(f, tmp_path / "c", name="twice")
+    assert float(ca.external("twice", str(build.library))(1.5)[0]) == 3.0
