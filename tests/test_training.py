@@ -11,7 +11,7 @@ from llnn_sym.architecture import ModelConfig
 from llnn_sym.errors import ConfigError
 from llnn_sym.systems import chain_matrix
 from training import run_folder as rf
-from training.config import RunConfig, TrainConfig, load_config, parse_override
+from training.config import DataConfig, RunConfig, TrainConfig, load_config, parse_override
 from training.datasets import Dataset, generate
 from training.loss import physical_force
 from training.model import LLNN, _inv_softplus, weight_arrays
@@ -171,7 +171,10 @@ def test_overrides_and_resolved_config_round_trip(tmp_path):
 
 def test_dataset_model_dimension_mismatch_is_a_clear_error(tmp_path):
     data = generate("five-dof", series=2, duration=0.5, progress=False)
+    cfg = dataclasses.replace(tiny_config(), data=DataConfig(system="five-dof"))
     with pytest.raises(ConfigError, match=r"n = 5 DOFs.*model.n = 2"):
+        train(cfg, tmp_path, data, progress=False)
+    with pytest.raises(ConfigError, match=r"system 'five-dof'.*data.system = 'two-dof'"):
         train(tiny_config(), tmp_path, data, progress=False)
 
 

@@ -53,11 +53,18 @@ EpochCallback = Callable[[int, LLNN], bool]
 
 
 def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> Dataset:
-    """The given dataset, checked against the model's n, or the config's default one."""
+    """The given dataset, checked against the config's system and model.n, or the config's
+    default dataset (``training.datasets.generate`` with the ``[data]`` table)."""
     if data is None:
         d = cfg.data
         data = generate(d.system, series=d.series, recipe=d.recipe, noise=d.noise, seed=d.seed,
                         progress=progress)
+    system = data.meta.get("system")
+    if system is not None and system != cfg.data.system:
+        raise ConfigError(
+            f"the dataset is of system {system!r} but the config's data.system = "
+            f"{cfg.data.system!r} (used by validation); pass --set data.system={system}"
+        )
     if data.n != cfg.model.n:
         raise ConfigError(
             f"the dataset has n = {data.n} DOFs (last axis of q) but the config's model.n = "
