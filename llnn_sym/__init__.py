@@ -8,6 +8,8 @@ Importable without torch. The public API:
 - integration: :func:`simulate`, :class:`Trajectory`, :func:`discretize` (equilibria,
   linearization and comparison live in ``llnn_sym.equilibria``, ``llnn_sym.linearize``
   and ``llnn_sym.compare``, which import python-control and scipy)
+- control: :class:`llnn_sym.mpc.MPC`, :func:`llnn_sym.closed_loop.run_closed_loop` and the
+  scenarios, :mod:`llnn_sym.adapters` (do-mpc, acados); not imported here (python-control)
 """
 from .errors import ConfigError, DatasetError, ModelFolderError, UserError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping

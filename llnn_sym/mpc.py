@@ -23,9 +23,6 @@ the shared library, so the same problem runs from compiled code.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -97,8 +94,6 @@ class MPCSettings:
     hessian : {"exact", "limited-memory"}
     codegen : {"none", "c"}
         ``"c"``: solve from gcc-compiled generated C of the NLP functions.
-    cflags : tuple of str
-        gcc flags for ``codegen="c"``.
     model_sym : {"SX", "MX"}
         Symbol type the model is rebuilt in for the prediction: SX (scalar
         code, fastest to evaluate) or MX (matrix operations, smaller graphs).
@@ -130,7 +125,6 @@ class MPCSettings:
     x_max: object = None
     hessian: str = "exact"
     codegen: str = "none"
-    cflags: tuple = ("-O1",)
     model_sym: str = "SX"
     expand: bool = False
     warm_start: str = "primal-dual"
@@ -296,7 +290,8 @@ class MPC:
             # Unexpanded, the generated C calls the period map F (and its derivatives)
             # in loops: far less code to compile than the unrolled SX problem.
             opts["expand"] = False
-            solver = ca.nlpsol("mpc", "ipopt", _compile(ca.nlpsol("mpc", "ipopt", nlp, opts), s.cflags), opts)
+            self._build_dir = tempfile.TemporaryDirectory(prefix="llnn_mpc_")  # lives with the MPC
+            solver = ca.nlpsol("mpc", "ipopt", _compile(ca.nlpsol("mpc", "ipopt", nlp, opts), self._build_dir.name), opts)
         else:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
         sizes = dict(m=m, N=N, nx=2 * m * (N + 1), ng=nlp["g"].numel(), p=p_sizes)
@@ -411,35 +406,21 @@ class MPC:
         return guess
 
 
-def _compile(solver: ca.Function, cflags) -> str:
-    """Generate C for the NLP functions of ``solver``, compile with gcc, return the .so path.
+def _compile(solver: ca.Function, build_dir: str) -> str:
+    """Generate C for the NLP functions of ``solver`` and compile it; the library's path.
 
-    Libraries are cached by the hash of their source in the temp directory,
-    so rebuilding the same problem does not recompile.
+    Uses the project's C build (``export.codegen.generate_c``: compiler lookup,
+    flags, ``$CFLAGS`` override, and its vectorized dense product kernel, which the
+    networks' matrix products of a ROM spend their time in).
     """
-    gcc = shutil.which("gcc")
-    if gcc is None:
-        raise UserError("codegen='c' needs gcc on the PATH")
-    build = Path(tempfile.mkdtemp(prefix="llnn_mpc_"))
+    from export.codegen import generate_c  # casadi-only; the export package's C toolchain
+
+    functions = {"nlp": solver.oracle()}
+    functions.update({name: solver.get_function(name) for name in NLP_FUNCTIONS if solver.has_function(name)})
     try:
-        gen = ca.CodeGenerator("mpc_nlp.c")
-        gen.add(solver.oracle())
-        for name in NLP_FUNCTIONS:
-            if solver.has_function(name):
-                gen.add(solver.get_function(name))
-        gen.generate(f"{build}/")
-        src = build / "mpc_nlp.c"
-        digest = hashlib.sha1(src.read_bytes() + " ".join(cflags).encode()).hexdigest()[:16]
-        cache = Path(tempfile.gettempdir()) / "llnn_sym_mpc"
-        cache.mkdir(exist_ok=True)
-        lib = cache / f"mpc_nlp_{digest}.so"
-        if not lib.is_file():
-            tmp = build / lib.name
-            done = subprocess.run([gcc, *cflags, "-fPIC", "-shared", str(src), "-o", str(tmp), "-lm"],
-                                  capture_output=True, text=True)
-            if done.returncode != 0:
-                raise UserError(f"codegen='c': gcc failed on {src.name}: {done.stderr.strip()[-500:]}")
-            shutil.move(str(tmp), lib)
-        return str(lib)
-    finally:
-        shutil.rmtree(build, ignore_errors=True)
+        build = generate_c(functions, Path(build_dir), name="mpc_nlp")
+    except RuntimeError as exc:
+        raise UserError(f"codegen='c': {exc}") from None
+    if build.library is None:
+        raise UserError(f"codegen='c': {build.message}")
+    return str(build.library)
