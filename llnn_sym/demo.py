@@ -164,7 +164,7 @@ def run_demo(
             source = str(run_dir)
         else:
             run_dir = resolve_run_dir(model)
-            note["result"] = f"{model} ({run_dir})"
+            note["result"] = model if Path(model) == run_dir else f"{model} ({run_dir})"
             source = model
         rom = load_model(run_dir)
         truth = load_model(f"truth:{TRUTH}")

@@ -65,12 +65,25 @@ class Validation:
 
 
 def validate_paper_case(model: MechanicalSystem, truth: MechanicalSystem, dt: float = 0.01) -> Validation:
-    """Simulate the paper's case (``compare.paper_case``) on both and compute the errors."""
+    """Simulate the paper's case (``compare.paper_case``) on both and compute the errors.
+
+    Raises
+    ------
+    UserError
+        If the model's integration fails (its learned dynamics blow up).
+    """
     from .compare import paper_case, relative_errors
     from .integrate import simulate
 
     case = paper_case(truth.n, dt)
-    rom_traj, true_traj = (simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0)) for s in (model, truth))
+    run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0))  # noqa: E731
+    try:
+        rom_traj = run(model)
+    except RuntimeError as exc:  # cvodes gives up when the learned dynamics blow up
+        raise UserError(f"{model.name}: integrating it on the {case.name} case failed "
+                        f"({str(exc).strip().splitlines()[-1]}); the model is unstable there "
+                        "(trained too briefly?)") from None
+    true_traj = run(truth)
     e_q, e_qdot = relative_errors(rom_traj, true_traj)
     return Validation(case, rom_traj, true_traj, e_q, e_qdot)
 
