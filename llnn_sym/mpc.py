@@ -180,10 +180,13 @@ class MPCSolution:
 
 
 def _vector(value, size: int, name: str) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (size,)) if np.ndim(value) == 0 else np.asarray(value, float)
+    """A number broadcast to (size,), or an array of that shape; a UserError otherwise."""
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0:
+        return np.full(size, float(arr))
     if arr.shape != (size,):
-        raise UserError(f"MPC {name} has shape {np.shape(value)}; expected a number or ({size},)")
-    return np.array(arr, dtype=float)
+        raise UserError(f"MPC {name} has shape {arr.shape}; expected a number or ({size},)")
+    return arr.copy()
 
 
 class MPC:
@@ -283,7 +286,7 @@ class MPC:
                 "hessian_approximation": s.hessian,
             },
         }
-        if s.warm_start != "none":
+        if s.warm_start == "primal-dual":
             opts["ipopt"].update(warm_start_init_point="yes", warm_start_bound_push=1e-6,
                                  warm_start_mult_bound_push=1e-6, mu_init=1e-4)
         if s.codegen == "c":
@@ -294,7 +297,7 @@ class MPC:
             solver = ca.nlpsol("mpc", "ipopt", _compile(ca.nlpsol("mpc", "ipopt", nlp, opts), self._build_dir.name), opts)
         else:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
-        sizes = dict(m=m, N=N, nx=2 * m * (N + 1), ng=nlp["g"].numel(), p=p_sizes)
+        sizes = dict(nx=2 * m * (N + 1), ng=nlp["g"].numel())
         return solver, sizes
 
     @property

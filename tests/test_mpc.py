@@ -194,3 +194,23 @@ def test_cli_prints_the_summary_as_json_last_line_and_plots(tmp_path, capsys):
     assert png.stat().st_size > 10_000
     assert main(["mpc", "truth:five-dof", "--scenario", "snap-through"]) == 2  # one-line UserError
     assert "n = 5" in capsys.readouterr().err
+
+
+def test_mpc_on_a_small_random_rom_runs_the_true_plant_within_bounds():
+    """The network ROM path (MX rebuild, latent lift, decoded cost) end to end; a random
+    model need not reach the target, but the loop must run and respect the bounds."""
+    from llnn_sym.architecture import ModelConfig
+    from llnn_sym.rom import rom_from_arrays
+
+    cfg = ModelConfig(n=2, m=2, encoder_width=8, decoder_width=8, potential_depth=1,
+                      potential_width=8, kinetic_width=8)
+    torch = pytest.importorskip("torch")
+    from training.model import LLNN, weight_arrays
+
+    torch.manual_seed(0)
+    arrays = weight_arrays(LLNN(cfg).double())  # random weights, the training layout
+    rom = rom_from_arrays(cfg, arrays, sym="MX")
+    result, summary = run_scenario(rom, "snap-through", steps=5, horizon=8, model_sym="MX")
+    assert summary["model"] == "rom" and summary["steps"] == 5
+    assert np.all(np.abs(result.u) <= 2.0)
+    assert np.all(np.isfinite(result.y))
