@@ -10,7 +10,8 @@
 4. equilibria of ROM and truth, matched, and the linearization (natural
    frequencies, damping ratios) at the stable wells (``llnn_sym.compare``);
 5. the ``snap-through`` MPC with the ROM as prediction model on the TRUE plant
-   (``llnn_sym.closed_loop``), skipped with the reason if that is not available;
+   (``llnn_sym.closed_loop``, settings :data:`DEMO_MPC_SETTINGS`), skipped with the
+   reason if that is not available;
 6. the HTML report (:func:`llnn_sym.report.write_report`).
 
 It ends with a summary table, writes ``DIR/summary.json`` and prints the report's path.
@@ -37,6 +38,11 @@ SCENARIO = "snap-through"
 #: the short training run when no pretrained model is shipped: the shipped config, a time
 #: budget, and a 10x larger learning rate than its 1e-4 (better after a minute of training)
 SHORT_RUN_OVERRIDES = ("train.lr=1e-3", "train.early_stopping_patience=0")
+#: the demo's snap-through: the scenario's task, bounds and weights with the same 3 s horizon in
+#: 10 intervals of 0.3 s, the ROM in MX and the stage cost as terminal cost, for 20 periods (6 s).
+#: With a paper-size ROM this takes ~20 s; the scenario's defaults (30 x 0.1 s, 100 periods) ~4 min.
+DEMO_MPC_SETTINGS = dict(horizon=10, period=0.3, model_sym="MX", terminal="stage")
+DEMO_MPC_STEPS = 20
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +105,7 @@ def _vec(v, digits: int = 3) -> str:
     return "(" + ", ".join(f"{x:.{digits}f}" for x in np.ravel(v)) + ")"
 
 
-def _snap_through(model, steps: int | None):
+def _snap_through(model, steps: int):
     """(result, summary) of the snap-through scenario, or (None, reason it was skipped)."""
     try:
         from .closed_loop import SCENARIOS, run_scenario
@@ -108,7 +114,7 @@ def _snap_through(model, steps: int | None):
     if SCENARIOS.get(SCENARIO) is None:
         return None, f"llnn_sym.closed_loop has no {SCENARIO!r} scenario"
     try:
-        return run_scenario(model, SCENARIO, progress=True, steps=steps), None
+        return run_scenario(model, SCENARIO, progress=True, steps=steps, **DEMO_MPC_SETTINGS), None
     except (UserError, RuntimeError) as exc:  # RuntimeError: a CasADi / IPOPT failure
         return None, f"the MPC could not run on this model: {str(exc).strip().splitlines()[-1]}"
 
@@ -119,7 +125,7 @@ def run_demo(
     model: str | None = None,
     train_seconds: float = 60.0,
     train_overrides: Sequence[str] = (),
-    mpc_steps: int | None = None,
+    mpc_steps: int = DEMO_MPC_STEPS,
     starts: int = 64,
     resolution: int = 61,
 ) -> DemoResult:
@@ -136,8 +142,8 @@ def run_demo(
         Time budget of that training run.
     train_overrides : sequence of str
         Further ``TABLE.KEY=VALUE`` overrides of the training config.
-    mpc_steps : int, optional
-        Control periods of the snap-through MPC (default the scenario's).
+    mpc_steps : int
+        Control periods of the snap-through MPC (:data:`DEMO_MPC_SETTINGS`).
     starts, resolution : int
         Newton starts of the equilibrium search; energy grid points per axis.
     """
@@ -247,13 +253,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="time budget of that training run (default 60)")
     parser.add_argument("--train-set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                         help="override a key of the training config of that run")
-    parser.add_argument("--mpc-steps", type=int, metavar="K", help="MPC control periods (default: the scenario's)")
+    parser.add_argument("--mpc-steps", type=int, default=DEMO_MPC_STEPS, metavar="K",
+                        help=f"snap-through MPC control periods of 0.3 s (default {DEMO_MPC_STEPS})")
     parser.add_argument("--starts", type=int, default=64, help="Newton starts for the equilibria (default 64)")
     parser.add_argument("--resolution", type=int, default=61, help="energy grid points per axis (default 61)")
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.mpc_steps is not None and args.mpc_steps < 1:
+    if args.mpc_steps < 1:
         raise UserError(f"--mpc-steps must be >= 1, got {args.mpc_steps}")
     tic = time.perf_counter()
     result = run_demo(args.out, model=args.model, train_seconds=args.train_seconds,

@@ -267,7 +267,7 @@ table.kv th{background:none;font-weight:500;color:#5a6478}
 .skip{color:#9a6700}
 img{max-width:100%;border:1px solid #e6e9ef;border-radius:6px;margin:6px 0}
 .row{display:flex;flex-wrap:wrap;gap:16px;align-items:flex-start}
-#steps td{white-space:normal;text-align:left}
+#steps td:last-child,#steps th:last-child{white-space:normal;text-align:left}
 footer{color:#7a8396;font-size:12px;text-align:center;margin-top:28px}
 code{background:#eef2f7;padding:1px 5px;border-radius:4px;font-size:12.5px}
 """
