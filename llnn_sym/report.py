@@ -262,7 +262,7 @@ table.kv th{background:none;font-weight:500;color:#5a6478}
 .kvgrid{display:grid;grid-template-columns:repeat(auto-fill,minmax(250px,1fr));gap:8px 28px;font-size:14px}
 .kvgrid div{display:flex;justify-content:space-between;border-bottom:1px solid #e6e9ef;padding:3px 0}
 .kvgrid span{color:#5a6478}
-.figs{display:flex;flex-wrap:wrap;gap:18px}.figs div{flex:1 1 420px}
+.figs{display:flex;flex-wrap:wrap;gap:18px}.figs div{flex:1 1 420px}.figs.wide div{flex-basis:100%}
 .good{color:#1a7f37;font-weight:600}.fair{color:#9a6700;font-weight:600}.bad{color:#c62828;font-weight:600}
 .skip{color:#9a6700}
 img{max-width:100%;border:1px solid #e6e9ef;border-radius:6px;margin:6px 0}
@@ -383,7 +383,8 @@ def _energy_section(grids, figures: dict) -> str:
     note = ("Learned energies in physical coordinates, V(z(q)) and T(z(0), J<sub>enc</sub>(0) q̇), against the "
             "true ones (top rows: truth, bottom rows: ROM; other coordinates zero). The learned V is shifted to "
             "agree with the true V at q = 0. The table gives RMS(learned − true) / RMS(true − mean).")
-    imgs = '<div class="figs">' + "".join(f'<div><h3>{label}</h3><img src="{src}" alt="{label}"></div>'
+    layout = "figs" if len(grids) == 1 else "figs wide"  # several slices: one figure per row
+    imgs = f'<div class="{layout}">' + "".join(f'<div><h3>{label}</h3><img src="{src}" alt="{label}"></div>'
                                           for label, src in figures.items()) + "</div>"
     return (f'<section id="energies"><h2>Energies, learned vs true</h2><p class="note">{note}</p>'
             f'{_table(["slice", "V rel. RMS", "T rel. RMS"], rows)}{imgs}</section>')
