@@ -158,7 +158,7 @@ def main() -> None:
     cfg, net = trained_model(args.run) if args.run else random_model(args.seed)
     rom = rom_from_arrays(cfg, weight_arrays(net), sym="MX", name="rom")
     base = dataclasses.replace(get_scenario("snap-through").settings, horizon=args.horizon, cost="latent",
-                               Q=10.0, hessian="limited-memory", max_iter=500, model_sym="MX")
+                               Q=10.0, hessian="limited-memory", max_iter=500)
     callback = TorchStep("torch_step", torch_step(net, base.period), 2 * cfg.m, cfg.n)
     x, u = np.array(rom.lift([0.1, -0.2], [0.3, 0.1])).ravel(), np.array([0.5, -1.0])
     same = np.array(discretize(rom, base.period)(x, u)).ravel()

@@ -94,9 +94,10 @@ class MPCSettings:
     hessian : {"exact", "limited-memory"}
     codegen : {"none", "c"}
         ``"c"``: solve from gcc-compiled generated C of the NLP functions.
-    model_sym : {"SX", "MX"}
-        Symbol type the model is rebuilt in for the prediction: SX (scalar
-        code, fastest to evaluate) or MX (matrix operations, smaller graphs).
+    model_sym : {None, "SX", "MX"}
+        Symbol type the model is rebuilt in for the prediction; None keeps the
+        model's own (SX for the true systems, MX for network ROMs, whose SX
+        graphs and their Hessians grow too large).
     expand : bool
         Expand the whole NLP into one SX graph: fastest for small models such
         as the true systems, too large for neural-network ROMs. By default the
@@ -125,7 +126,7 @@ class MPCSettings:
     x_max: object = None
     hessian: str = "exact"
     codegen: str = "none"
-    model_sym: str = "SX"
+    model_sym: str | None = None
     expand: bool = False
     warm_start: str = "primal-dual"
     max_iter: int = 100
@@ -138,8 +139,8 @@ class MPCSettings:
                               ("warm_start", WARM_STARTS)):
             if getattr(self, name) not in allowed:
                 raise UserError(f"MPC {name} = {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
-        if self.model_sym not in ("SX", "MX"):
-            raise UserError(f"MPC model_sym = {self.model_sym!r}; expected SX or MX")
+        if self.model_sym not in (None, "SX", "MX"):
+            raise UserError(f"MPC model_sym = {self.model_sym!r}; expected None, SX or MX")
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
             raise UserError(f"MPC horizon must be a positive integer, got {self.horizon!r}")
         if not self.period > 0:
@@ -222,7 +223,7 @@ class MPC:
         self.settings = settings
         self.B = actuation_matrix(model, input_matrix)
         self.n_u = self.B.shape[1]
-        self._predict = model.with_sym(settings.model_sym)
+        self._predict = model if settings.model_sym is None else model.with_sym(settings.model_sym)
         self.discrete = discrete if discrete is not None else discretize(
             self._predict, settings.period, settings.scheme, settings.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u

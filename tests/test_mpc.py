@@ -210,7 +210,7 @@ def test_mpc_on_a_small_random_rom_runs_the_true_plant_within_bounds():
     torch.manual_seed(0)
     arrays = weight_arrays(LLNN(cfg).double())  # random weights, the training layout
     rom = rom_from_arrays(cfg, arrays, sym="MX")
-    result, summary = run_scenario(rom, "snap-through", steps=5, horizon=8, model_sym="MX")
+    result, summary = run_scenario(rom, "snap-through", steps=5, horizon=8)  # MX kept
     assert summary["model"] == "rom" and summary["steps"] == 5
     assert np.all(np.abs(result.u) <= 2.0)
     assert np.all(np.isfinite(result.y))
