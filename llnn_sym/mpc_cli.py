@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
 from .errors import UserError
@@ -29,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fallback", choices=FALLBACKS, default="hold",
                         help="input after a failed solve (default: hold the last one)")
     parser.add_argument("--show-solver", action="store_true", help="show IPOPT's output")
-    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (shown on stderr when it is a terminal)")
     parser.add_argument("--json", action="store_true", help="print the summary as JSON (last line)")
     parser.add_argument("--plot", metavar="FILE.png", help="save positions, inputs and solve times")
 
@@ -51,7 +53,7 @@ def main(args) -> int:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
     model = load_model(args.spec)
     result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,
-                                   progress=args.progress, **_overrides(args))
+                                   progress=sys.stderr.isatty() and not args.no_progress, **_overrides(args))
     summary["spec"] = args.spec
     if args.plot:
         plot_closed_loop(result, args.scenario, args.plot)
