@@ -29,7 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .compare import Case, paper_case, relative_errors
 from .errors import UserError
+from .integrate import Trajectory, simulate
 from .mechanics import MechanicalSystem
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
@@ -50,16 +52,16 @@ class Validation:
 
     Attributes
     ----------
-    case : llnn_sym.compare.Case
+    case : Case
     rom, truth : Trajectory
         On the case's grid, physical outputs ``y`` (N, 2n).
     e_q, e_qdot : (n,) ndarray
         Algorithm 2, step 20.
     """
 
-    case: object
-    rom: object
-    truth: object
+    case: Case
+    rom: Trajectory
+    truth: Trajectory
     e_q: np.ndarray
     e_qdot: np.ndarray
 
@@ -72,9 +74,6 @@ def validate_paper_case(model: MechanicalSystem, truth: MechanicalSystem, dt: fl
     UserError
         If the model's integration fails (its learned dynamics blow up).
     """
-    from .compare import paper_case, relative_errors
-    from .integrate import simulate
-
     case = paper_case(truth.n, dt)
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0))  # noqa: E731
     try:
@@ -221,6 +220,9 @@ def _mpc_figure(mpc, out: Path, base: Path | None) -> tuple[dict | None, str | N
         from .mpc_cli import plot_closed_loop
 
         result, summary = mpc
+        if "scenario" not in summary:
+            raise UserError("mpc: the summary names no scenario; pass the (result, summary) pair that "
+                            "llnn_sym.closed_loop.run_scenario returns")
         plot_closed_loop(result, summary["scenario"], str(target))
         return summary, target.name
     summary = read_mpc_summary(mpc)

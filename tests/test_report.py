@@ -114,6 +114,13 @@ def test_mpc_file_errors_name_the_file(tmp_path):
         read_mpc_summary(bad)
 
 
+def test_an_mpc_pair_without_a_scenario_is_refused(tmp_path, snap_through):
+    result, summary = snap_through
+    with pytest.raises(UserError, match="names no scenario"):
+        write_report("truth:two-dof", tmp_path, mpc=(result, {k: v for k, v in summary.items() if k != "scenario"}),
+                     **FAST)
+
+
 def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert main(["report", str(run), "--out", str(tmp_path), "--truth", "five-dof"]) == 2
     assert "--truth five-dof has n = 5, the model has n = 2" in capsys.readouterr().err
