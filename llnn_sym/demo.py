@@ -28,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .compare import compare, energy_grids
 from .errors import UserError
-from .report import PAPER_ERRORS, Step
+from .report import PAPER_ERRORS, Step, validate_paper_case, write_report
+from .specs import load_model, pretrained_names, resolve_run_dir
 
 DEFAULT_MODEL = "pretrained:two-dof"
 DEFAULT_OUT = Path("demo-output")
@@ -147,10 +149,6 @@ def run_demo(
     starts, resolution : int
         Newton starts of the equilibrium search; energy grid points per axis.
     """
-    from .compare import compare, energy_grids
-    from .report import validate_paper_case, write_report
-    from .specs import load_model, pretrained_names, resolve_run_dir
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pipe = _Pipeline(6)

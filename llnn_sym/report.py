@@ -29,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .compare import Case, paper_case, relative_errors
+from . import __version__
+from .compare import Case, compare, energy_grids, paper_case, plot_energy_contours, relative_errors
 from .errors import UserError
 from .integrate import Trajectory, simulate
 from .mechanics import MechanicalSystem
+from .specs import load_model, resolve_run_dir
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
 PAPER_ERRORS = {
@@ -455,8 +457,6 @@ def _source_info(spec) -> dict:
     """What the run folder or ROM folder says about the model (config and training metrics)."""
     if not isinstance(spec, (str, Path)) or str(spec).startswith("truth:"):
         return {}
-    from .specs import resolve_run_dir
-
     info = {}
     path = Path(spec)
     if (path / "rom.json").is_file():
@@ -524,9 +524,6 @@ def write_report(
     starts, resolution : int
         Newton starts for the equilibria and grid points per axis of the energy contours.
     """
-    from .compare import compare, energy_grids, plot_energy_contours
-    from .specs import load_model
-
     model = load_model(spec_or_system) if isinstance(spec_or_system, (str, Path)) else spec_or_system
     truth_name = truth or TRUTH_FOR_N.get(model.n)
     if truth_name is None:
@@ -555,8 +552,6 @@ def write_report(
         energy_figs[label] = f"energy_{which}.png"
     mpc_summary, mpc_fig = _mpc_figure(mpc, out, Path(mpc).parent if isinstance(mpc, (str, Path)) else None)
     mpc_html, mpc_card = _mpc_section(mpc_summary, mpc_skipped, mpc_fig)
-
-    from . import __version__
 
     if isinstance(spec_or_system, (str, Path)):
         source = spec_or_system
