@@ -15,7 +15,8 @@ controller pushes. The terminal cost is the stage cost (``"stage"``), nothing
 model linearized at the target (``"lqr"``, python-control ``dare``), which makes a
 short horizon behave like an infinite one near the target.
 
-IPOPT solves it with exact Hessians (or L-BFGS, ``hessian="limited-memory"``),
+IPOPT solves it with exact Hessians (or Gauss-Newton, ``hessian="gauss-newton"``, or
+L-BFGS, ``hessian="limited-memory"``),
 warm-started from the previous solution shifted by one period (primal and dual).
 ``codegen="c"`` generates C for all NLP functions, compiles it with gcc and loads
 the shared library, so the same problem runs from compiled code.
@@ -39,7 +40,7 @@ from .mechanics import MechanicalSystem
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 COST_SPACES = ("physical", "latent")
 TERMINAL_COSTS = ("lqr", "stage", "none")
-HESSIANS = ("exact", "limited-memory")
+HESSIANS = ("exact", "gauss-newton", "limited-memory")
 CODEGEN = ("none", "c")
 WARM_STARTS = ("primal-dual", "primal", "none")
 #: the functions IPOPT calls (besides the oracle ``nlp``), generated as C by ``codegen="c"``
@@ -91,7 +92,10 @@ class MPCSettings:
         Bounds on the decoded physical state, as constraints; None for none.
     x_min, x_max : None, float or (2m,) array_like
         Bounds on the model state, as variable bounds; None for none.
-    hessian : {"exact", "limited-memory"}
+    hessian : {"exact", "gauss-newton", "limited-memory"}
+        Exact Hessian of the Lagrangian; its Gauss-Newton part 2 J_r^T J_r of the
+        least-squares cost (no second derivatives of the model: much cheaper per
+        iteration for a network ROM); or IPOPT's L-BFGS.
     codegen : {"none", "c"}
         ``"c"``: solve from gcc-compiled generated C of the NLP functions.
     model_sym : {None, "SX", "MX"}
@@ -250,7 +254,7 @@ class MPC:
         p, i = {}, 0
         for name, size in p_sizes.items():
             p[name], i = P_all[i:i + size], i + size
-        P_term = ca.reshape(p["P"], 2 * m, 2 * m)
+        P_root = ca.reshape(p["P"], 2 * m, 2 * m)  # S with S^T S = P
 
         F = self.discrete.map(N)
         x_next = F(X[:, :-1], ca.mtimes(ca.DM(self.B), U))
@@ -259,13 +263,15 @@ class MPC:
         else:
             E = X - ca.repmat(p["x_ref"], 1, N + 1)
         dU = U - ca.repmat(p["u_ref"], 1, N)
-        Qd, Rd = ca.DM(self._Q), ca.DM(self._R)
-        J = ca.sum2(ca.mtimes(Qd.T, E[:, :N] ** 2)) + ca.sum2(ca.mtimes(Rd.T, dU ** 2))
+        # the cost as a sum of squares |r|^2 (its Gauss-Newton Hessian is 2 J_r^T J_r)
+        Qs, Rs = ca.DM(np.sqrt(self._Q)), ca.DM(np.sqrt(self._R))
+        r = [ca.vec(ca.repmat(Qs, 1, N) * E[:, :N]), ca.vec(ca.repmat(Rs, 1, N) * dU)]
         if s.terminal == "stage":
-            J += ca.mtimes(Qd.T, E[:, N] ** 2)
+            r.append(Qs * E[:, N])
         elif s.terminal == "lqr":
-            eN = X[:, N] - p["x_ref"]
-            J += ca.mtimes(eN.T, ca.mtimes(P_term, eN))
+            r.append(ca.mtimes(P_root, X[:, N] - p["x_ref"]))  # |S e|^2 = e^T P e
+        r = ca.vertcat(*r)
+        J = ca.sumsqr(r)
 
         g = [X[:, 0] - p["x0"], ca.vec(x_next - X[:, 1:])]
         self._y_bounds = None
@@ -284,9 +290,11 @@ class MPC:
                 "sb": "yes",
                 "max_iter": s.max_iter,
                 "tol": s.tol,
-                "hessian_approximation": s.hessian,
+                "hessian_approximation": "limited-memory" if s.hessian == "limited-memory" else "exact",
             },
         }
+        if s.hessian == "gauss-newton":
+            opts["hess_lag"] = _gauss_newton_hessian(w, P_all, r, nlp["g"].numel())
         if s.warm_start == "primal-dual":
             opts["ipopt"].update(warm_start_init_point="yes", warm_start_bound_push=1e-6,
                                  warm_start_mult_bound_push=1e-6, mu_init=1e-4)
@@ -343,8 +351,11 @@ class MPC:
     # ------------------------------------------------------------------ solve
     def _parameters(self, x0: np.ndarray) -> np.ndarray:
         t = self._target
-        P = self.terminal_weight if self.terminal_weight is not None else np.zeros((x0.size, x0.size))
-        return np.concatenate([x0, t["y_ref"], t["x_ref"], t["u_ref"], P.ravel(order="F")])
+        S = np.zeros((x0.size, x0.size))
+        if self.terminal_weight is not None:  # a square root S^T S = P of the PSD Riccati solution
+            w, V = np.linalg.eigh(0.5 * (self.terminal_weight + self.terminal_weight.T))
+            S = np.sqrt(np.clip(w, 0, None))[:, None] * V.T
+        return np.concatenate([x0, t["y_ref"], t["x_ref"], t["u_ref"], S.ravel(order="F")])
 
     def _cold_guess(self, x0: np.ndarray) -> dict:
         N = self.settings.horizon
@@ -408,6 +419,20 @@ class MPC:
             guess["lam_x0"] = np.array(out["lam_x"], float).ravel()
             guess["lam_g0"] = np.array(out["lam_g"], float).ravel()
         return guess
+
+
+def _gauss_newton_hessian(w: ca.MX, p: ca.MX, r: ca.MX, ng: int) -> ca.Function:
+    """IPOPT's ``hess_lag`` for f = |r(w)|^2: lam_f 2 J_r^T J_r (upper triangle).
+
+    The constraints' curvature (lam_g^T d2g) is dropped, so no second derivative
+    of the model is ever evaluated; exact for a linear model, close to exact near
+    a tracking optimum with small residuals.
+    """
+    lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
+    Jr = ca.jacobian(r, w)
+    H = 2 * lam_f * ca.mtimes(Jr.T, Jr)
+    return ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [ca.triu(H)],
+                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
 
 def _compile(solver: ca.Function, build_dir: str) -> str:

@@ -103,7 +103,8 @@ def test_compiled_nlp_limited_memory_and_warm_start_agree_with_the_default():
     ref = MPC(plant, s, [-1.0, -1.0]).solve(x0)
     assert ref.success
     for opts, tol in ((dict(codegen="c"), 1e-6), (dict(expand=True), 1e-6),
-                      (dict(hessian="limited-memory", max_iter=500), 2e-3)):
+                      (dict(hessian="limited-memory", max_iter=500), 2e-3),
+                      (dict(hessian="gauss-newton"), 1e-3), (dict(hessian="gauss-newton", codegen="c"), 1e-3)):
         other = MPC(plant, MPCSettings(**{**SNAP, "horizon": 8, **opts}), [-1.0, -1.0]).solve(x0)
         assert other.success, opts
         np.testing.assert_allclose(other.U, ref.U, atol=tol, err_msg=str(opts))
