@@ -41,9 +41,10 @@ SCENARIO = "snap-through"
 #: budget, and a 10x larger learning rate than its 1e-4 (better after a minute of training)
 SHORT_RUN_OVERRIDES = ("train.lr=1e-3", "train.early_stopping_patience=0")
 #: the demo's snap-through: the scenario's task, bounds and weights with the same 3 s horizon in
-#: 10 intervals of 0.3 s, the ROM in MX and the stage cost as terminal cost, for 20 periods (6 s).
-#: With a paper-size ROM this takes ~20 s; the scenario's defaults (30 x 0.1 s, 100 periods) ~4 min.
-DEMO_MPC_SETTINGS = dict(horizon=10, period=0.3, model_sym="MX", terminal="stage")
+#: 10 intervals of 0.3 s, the ROM in MX, Gauss-Newton Hessians and the stage cost as terminal
+#: cost, for 20 periods (6 s). With a paper-size ROM this takes ~15 s (exact Hessians: ~20 s;
+#: the scenario's defaults, 30 x 0.1 s and 100 periods: ~4 min).
+DEMO_MPC_SETTINGS = dict(horizon=10, period=0.3, model_sym="MX", hessian="gauss-newton", terminal="stage")
 DEMO_MPC_STEPS = 20
 
 
