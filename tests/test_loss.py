@@ -8,7 +8,7 @@ from training.loss import (LossScales, decode_state, latent_input, latent_kinema
                            latent_mass, loss_terms, physical_force, physical_force_literal)
 from training.model import ACTIVATIONS, LLNN
 
-torch.set_default_dtype(torch.float64)
+F64 = torch.float64
 
 
 def tiny(kinetic, activation="gelu", n=3, m=2, seed=0):
@@ -16,7 +16,7 @@ def tiny(kinetic, activation="gelu", n=3, m=2, seed=0):
     cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, encoder_width=8,
                       decoder_width=8, potential_depth=2, potential_width=8, kinetic_width=8)
     model = LLNN(cfg).double()
-    model.set_normalization(torch.linspace(-0.3, 0.2, n), torch.linspace(0.7, 2.0, n), 2.5)
+    model.set_normalization(torch.linspace(-0.3, 0.2, n, dtype=F64), torch.linspace(0.7, 2.0, n, dtype=F64), 2.5)
     with torch.no_grad():  # alpha, beta away from their initial values, distinct
         model.alpha_raw.fill_(0.3)
         model.beta_raw.fill_(-0.8)
@@ -25,7 +25,7 @@ def tiny(kinetic, activation="gelu", n=3, m=2, seed=0):
 
 def batch(n, B=6, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return [torch.randn(B, n, generator=g) for _ in range(4)]
+    return [torch.randn(B, n, generator=g, dtype=F64) for _ in range(4)]
 
 
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
@@ -39,7 +39,7 @@ def test_fast_path_equals_literal_algorithm_1(kinetic, activation):
     torch.testing.assert_close(f_fast, f_lit, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(qh_fast, qh_lit, rtol=1e-12, atol=1e-12)
     # and the parameter gradients of the loss (what training uses)
-    scales = LossScales(torch.tensor([1.0, 2.0, 0.5]), 1.7)
+    scales = LossScales(torch.tensor([1.0, 2.0, 0.5], dtype=F64), 1.7)
     params = list(model.parameters())
     g = [torch.autograd.grad(loss_terms(model, q, qd, qdd, f, 0.3, scales, literal=lit).total,
                              params, allow_unused=True, materialize_grads=True)  # V's last bias
@@ -62,7 +62,7 @@ def test_latent_kinematics_match_finite_differences_along_a_curve(kinetic):
 
 def test_mass_matrix_W_is_symmetric_positive_definite():
     model = tiny("structured", m=4, n=5)
-    z = 3.0 * torch.randn(200, 4)
+    z = 3.0 * torch.randn(200, 4, dtype=F64)
     W = model.W(z)
     torch.testing.assert_close(W, W.transpose(-1, -2))
     eig = torch.linalg.eigvalsh(W)
@@ -72,21 +72,21 @@ def test_mass_matrix_W_is_symmetric_positive_definite():
 @pytest.mark.parametrize("kinetic", ["structured", "mlp"])
 def test_latent_mass_and_decoder_maps_match_torch_func(kinetic):
     model = tiny(kinetic)
-    z, zd = torch.randn(2, 4, 2)
+    z, zd = torch.randn(2, 4, 2, dtype=F64)
     H_ref = torch.stack([torch.func.hessian(lambda v: model.T(z[b], v))(zd[b]) for b in range(4)])
     torch.testing.assert_close(latent_mass(model, z, zd), H_ref, rtol=1e-12, atol=1e-12)
     J = torch.stack([torch.func.jacrev(model.decode)(z[b]) for b in range(4)])
     q, qd = decode_state(model, z, zd)
     torch.testing.assert_close(q, model.decode(z))
     torch.testing.assert_close(qd, torch.einsum("bij,bj->bi", J, zd))
-    f = torch.randn(4, 3)
+    f = torch.randn(4, 3, dtype=F64)
     torch.testing.assert_close(latent_input(model, z, f), torch.einsum("bij,bi->bj", J, f))
 
 
 def test_loss_terms_are_the_normalized_eq_17():
     model = tiny("structured")
     q, qd, qdd, f = batch(3)
-    scales = LossScales(torch.tensor([1.0, 2.0, 0.5]), 1.7)
+    scales = LossScales(torch.tensor([1.0, 2.0, 0.5], dtype=F64), 1.7)
     t = loss_terms(model, q, qd, qdd, f, 0.3, scales)
     q_hat, f_q = physical_force_literal(model, q, qd, qdd)
     recon = np.mean(((q_hat - q) / scales.q_scale).detach().numpy() ** 2)

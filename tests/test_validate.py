@@ -54,8 +54,13 @@ def test_truth_simulation_matches_the_rk4_dataset():
 
 @pytest.mark.parametrize("kinetic", ["structured", "mlp"])
 def test_latent_ode_conserves_energy_without_damping_and_force(kinetic):
-    torch.manual_seed(2)
-    model = LLNN(ModelConfig(n=2, m=2, kinetic=kinetic, activation="softplus", **SMALL)).double()
+    default = torch.get_default_dtype()  # the same random weights whatever the default dtype
+    torch.set_default_dtype(torch.float32)
+    try:
+        torch.manual_seed(2)
+        model = LLNN(ModelConfig(n=2, m=2, kinetic=kinetic, activation="softplus", **SMALL)).double()
+    finally:
+        torch.set_default_dtype(default)
     with torch.no_grad():  # alpha = beta = softplus(-40) ~ 4e-18
         model.alpha_raw.fill_(-40.0)
         model.beta_raw.fill_(-40.0)
