@@ -7,8 +7,8 @@ hand that to the same MPC. Both run the snap-through scenario in closed loop on
 the true two-dof plant, in the same process, with identical MPC settings
 (latent tracking, LQR terminal cost, L-BFGS Hessian: the Callback has no second
 derivatives), and the median solve time per MPC step is compared. The CasADi
-ROM is also timed with exact Hessians and with the gcc-compiled NLP, which the
-Callback cannot offer.
+ROM is also timed with exact and Gauss-Newton Hessians and with the gcc-compiled
+NLP, which the Callback cannot offer.
 
 Without ``--run`` the ROM is a random ``training.model.LLNN`` of the paper's
 two-dof size (Table 2), rebuilt by ``llnn_sym.rom.rom_from_arrays``: solve
@@ -150,7 +150,8 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=30)
     ap.add_argument("--run", help="a trained two-dof run folder instead of a random model")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--no-extras", action="store_true", help="skip the exact-Hessian and compiled variants")
+    ap.add_argument("--no-extras", action="store_true",
+                    help="skip the exact / Gauss-Newton Hessian and compiled variants")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -170,6 +171,9 @@ def main() -> None:
         *([] if args.no_extras else [
             ("casadi-rom, exact Hessian", dataclasses.replace(base, hessian="exact"), None),
             ("casadi-rom, exact Hessian, compiled C", dataclasses.replace(base, hessian="exact", codegen="c"), None),
+            ("casadi-rom, Gauss-Newton", dataclasses.replace(base, hessian="gauss-newton"), None),
+            ("casadi-rom, Gauss-Newton, compiled C", dataclasses.replace(base, hessian="gauss-newton", codegen="c"),
+             None),
         ]),
     ], desc="variants", unit="variant"):
         rows.append(time_variant(label, rom, settings, args.steps, discrete))
