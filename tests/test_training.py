@@ -15,7 +15,9 @@ from training.config import DataConfig, RunConfig, TrainConfig, load_config, par
 from training.datasets import Dataset, generate
 from training.loss import physical_force
 from training.model import LLNN, _inv_softplus, weight_arrays
-from training.trainer import TrainingDiverged, train
+from training.rollout import rollout_error
+from training.trainer import TrainingDiverged, cosine_rate, train
+from training.validate import Case, relative_errors, simulate_model
 
 TINY_MODEL = dict(n=2, m=2, encoder_width=8, decoder_width=8, potential_depth=1,
                   potential_width=16, kinetic_width=8)
@@ -71,6 +73,44 @@ def test_resume_after_interruption_continues_bitwise(tmp_path, two_dof_data):
     wa, wb = (load_file(str(p / "model.safetensors")) for p in (tmp_path / "a", tmp_path / "b"))
     for k in wa:
         np.testing.assert_array_equal(wa[k], wb[k])
+
+
+def test_cosine_schedule_decays_from_lr_to_min_lr_and_resumes_bitwise(tmp_path, two_dof_data):
+    cfg = tiny_config(epochs=5, scheduler="cosine", lr=1e-2, damping_lr=4e-2, min_lr=1e-4,
+                      early_stopping_patience=0)
+    straight = train(cfg, tmp_path / "a", two_dof_data, progress=False)
+    k = np.arange(5)  # history's lr: the rate of that epoch; the damping group's is 4x
+    expected = 1e-4 + (1e-2 - 1e-4) * 0.5 * (1 + np.cos(np.pi * k / 4))
+    np.testing.assert_allclose([row["lr"] for row in straight.history], expected, rtol=1e-12)
+    assert cosine_rate(4e-2, 1e-4, 5, 5) == pytest.approx(1e-4)
+    assert cosine_rate(4e-2, 1e-4, 3, 5) == pytest.approx(0.5 * (4e-2 + 1e-4))
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, tmp_path / "b", two_dof_data, progress=False, callback=_interrupt_at(3))
+    resumed = train(cfg, tmp_path / "b", two_dof_data, progress=False, resume=True)
+    assert [r["val_loss"] for r in resumed.history] == [r["val_loss"] for r in straight.history]
+    with pytest.raises(ConfigError, match="train.scheduler = 'step'"):
+        TrainConfig(scheduler="step")
+
+
+def test_rollout_error_is_algorithm_2_on_the_series_and_selects_the_saved_weights(tmp_path, two_dof_data):
+    cfg = tiny_config(epochs=4, rollout_seconds=0.5, rollout_every=2)
+    result = train(cfg, tmp_path, two_dof_data, progress=False)
+    rolled = {r["epoch"]: r["val_rollout"] for r in result.history if r["val_rollout"] is not None}
+    assert list(rolled) == [2, 4]
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["best_epoch"] == min(rolled, key=rolled.get)
+    assert metrics["selected_on"] == "val_rollout (0.5 s)"
+    _, val = two_dof_data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
+    model, _ = rf.load_model(tmp_path)
+    errors = []  # independently: DOP853 per series, the force as the series' sine
+    for s in range(val.series):
+        amplitude, omega = val.forcing_amplitude[s], val.forcing_omega[s]
+        case = Case(lambda t, a=amplitude, w=omega: a * np.sin(w * t), val.q[s, 0], val.qdot[s, 0],
+                    t_end=0.5, dt=float(val.t[0, 1] - val.t[0, 0]))
+        q, qd = simulate_model(model, case)
+        errors += [relative_errors(val.q[s, :51], q), relative_errors(val.qdot[s, :51], qd)]
+    assert rollout_error(model, val, 0.5) == pytest.approx(np.mean(errors), rel=1e-3)
+    assert rollout_error(model, val, 0.5) == pytest.approx(metrics["best_val_rollout"], rel=1e-9)
 
 
 def test_same_seed_same_result_other_seed_other_result(tmp_path, two_dof_data):

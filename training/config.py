@@ -19,6 +19,7 @@ from llnn_sym.architecture import ModelConfig
 from llnn_sym.errors import ConfigError
 
 DTYPES = ("float32", "float64")
+SCHEDULERS = ("plateau", "cosine")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,10 +63,22 @@ class TrainConfig:
     dtype : {"float32", "float64"}
     seed : int
         Seeds torch (initialization, shuffling) and numpy.
+    scheduler : {"plateau", "cosine"}
+        ``plateau``: ReduceLROnPlateau on the validation loss (``scheduler_factor``,
+        ``scheduler_patience``, down to ``min_lr``). ``cosine``: a fixed cosine decay of
+        both rates from ``lr`` (``damping_lr``) at epoch 1 to ``min_lr`` at ``epochs``,
+        independent of the (noisy) validation loss; ``scheduler_factor`` and
+        ``scheduler_patience`` are then unused.
     scheduler_factor, scheduler_patience, min_lr :
-        ReduceLROnPlateau on the validation loss.
+        ReduceLROnPlateau on the validation loss; ``min_lr`` is also cosine's final rate.
     early_stopping_patience : int
-        Stop after this many epochs without a better validation loss (0: never).
+        Stop after this many epochs without a better validation score (0: never).
+    rollout_seconds, rollout_every :
+        Model selection. 0 (default): the saved weights are those of the lowest
+        validation loss. > 0: every ``rollout_every`` epochs the model is simulated
+        (Algorithm 2's latent ODE, RK4 on the data's grid) from the start of every
+        validation series for this many seconds, and the weights of the lowest mean
+        relative q/qdot error are saved (:func:`training.rollout.rollout_error`).
     time_budget_s : float
         Stop after this much training wall time, summed over resumed segments (0: none).
     checkpoint_every : int
@@ -87,10 +100,13 @@ class TrainConfig:
     epochs: int = 1000
     dtype: str = "float32"
     seed: int = 0
+    scheduler: str = "plateau"
     scheduler_factor: float = 0.5
     scheduler_patience: int = 10
     min_lr: float = 1e-6
     early_stopping_patience: int = 50
+    rollout_seconds: float = 0.0
+    rollout_every: int = 5
     time_budget_s: float = 0.0
     checkpoint_every: int = 10
     normalize: bool = True
@@ -103,12 +119,17 @@ class TrainConfig:
         _check_range(self, "train", "damping_lr", 0.0, math.inf)
         _check_range(self, "train", "scheduler_factor", 0.0, 1.0, open_=True)
         _check_range(self, "train", "time_budget_s", 0.0, math.inf)
-        for key in ("batch_size", "epochs", "checkpoint_every"):
+        _check_range(self, "train", "rollout_seconds", 0.0, math.inf)
+        for key in ("batch_size", "epochs", "checkpoint_every", "rollout_every"):
             _check_positive_int(self, "train", key)
         for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads"):
             _check_int(self, "train", key, 0)
         if self.dtype not in DTYPES:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
+        if self.scheduler not in SCHEDULERS:
+            raise ConfigError(
+                f"train.scheduler = {self.scheduler!r}; expected one of {', '.join(SCHEDULERS)}"
+            )
 
 
 _TOML_NAMES = {"lambda_": "lambda"}  # field -> TOML key, where Python reserves the key

@@ -3,7 +3,10 @@
 :func:`train` seeds torch and numpy, splits the dataset by series, fits the
 model's normalization to the training series, and runs Adam on the loss of
 eq. 17 (:func:`training.loss.loss_terms`) with ReduceLROnPlateau on the
-validation loss, early stopping and a time budget. Every
+validation loss or a fixed cosine decay (``train.scheduler``), early stopping
+and a time budget. The saved weights are those of the best validation loss or,
+with ``train.rollout_seconds``, of the best rollout error on the validation
+series (:func:`training.rollout.rollout_error`). Every
 ``train.checkpoint_every`` epochs it writes the resume file, the best weights so
 far, history.csv and metrics.json, so an interrupted run resumes
 (``resume=True``) losing at most one checkpoint interval; the continuation is the
@@ -30,6 +33,7 @@ from .config import RunConfig
 from .datasets import Dataset, generate
 from .loss import LossScales, loss_terms
 from .model import LLNN, load_weight_arrays, weight_arrays
+from .rollout import rollout_error
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -232,6 +236,9 @@ def train(
                 break
             t0 = time.perf_counter()
             epoch = state["epoch"] + 1
+            if tc.scheduler == "cosine":
+                for group, base in zip(optimizer.param_groups, (tc.lr, tc.damping_lr or tc.lr)):
+                    group["lr"] = cosine_rate(base, tc.min_lr, epoch, tc.epochs)
             perm = torch.randperm(N, generator=shuffle)
             sums = np.zeros(3)
             for i in range(0, N, tc.batch_size):
@@ -254,15 +261,21 @@ def train(
                     f"the validation loss became {val[0]} in epoch {epoch}; the last good "
                     f"checkpoint (epoch {_last_checkpoint(state, tc)}) is kept in {run_dir}"
                 )
-            scheduler.step(val[0])
+            if tc.scheduler == "plateau":
+                scheduler.step(val[0])
             state["elapsed"] += time.perf_counter() - t0
             state["epoch"] = epoch
-            if val[0] < state["best_val"]:
-                state.update(best_val=val[0], best_epoch=epoch, best_weights=weight_arrays(model))
             row = dict(epoch=epoch, train_loss=sums[0], train_recon=sums[1], train_force=sums[2],
                        val_loss=val[0], val_recon=val[1], val_force=val[2],
                        lr=optimizer.param_groups[0]["lr"], alpha=model.alpha.item(),
                        beta=model.beta.item(), elapsed_s=state["elapsed"])
+            score = val[0]
+            if tc.rollout_seconds:
+                rolled = epoch % tc.rollout_every == 0
+                score = rollout_error(model, val_ds, tc.rollout_seconds) if rolled else math.inf
+                row["val_rollout"] = score if rolled else None
+            if score < state["best_val"]:
+                state.update(best_val=score, best_epoch=epoch, best_weights=weight_arrays(model))
             state["history"].append(row)
             bar.update(1)
             bar.set_postfix(train=f"{sums[0]:.3g}", val=f"{val[0]:.3g}", lr=f"{row['lr']:.2g}",
@@ -281,6 +294,15 @@ def train(
     return TrainResult(best, metrics, state["history"], run_dir)
 
 
+def cosine_rate(lr: float, min_lr: float, epoch: int, epochs: int) -> float:
+    """The rate of 1-based ``epoch`` of ``epochs``: lr at the first, min_lr at the last epoch.
+
+    Stateless, so a resumed run with more ``epochs`` stretches the rest of the decay.
+    """
+    x = (epoch - 1) / max(epochs - 1, 1)
+    return min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * min(x, 1.0)))
+
+
 def _last_checkpoint(state, tc) -> int:
     return (state["epoch"] // tc.checkpoint_every) * tc.checkpoint_every
 
@@ -290,10 +312,14 @@ def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason) -> dict:
     last = hist[-1] if hist else {}
     best = state["best_weights"]
     epochs = len(hist)
+    rollout = cfg.train.rollout_seconds > 0
+    best_row = hist[state["best_epoch"] - 1] if hist and state["best_epoch"] else {}
     return dict(  # alpha, beta: of the saved (best-validation) weights
         epochs=state["epoch"],
         best_epoch=state["best_epoch"],
-        best_val_loss=state["best_val"] if hist else None,
+        selected_on=f"val_rollout ({cfg.train.rollout_seconds:g} s)" if rollout else "val_loss",
+        best_val_loss=best_row.get("val_loss"),
+        best_val_rollout=best_row.get("val_rollout") if rollout else None,
         final_train_loss=last.get("train_loss"),
         final_val_loss=last.get("val_loss"),
         alpha=float(best["damping.alpha"]) if best else None,

@@ -1,0 +1,73 @@
+"""Rollout error on held-out series: a model-selection metric closer to Algorithm 2 than the loss.
+
+The loss of eq. 17 scores one sample at a time; what the paper reports is the error of a
+simulated response. :func:`rollout_error` simulates the learned latent ODE of Algorithm 2,
+    H_T zddot = J_dec^T f_q(t) - f_z(z, zdot, 0),
+from the first sample of every given series, all series at once, by classical RK4 on the
+series' own time grid (the force at half steps linearly interpolated between samples),
+decodes q and qdot, and returns the mean over series and DOFs of
+    (||q_i - q_i_NN|| / ||q_i|| + ||qdot_i - qdot_i_NN|| / ||qdot_i||) / 2
+over the first ``seconds`` of the series. It runs in float64 on a copy of the model.
+"""
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from .datasets import Dataset
+from .loss import decode_state, latent_force, latent_input, latent_kinematics, latent_mass
+
+
+def rollout_error(model, series: Dataset, seconds: float) -> float:
+    """Mean relative rollout error of ``model`` on the first ``seconds`` of every series.
+
+    Parameters
+    ----------
+    model : training.model.LLNN
+    series : Dataset
+        Held-out series (t (S, N), q, qdot, f (S, N, n)) on a uniform time grid.
+    seconds : float
+        Horizon; at least two samples are used. A response that blows up scores inf.
+    """
+    model = copy.deepcopy(model).to(torch.float64)
+    t = series.t[0]
+    dt = float(t[1] - t[0])
+    steps = max(1, min(len(t) - 1, int(round(seconds / dt))))
+    as_t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float64)
+    f = as_t(series.f[:, : steps + 1])
+    m = model.cfg.m
+
+    def rhs(z, zd, f_q):
+        zdd = torch.linalg.solve(latent_mass(model, z, zd),
+                                 (latent_input(model, z, f_q) - latent_force(model, z, zd, torch.zeros_like(z)))
+                                 .unsqueeze(-1)).squeeze(-1)
+        return zd, zdd
+
+    with torch.no_grad():
+        q0, qd0 = as_t(series.q[:, 0]), as_t(series.qdot[:, 0])
+        z, zd, _, _ = latent_kinematics(model, q0, qd0, torch.zeros_like(q0))
+        zs, zds = [z], [zd]
+        for k in range(steps):
+            f0, f1 = f[:, k], f[:, k + 1]
+            fh = 0.5 * (f0 + f1)
+            k1 = rhs(z, zd, f0)
+            k2 = rhs(z + 0.5 * dt * k1[0], zd + 0.5 * dt * k1[1], fh)
+            k3 = rhs(z + 0.5 * dt * k2[0], zd + 0.5 * dt * k2[1], fh)
+            k4 = rhs(z + dt * k3[0], zd + dt * k3[1], f1)
+            z = z + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            zd = zd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            zs.append(z)
+            zds.append(zd)
+        z_all, zd_all = torch.stack(zs, 1).reshape(-1, m), torch.stack(zds, 1).reshape(-1, m)
+        q, qd = (x.reshape(series.series, steps + 1, -1).numpy() for x in decode_state(model, z_all, zd_all))
+    errors = [_relative(series.q[:, : steps + 1], q), _relative(series.qdot[:, : steps + 1], qd)]
+    value = float(np.mean(errors))
+    return value if np.isfinite(value) else float("inf")
+
+
+def _relative(true: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """||true - pred|| / ||true|| over time, (S, N, n) -> (S, n)."""
+    norm = np.linalg.norm(true, axis=1)
+    return np.linalg.norm(true - pred, axis=1) / np.where(norm > 0, norm, 1.0)
