@@ -339,6 +339,7 @@ class MPC:
         if self.settings.cost == "physical":
             C = np.array(ca.Function("C", [x], [ca.jacobian(self._predict.output(x), x)])(x_ref), float)
             Qx = C.T @ np.diag(self._Q) @ C
+            Qx = 0.5 * (Qx + Qx.T)  # symmetric to the last bit, as control.dare checks
         else:
             Qx = np.diag(self._Q)
         try:
