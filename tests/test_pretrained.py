@@ -1,0 +1,36 @@
+"""The shipped models: loadable by name, torch-free, and as accurate as recorded."""
+import json
+
+import numpy as np
+import pytest
+
+from llnn_sym.report import PAPER_ERRORS, validate_paper_case
+from llnn_sym.specs import PRETRAINED_DIR, load_model, pretrained_names
+from llnn_sym.systems import get_system
+
+
+def test_both_paper_systems_are_shipped():
+    assert {"two-dof", "five-dof"} <= set(pretrained_names())
+
+
+def test_two_dof_beats_the_paper_on_every_error():
+    v = validate_paper_case(load_model("pretrained:two-dof"), get_system("two-dof"))
+    paper = PAPER_ERRORS["two-dof"]
+    assert np.all(v.e_q < np.array(paper["e_q"])), v.e_q
+    assert np.all(v.e_qdot < np.array(paper["e_qdot"])), v.e_qdot
+
+
+def test_five_dof_matches_its_recorded_accuracy():
+    """Recorded in benchmarks/RESULTS.md (Five-dof recipe, run d): better than the paper on e_q of DOFs 2-5."""
+    v = validate_paper_case(load_model("pretrained:five-dof"), get_system("five-dof"))
+    np.testing.assert_allclose(v.e_q, [0.174, 0.0984, 0.0471, 0.0404, 0.0150], rtol=0.02)
+    np.testing.assert_allclose(v.e_qdot, [0.402, 0.189, 0.102, 0.0835, 0.0342], rtol=0.02)
+    assert np.all(v.e_q[1:] < np.array(PAPER_ERRORS["five-dof"]["e_q"][1:]))
+
+
+@pytest.mark.parametrize("name", ["two-dof", "five-dof"])
+def test_shipped_folder_is_a_complete_run(name):
+    folder = PRETRAINED_DIR / name
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["stop_reason"] == "epochs"
+    assert (folder / "config.toml").read_text().count("[model]") == 1
