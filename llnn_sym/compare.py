@@ -40,6 +40,7 @@ class Case:
     force: Callable
     q0: np.ndarray
     qdot0: np.ndarray
+    description: str = ""
 
 
 def _two_dof_force(t):
@@ -60,9 +61,11 @@ def paper_case(n: int, dt: float = 0.01, duration: float = 10.0) -> Case:
     """
     t = np.linspace(0.0, duration, int(round(duration / dt)) + 1)
     if n == 2:
-        return Case("paper two-dof", t, _two_dof_force, np.array([0.3, 0.4]), np.zeros(2))
+        return Case("paper two-dof", t, _two_dof_force, np.array([0.3, 0.4]), np.zeros(2),
+                    "paper section 4.1: F = (0.5, 1)(sin 2t + sin 4t), q0 = (0.3, 0.4)")
     if n == 5:
-        return Case("paper five-dof", t, _five_dof_force, np.linspace(0.1, 0.5, 5), np.zeros(5))
+        return Case("paper five-dof", t, _five_dof_force, np.array([0.1, 0.2, 0.3, 0.4, 0.5]), np.zeros(5),
+                    "paper section 4.2: F5 = sum_k=1..4 sin(2kt), q0 = (0.1, ..., 0.5)")
     raise UserError(f"--case paper: the paper has validation cases for n = 2 and n = 5, not n = {n}")
 
 

@@ -27,6 +27,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from llnn_sym.compare import paper_case as symbolic_paper_case
 from llnn_sym.errors import UserError
 from llnn_sym.systems import get_system
 
@@ -68,21 +69,18 @@ class Case:
 
 
 def paper_case(system: str) -> Case:
-    """The paper's validation case of ``two-dof`` (section 4.1) or ``five-dof`` (section 4.2)."""
-    if system == "two-dof":
-        return Case(
-            force=lambda t: np.array([0.5, 1.0]) * (np.sin(2 * t) + np.sin(4 * t)),
-            q0=np.array([0.3, 0.4]), qdot0=np.zeros(2),
-            description="paper section 4.1: F = (0.5, 1)(sin 2t + sin 4t), q0 = (0.3, 0.4)",
-        )
-    if system in ("five-dof", "duffing-5"):
-        return Case(
-            force=lambda t: np.array([0, 0, 0, 0, sum(np.sin(2 * k * t) for k in range(1, 5))]),
-            q0=np.array([0.1, 0.2, 0.3, 0.4, 0.5]), qdot0=np.zeros(5),
-            description="paper section 4.2: F5 = sum_k=1..4 sin(2kt), q0 = (0.1, ..., 0.5)",
-        )
-    raise UserError(f"there is no paper validation case for {system!r} (only two-dof and "
-                    "five-dof); give a force and initial state (--force, --q0)")
+    """The paper's validation case of ``two-dof`` (section 4.1) or ``five-dof`` (section 4.2).
+
+    The force and initial state are those of :func:`llnn_sym.compare.paper_case`, the one
+    definition both validation paths use.
+    """
+    n = {"two-dof": 2, "five-dof": 5, "duffing-5": 5}.get(system)
+    if n is None:
+        raise UserError(f"there is no paper validation case for {system!r} (only two-dof and "
+                        "five-dof); give a force and initial state (--force, --q0)")
+    case = symbolic_paper_case(n)
+    return Case(force=case.force, q0=case.q0, qdot0=case.qdot0, t_end=float(case.t[-1]),
+                dt=float(case.t[1] - case.t[0]), description=case.description)
 
 
 # --------------------------------------------------------------------------- force expressions
