@@ -31,11 +31,12 @@ with the same command.
 ``--evaluate SPECS`` skips training and evaluates existing run folders or
 ``pretrained:NAME`` models (experiment from their ``data.system`` and ``data.noise``).
 
-Cost: the full reproduction is 12 trainings of 6-8 min (two-dof) to 10-20 min
-(five-dof, more for the 100-series noisy recipe) each on one core: **several
-hours on this 2-core machine**. ``--quick`` (2 epochs on 5 series, a 2 s
-paper case) is a smoke test of the whole pipeline in well under a minute per
-run; its numbers mean nothing.
+Cost: the full reproduction is 12 trainings, one at a time on one torch thread:
+~7 min each for two-dof (the shipped run took 396 s) and ~9-15 min for five-dof
+(554 s shipped; the noisy recipe has 100 series), about 2 hours on a free core
+and **several hours on this shared 2-core machine**; the validations add ~10 s
+per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
+the whole pipeline, a few seconds per run; its numbers mean nothing.
 """
 from __future__ import annotations
 
@@ -196,9 +197,8 @@ def _trained(exp: Experiment, seed: int, run_dir: Path, quick: bool):
             model, _ = _load(run_dir)
             return model, cfg, "reused"
     resume = (run_dir / RESUME).is_file()
-    result = train(cfg, run_dir, resume=resume, progress=False)
+    train(cfg, run_dir, resume=resume, progress=False)
     model, _ = _load(run_dir)  # the saved (selected) weights in float64, as `llnn validate` sees them
-    del result
     return model, cfg, "resumed" if resume else "trained"
 
 
