@@ -43,6 +43,13 @@ def test_quick_two_dof_table_json_and_reuse(tmp_path, capsys):
     assert reproduce.main(argv) == 0
     again = json.loads((out / "results.json").read_text())
     assert again["runs"][0]["status"] == "reused" and again["runs"][0]["e_q"] == run["e_q"]
+    # an interrupted run (no stop reason yet, a checkpoint) is resumed from its checkpoint
+    metrics = out / "runs" / "two-dof-s0" / "metrics.json"
+    metrics.write_text(json.dumps({**json.loads(metrics.read_text()), "stop_reason": None}))
+    assert reproduce.main(argv) == 0
+    resumed = json.loads((out / "results.json").read_text())["runs"][0]
+    assert resumed["status"] == "resumed" and resumed["stop_reason"] == "epochs"
+    assert resumed["e_q"] == run["e_q"]
 
 
 def test_unknown_experiment_is_a_user_error(tmp_path, capsys):
@@ -55,3 +62,14 @@ def test_variance_over_seeds_is_the_sample_variance():
     s = reproduce._summaries(runs)["two-dof"]
     assert s["e_q_mean"] == [2.0, 0.0] and s["e_q_variance"] == [2.0, 0.0]
     assert s["e_qdot_variance"] == [0.0, 2.0] and s["failed"] == 0
+
+
+def test_evaluate_a_shipped_model_without_training(tmp_path):
+    out = tmp_path / "eval"
+    assert reproduce.main(["--quick", "--evaluate", "pretrained:two-dof", "--out", str(out)]) == 0
+    (run,) = json.loads((out / "results.json").read_text())["runs"]
+    assert run["experiment"] == "two-dof" and run["status"] == "evaluated" and run["seed"] == 0
+    assert (out / "pretrained-two-dof.png").is_file() and not (out / "runs").exists()
+    # the shipped model is trained: its errors over the first 2 s are small at both dt
+    assert max(run["e_q"] + run["e_qdot"]) < 0.1
+    assert run["dt_check"]["equal_to_two_decimals"]
