@@ -334,7 +334,10 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
     if str(spec).startswith("pretrained:") or is_run:
         return rom_from_run(spec, sym)
     if not path.is_dir():
-        raise ModelFolderError(f"ROM folder {path} does not exist")
+        raise ModelFolderError(
+            f"{path} does not exist; expected a ROM folder (from `llnn export`), a run folder"
+            " (from `llnn train`), pretrained:NAME or truth:NAME"
+        )
     meta = read_rom_json(path)
     check_files(path, meta)
     n, m = int(meta["n"]), int(meta["m"])
