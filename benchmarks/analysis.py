@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import save_file
 from tqdm import tqdm
 
 from llnn_sym.architecture import ModelConfig
@@ -20,28 +19,12 @@ from llnn_sym.compare import paper_case
 from llnn_sym.equilibria import equilibria
 from llnn_sym.integrate import discretize, simulate
 from llnn_sym.linearize import linearize
+from llnn_sym.rom import write_random_run
 from llnn_sym.specs import load_model
 
 
 def random_run_folder(path: Path, n: int = 5, m: int = 4) -> Path:
-    cfg = ModelConfig(n=n, m=m)
-    rng = np.random.default_rng(0)
-    arrays = {}
-    for net in ("encoder", "decoder", "potential", "kinetic"):
-        sizes = cfg.layer_sizes(net)
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            arrays[f"{net}.layers.{i}.weight"] = rng.normal(size=(b, a)) / np.sqrt(a)
-            arrays[f"{net}.layers.{i}.bias"] = 0.1 * rng.normal(size=b)
-    arrays.update({
-        "normalization.q_shift": np.zeros(n), "normalization.q_scale": np.full(n, 0.5),
-        "normalization.energy_scale": np.array(1.0),
-        "damping.alpha": np.array(0.1), "damping.beta": np.array(0.05),
-    })
-    path.mkdir(parents=True)
-    save_file(arrays, str(path / "model.safetensors"))
-    lines = [f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v!r}" for k, v in cfg.to_dict().items()]
-    (path / "config.toml").write_text("[model]\n" + "\n".join(lines) + "\n")
-    return path
+    return write_random_run(path, ModelConfig(n=n, m=m), seed=0)
 
 
 def timed(fn):

@@ -208,6 +208,44 @@ def weights_sha256(run_dir: Path) -> str:
     return hashlib.sha256((Path(run_dir) / WEIGHTS_FILE).read_bytes()).hexdigest()
 
 
+def write_random_run(
+    path: str | Path,
+    config: ModelConfig,
+    seed: int = 0,
+    q_shift=None,
+    q_scale=None,
+    alpha: float = 0.1,
+    beta: float = 0.05,
+) -> Path:
+    """A run folder (config.toml + model.safetensors) with random weights, torch-free.
+
+    For tests and benchmarks that need a model of a given architecture but not a
+    trained one. Weights ~ N(0, 1/fan_in), biases ~ N(0, 0.01); q_shift (n,)
+    defaults to 0, q_scale (n,) to 0.5, energy_scale is 1.
+    """
+    from safetensors.numpy import save_file
+
+    path, n, rng = Path(path), config.n, np.random.default_rng(seed)
+    arrays = {}
+    for net in ("encoder", "decoder", "potential", "kinetic"):
+        sizes = config.layer_sizes(net)
+        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+            arrays[f"{net}.layers.{i}.weight"] = rng.normal(size=(b, a)) / np.sqrt(a)
+            arrays[f"{net}.layers.{i}.bias"] = 0.1 * rng.normal(size=b)
+    arrays.update({
+        "normalization.q_shift": np.zeros(n) if q_shift is None else np.asarray(q_shift, float),
+        "normalization.q_scale": np.full(n, 0.5) if q_scale is None else np.asarray(q_scale, float),
+        "normalization.energy_scale": np.array(1.0),
+        "damping.alpha": np.array(alpha), "damping.beta": np.array(beta),
+    })
+    path.mkdir(parents=True)
+    save_file(arrays, str(path / WEIGHTS_FILE))
+    lines = [f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v!r}"
+             for k, v in config.to_dict().items()]
+    (path / "config.toml").write_text("[model]\n" + "\n".join(lines) + "\n")
+    return path
+
+
 def rom_from_run(run_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
     """Rebuild the model of a run folder (``config.toml`` + ``model.safetensors``)."""
     run_dir = resolve_run_dir(run_dir)

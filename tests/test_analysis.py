@@ -214,29 +214,12 @@ def test_cli_equilibria_linearize_simulate_compare(capsys, tmp_path):
 # --------------------------------------------------------------------------- a learned ROM
 def _tiny_run_folder(path, n=2, m=2):
     """A run folder with random weights in the layout of training.model (no torch needed)."""
-    from safetensors.numpy import save_file
-
     from llnn_sym.architecture import ModelConfig
+    from llnn_sym.rom import write_random_run
 
     cfg = ModelConfig(n=n, m=m, encoder_width=8, decoder_width=8, potential_depth=1,
                       potential_width=8, kinetic_width=8)
-    rng = np.random.default_rng(3)
-    arrays = {}
-    for net in ("encoder", "decoder", "potential", "kinetic"):
-        sizes = cfg.layer_sizes(net)
-        for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-            arrays[f"{net}.layers.{i}.weight"] = rng.normal(size=(b, a)) / np.sqrt(a)
-            arrays[f"{net}.layers.{i}.bias"] = 0.1 * rng.normal(size=b)
-    arrays["normalization.q_shift"] = np.array([-0.4, -0.3])
-    arrays["normalization.q_scale"] = np.array([0.5, 0.6])
-    arrays["normalization.energy_scale"] = np.array(1.0)
-    arrays["damping.alpha"], arrays["damping.beta"] = np.array(0.1), np.array(0.05)
-    path.mkdir()
-    save_file(arrays, str(path / "model.safetensors"))
-    lines = [f"{k} = {v!r}" if isinstance(v, (int, float)) else f'{k} = "{v}"'
-             for k, v in cfg.to_dict().items()]
-    (path / "config.toml").write_text("[model]\n" + "\n".join(lines) + "\n")
-    return path
+    return write_random_run(path, cfg, seed=3, q_shift=[-0.4, -0.3], q_scale=[0.5, 0.6])
 
 
 def test_rom_run_folder_equilibria_and_exact_linearization(tmp_path, capsys):
