@@ -220,10 +220,12 @@ SCENARIOS = {
         description="from rest at q = (0, 0) to the other stable equilibrium q = (-1, -1), |F_i| <= 2",
         q0=(0.0, 0.0),
         target_q=(-1.0, -1.0),
-        # 3 s horizon (about half the well's natural period) at 10 Hz; LQR terminal cost.
-        settings=MPCSettings(horizon=30, period=0.1, Q=(10.0, 10.0, 1.0, 1.0), R=0.1,
-                             terminal="lqr", u_min=-2.0, u_max=2.0),
-        steps=100,
+        # 3 s horizon (about half the well's natural period) in 10 periods of 0.3 s, LQR terminal
+        # cost, the real-time iteration (one Gauss-Newton SQP step per period): a paper-size ROM
+        # runs at a real-time factor ~0.2 (compiled C ~0.07); 9 s (it settles in ~2 s).
+        settings=MPCSettings(horizon=10, period=0.3, Q=(10.0, 10.0, 1.0, 1.0), R=0.1,
+                             terminal="lqr", u_min=-2.0, u_max=2.0, method="rti", hessian="gauss-newton"),
+        steps=30,
     ),
     "vibration-suppression": Scenario(
         name="vibration-suppression",

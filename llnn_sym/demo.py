@@ -10,7 +10,7 @@
 4. equilibria of ROM and truth, matched, and the linearization (natural
    frequencies, damping ratios) at the stable wells (``llnn_sym.compare``);
 5. the ``snap-through`` MPC with the ROM as prediction model on the TRUE plant
-   (``llnn_sym.closed_loop``, settings :data:`DEMO_MPC_SETTINGS`), skipped with the
+   (``llnn_sym.closed_loop``, the scenario's settings), skipped with the
    reason if that is not available;
 6. the HTML report (:func:`llnn_sym.report.write_report`).
 
@@ -40,11 +40,8 @@ SCENARIO = "snap-through"
 #: the short training run when no pretrained model is shipped: the shipped config, a time
 #: budget, and a 10x larger learning rate than its 1e-4 (better after a minute of training)
 SHORT_RUN_OVERRIDES = ("train.lr=1e-3", "train.early_stopping_patience=0")
-#: the demo's snap-through: the scenario's task, bounds and weights with the same 3 s horizon in
-#: 10 intervals of 0.3 s, the ROM in MX, Gauss-Newton Hessians and the stage cost as terminal
-#: cost, for 20 periods (6 s). With a paper-size ROM this takes ~15 s (exact Hessians: ~20 s;
-#: the scenario's defaults, 30 x 0.1 s and 100 periods: ~4 min).
-DEMO_MPC_SETTINGS = dict(horizon=10, period=0.3, model_sym="MX", hessian="gauss-newton", terminal="stage")
+#: the demo's snap-through: the scenario's defaults (real-time iteration, 10 x 0.3 s) for 20
+#: periods (6 s; it settles in ~2 s); ~2 s with a paper-size ROM.
 DEMO_MPC_STEPS = 20
 
 
@@ -117,7 +114,7 @@ def _snap_through(model, steps: int):
     if SCENARIOS.get(SCENARIO) is None:
         return None, f"llnn_sym.closed_loop has no {SCENARIO!r} scenario"
     try:
-        return run_scenario(model, SCENARIO, progress=True, steps=steps, **DEMO_MPC_SETTINGS), None
+        return run_scenario(model, SCENARIO, progress=True, steps=steps), None
     except (UserError, RuntimeError) as exc:  # RuntimeError: a CasADi / IPOPT failure
         return None, f"the MPC could not run on this model: {str(exc).strip().splitlines()[-1]}"
 
@@ -146,7 +143,7 @@ def run_demo(
     train_overrides : sequence of str
         Further ``TABLE.KEY=VALUE`` overrides of the training config.
     mpc_steps : int
-        Control periods of the snap-through MPC (:data:`DEMO_MPC_SETTINGS`).
+        Control periods of the snap-through MPC (the scenario's settings).
     starts, resolution : int
         Newton starts of the equilibrium search; energy grid points per axis.
     """

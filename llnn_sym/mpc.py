@@ -15,11 +15,22 @@ controller pushes. The terminal cost is the stage cost (``"stage"``), nothing
 model linearized at the target (``"lqr"``, python-control ``dare``), which makes a
 short horizon behave like an infinite one near the target.
 
-IPOPT solves it with exact Hessians (or Gauss-Newton, ``hessian="gauss-newton"``, or
-L-BFGS, ``hessian="limited-memory"``),
-warm-started from the previous solution shifted by one period (primal and dual).
-``codegen="c"`` generates C for all NLP functions, compiles it with gcc and loads
-the shared library, so the same problem runs from compiled code.
+Two methods solve it:
+
+``method="ipopt"``  IPOPT to convergence every period, with exact Hessians (or
+                    Gauss-Newton, ``hessian="gauss-newton"``, or L-BFGS,
+                    ``hessian="limited-memory"``), warm-started from the previous
+                    solution shifted by one period (primal and dual).
+``method="rti"``    the real-time iteration (Diehl et al. 2005, acados' SQP_RTI):
+                    ONE Gauss-Newton SQP step per period from the shifted plan, a
+                    convex QP (qpOASES) on the model linearized along it, full
+                    step. A cold start (the first period, or after a failure)
+                    iterates to convergence. The plan converges over the periods
+                    while the closed loop runs, for a fraction of IPOPT's cost.
+
+``codegen="c"`` generates C for the functions the method evaluates (IPOPT's NLP
+functions, or the RTI's QP data), compiles it with gcc and loads the shared
+library, so the same problem runs from compiled code.
 """
 from __future__ import annotations
 
@@ -41,6 +52,7 @@ SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 COST_SPACES = ("physical", "latent")
 TERMINAL_COSTS = ("lqr", "stage", "none")
 HESSIANS = ("exact", "gauss-newton", "limited-memory")
+METHODS = ("ipopt", "rti")
 CODEGEN = ("none", "c")
 WARM_STARTS = ("primal-dual", "primal", "none")
 #: the functions IPOPT calls (besides the oracle ``nlp``), generated as C by ``codegen="c"``
@@ -92,6 +104,9 @@ class MPCSettings:
         Bounds on the decoded physical state, as constraints; None for none.
     x_min, x_max : None, float or (2m,) array_like
         Bounds on the model state, as variable bounds; None for none.
+    method : {"ipopt", "rti"}
+        IPOPT to convergence, or one Gauss-Newton SQP step per period (the
+        real-time iteration; needs ``hessian="gauss-newton"``). See the module docstring.
     hessian : {"exact", "gauss-newton", "limited-memory"}
         Exact Hessian of the Lagrangian; its Gauss-Newton part 2 J_r^T J_r of the
         least-squares cost (no second derivatives of the model: much cheaper per
@@ -108,8 +123,10 @@ class MPCSettings:
         NLP calls the one-period model F (and its derivatives) N times by ``map``.
     warm_start : {"primal-dual", "primal", "none"}
     max_iter : int
+        IPOPT iterations per solve; for ``rti``, SQP steps of a cold start.
     tol : float
-        IPOPT tolerance.
+        IPOPT tolerance; for ``rti``, a cold start has converged when no
+        variable moves by more than ``tol`` in a step.
     verbose : bool
         Show IPOPT's output.
     """
@@ -128,6 +145,7 @@ class MPCSettings:
     y_max: object = None
     x_min: object = None
     x_max: object = None
+    method: str = "ipopt"
     hessian: str = "exact"
     codegen: str = "none"
     model_sym: str | None = None
@@ -139,10 +157,13 @@ class MPCSettings:
 
     def __post_init__(self):
         for name, allowed in (("cost", COST_SPACES), ("terminal", TERMINAL_COSTS),
-                              ("hessian", HESSIANS), ("codegen", CODEGEN),
+                              ("method", METHODS), ("hessian", HESSIANS), ("codegen", CODEGEN),
                               ("warm_start", WARM_STARTS)):
             if getattr(self, name) not in allowed:
                 raise UserError(f"MPC {name} = {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
+        if self.method == "rti" and self.hessian != "gauss-newton":
+            raise UserError(f"MPC method 'rti' is a Gauss-Newton scheme: set hessian='gauss-newton' "
+                            f"(got {self.hessian!r})")
         if self.model_sym not in (None, "SX", "MX"):
             raise UserError(f"MPC model_sym = {self.model_sym!r}; expected None, SX or MX")
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -166,11 +187,13 @@ class MPCSolution:
     X : (N+1, 2m) ndarray
         Planned model states.
     status : str
-        IPOPT's return status (or the exception's message).
+        IPOPT's return status (or the exception's message); for ``rti``, see
+        :meth:`MPC.solve`.
     success : bool
     solve_time_s : float
         Wall time of the solver call.
     iterations : int
+        IPOPT iterations, or SQP steps (QPs solved) for ``rti``.
     cost : float
     """
 
@@ -280,8 +303,11 @@ class MPC:
             hi = _vector(np.inf if s.y_max is None else s.y_max, 2 * n, "y_max")
             g.append(ca.vec(self._predict.output.map(N)(X[:, 1:])))
             self._y_bounds = (np.tile(lo, N), np.tile(hi, N))
-        w = ca.vertcat(ca.vec(X), ca.vec(U))
-        nlp = {"x": w, "p": P_all, "f": J, "g": ca.vertcat(*g)}
+        w, g = ca.vertcat(ca.vec(X), ca.vec(U)), ca.vertcat(*g)
+        sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
+        if s.method == "rti":
+            return self._rti_functions(w, P_all, r, g), sizes
+        nlp = {"x": w, "p": P_all, "f": J, "g": g}
         opts = {
             "expand": s.expand,
             "print_time": s.verbose,
@@ -302,12 +328,38 @@ class MPC:
             # Unexpanded, the generated C calls the period map F (and its derivatives)
             # in loops: far less code to compile than the unrolled SX problem.
             opts["expand"] = False
-            self._build_dir = tempfile.TemporaryDirectory(prefix="llnn_mpc_")  # lives with the MPC
-            solver = ca.nlpsol("mpc", "ipopt", _compile(ca.nlpsol("mpc", "ipopt", nlp, opts), self._build_dir.name), opts)
+            plain = ca.nlpsol("mpc", "ipopt", nlp, opts)
+            functions = {"nlp": plain.oracle()}
+            functions.update({f: plain.get_function(f) for f in NLP_FUNCTIONS if plain.has_function(f)})
+            solver = ca.nlpsol("mpc", "ipopt", self._compile(functions), opts)
         else:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
-        sizes = dict(nx=2 * m * (N + 1), ng=nlp["g"].numel())
         return solver, sizes
+
+    def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, g: ca.MX) -> tuple:
+        """(qp_data, qp, residual) of the real-time iteration.
+
+        ``qp_data(w, p) -> (H, grad, g, A)``: the Gauss-Newton QP at the iterate w,
+        H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A;
+        ``qp``: qpOASES on those sparsities, for the step dw; ``residual(w, p) -> r``,
+        the cost is |r|^2.
+        """
+        Jr = ca.jacobian(r, w)
+        data = ca.Function("rti_qp_data", [w, p], [2 * ca.mtimes(Jr.T, Jr), 2 * ca.mtimes(Jr.T, r), g,
+                                                   ca.jacobian(g, w)],
+                           ["w", "p"], ["H", "grad", "g", "A"])
+        if self.settings.expand:
+            data = data.expand()
+        if self.settings.codegen == "c":
+            data = ca.external(data.name(), self._compile({data.name(): data}))
+        qp = ca.conic("rti_qp", "qrqp", {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
+                      {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
+        return data, qp, ca.Function("residual", [w, p], [r])
+
+    def _compile(self, functions: dict) -> str:
+        """Compile ``functions`` to a shared library in a folder that lives with the MPC; its path."""
+        self._build_dir = tempfile.TemporaryDirectory(prefix="llnn_mpc_")
+        return _compile(functions, self._build_dir.name)
 
     @property
     def input_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -385,11 +437,18 @@ class MPC:
         A solver exception or a non-success IPOPT status gives ``success=False``
         (and clears the warm start). A success warm-starts the next call with this
         plan shifted by one period.
+
+        With ``method="rti"`` a warm solve is one SQP step (status ``"rti step"``);
+        a cold one iterates until converged (``"converged"``) and fails after
+        ``max_iter`` steps (``"not converged in max_iter = K steps"``); a QP that
+        fails gives ``"QP failed: <qpOASES status>"``.
         """
         x0 = _vector(x0, 2 * self.model.m, "x0")
-        N, nx, nu = self.settings.horizon, self._sizes["nx"], self.n_u
         guess = self._guess if self._guess is not None else self._cold_guess(x0)
         args = dict(p=self._parameters(x0), **self._bounds(), **guess)
+        if self.settings.method == "rti":
+            return self._solve_rti(args, warm=self._guess is not None)
+        N, nx, nu = self.settings.horizon, self._sizes["nx"], self.n_u
         start = time.perf_counter()
         try:
             out = self._solver(**args)
@@ -409,6 +468,34 @@ class MPC:
         return MPCSolution(u=U[0].copy(), U=U, X=X, status=status, success=success,
                            solve_time_s=elapsed, iterations=int(stats.get("iter_count", 0)), cost=cost)
 
+    def _solve_rti(self, args: dict, warm: bool) -> MPCSolution:
+        """One Gauss-Newton SQP step from the warm start, or steps to convergence from a cold one."""
+        data, qp, residual = self._solver
+        s, N, nx, nu = self.settings, self.settings.horizon, self._sizes["nx"], self.n_u
+        w, p = np.array(args["x0"], float), args["p"]
+        start = time.perf_counter()
+        steps, status = 0, "rti step" if warm else f"not converged in max_iter = {s.max_iter} steps"
+        for steps in range(1, 2 if warm else s.max_iter + 1):
+            H, grad, g, A = data(w, p)
+            g = np.array(g, float).ravel()
+            sol = qp(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w,
+                     lba=args["lbg"] - g, uba=args["ubg"] - g)
+            if not qp.stats()["success"]:
+                status = f"QP failed: {qp.stats()['return_status']}"
+                break
+            dw = np.array(sol["x"], float).ravel()
+            w = w + dw
+            if not warm and np.max(np.abs(dw)) <= s.tol:
+                status = "converged"
+                break
+        elapsed = time.perf_counter() - start
+        success = status in ("rti step", "converged")
+        X, U = w[:nx].reshape(N + 1, -1), w[nx:].reshape(N, nu)
+        cost = float(np.sum(np.array(residual(w, p), float) ** 2)) if success else np.nan
+        self._guess = self._shifted(None, X, U) if success else None
+        return MPCSolution(u=U[0].copy(), U=U, X=X, status=status, success=success,
+                           solve_time_s=elapsed, iterations=steps, cost=cost)
+
     def _shifted(self, out, X: np.ndarray, U: np.ndarray) -> dict:
         """Next period's initial guess: the plan moved one period on, the last step repeated."""
         if self.settings.warm_start == "none":
@@ -416,7 +503,7 @@ class MPC:
         x_last = np.array(self.discrete(X[-1], self.B @ U[-1]), float).ravel()
         Xs, Us = np.vstack([X[1:], x_last]), np.vstack([U[1:], U[-1:]])
         guess = {"x0": np.concatenate([Xs.ravel(), Us.ravel()])}
-        if self.settings.warm_start == "primal-dual":
+        if self.settings.warm_start == "primal-dual" and out is not None:
             guess["lam_x0"] = np.array(out["lam_x"], float).ravel()
             guess["lam_g0"] = np.array(out["lam_g"], float).ravel()
         return guess
@@ -436,8 +523,8 @@ def _gauss_newton_hessian(w: ca.MX, p: ca.MX, r: ca.MX, ng: int) -> ca.Function:
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
 
 
-def _compile(solver: ca.Function, build_dir: str) -> str:
-    """Generate C for the NLP functions of ``solver`` and compile it; the library's path.
+def _compile(functions: dict, build_dir: str) -> str:
+    """Generate C for ``functions`` (name -> casadi.Function), compile it; the library's path.
 
     Uses the project's C build (``export.codegen.generate_c``: compiler lookup,
     flags, ``$CFLAGS`` override, and its vectorized dense product kernel, which the
@@ -445,8 +532,6 @@ def _compile(solver: ca.Function, build_dir: str) -> str:
     """
     from export.codegen import generate_c  # casadi-only; the export package's C toolchain
 
-    functions = {"nlp": solver.oracle()}
-    functions.update({name: solver.get_function(name) for name in NLP_FUNCTIONS if solver.has_function(name)})
     try:
         build = generate_c(functions, Path(build_dir), name="mpc_nlp")
     except RuntimeError as exc:

@@ -12,7 +12,7 @@ import sys
 
 from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
 from .errors import UserError
-from .mpc import CODEGEN, HESSIANS
+from .mpc import CODEGEN, HESSIANS, METHODS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,10 +23,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, help="control periods to run (default: the scenario's)")
     parser.add_argument("--horizon", type=int, help="shooting intervals N (default: the scenario's)")
     parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
-    parser.add_argument("--hessian", choices=HESSIANS, help="IPOPT Hessian (default exact)")
+    parser.add_argument("--method", choices=METHODS,
+                        help="'ipopt' to convergence or 'rti', one Gauss-Newton SQP step per period "
+                             "(default: the scenario's; rti needs --hessian gauss-newton)")
+    parser.add_argument("--hessian", choices=HESSIANS, help="Hessian (default: the scenario's)")
     parser.add_argument("--codegen", choices=CODEGEN, help="'c': solve from gcc-compiled generated C")
     parser.add_argument("--expand", action="store_true", help="expand the whole NLP to SX (small models)")
-    parser.add_argument("--max-iter", type=int, dest="max_iter", help="IPOPT iterations per solve")
+    parser.add_argument("--max-iter", type=int, dest="max_iter", help="IPOPT iterations per solve (rti: SQP steps of a cold start)")
     parser.add_argument("--fallback", choices=FALLBACKS, default="hold",
                         help="input after a failed solve (default: hold the last one)")
     parser.add_argument("--show-solver", action="store_true", help="show IPOPT's output")
@@ -37,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args) -> dict:
-    out = {k: getattr(args, k) for k in ("horizon", "period", "hessian", "codegen", "max_iter")
+    out = {k: getattr(args, k) for k in ("horizon", "period", "method", "hessian", "codegen", "max_iter")
            if getattr(args, k) is not None}
     if args.expand:
         out["expand"] = True

@@ -1,6 +1,7 @@
 """MPC on the true plant: truth-model MPC reaches the target, bounds hold, failures fall back,
 the LQR terminal cost is the Riccati solution, the compiled NLP agrees, and the do-mpc and
 acados adapters describe the same dynamics."""
+import dataclasses
 import warnings
 
 import casadi as ca
@@ -117,6 +118,41 @@ def test_compiled_nlp_limited_memory_and_warm_start_agree_with_the_default():
     np.testing.assert_allclose(cold.U, first.U, atol=1e-8)
 
 
+def test_rti_converges_to_the_ipopt_optimum_then_takes_one_step_per_period():
+    """A Gauss-Newton SQP fixed point is a KKT point of the NLP: a cold RTI solve must land
+    on IPOPT's optimum (exact Hessians); warm solves are single steps; compiled C agrees."""
+    plant = two_dof()
+    x0 = np.array([0.2, -0.1, 0.0, 0.3])
+    base = {**SNAP, "horizon": 8, "tol": 1e-10}
+    ref = MPC(plant, MPCSettings(**base), [-1.0, -1.0]).solve(x0)
+    assert ref.success
+    settings = MPCSettings(**base, method="rti", hessian="gauss-newton")
+    mpc = MPC(plant, settings, [-1.0, -1.0])
+    cold = mpc.solve(x0)
+    assert cold.success and cold.status == "converged" and cold.iterations > 2
+    np.testing.assert_allclose(cold.U, ref.U, atol=1e-6)
+    np.testing.assert_allclose(cold.cost, ref.cost, rtol=1e-8)
+    x1 = np.array(mpc.discrete(x0, cold.u), float).ravel()  # the plan's own next state
+    warm = mpc.solve(x1)
+    assert warm.success and warm.status == "rti step" and warm.iterations == 1
+    # one Gauss-Newton step contracts the shifted plan's distance to the new optimum
+    optimum = MPC(plant, settings, [-1.0, -1.0]).solve(x1)
+    shifted = np.vstack([cold.U[1:], cold.U[-1:]])
+    assert np.abs(warm.U - optimum.U).max() < 1e-3 * np.abs(shifted - optimum.U).max()
+    compiled = MPC(plant, dataclasses.replace(settings, codegen="c"), [-1.0, -1.0]).solve(x0)
+    np.testing.assert_allclose(compiled.U, cold.U, atol=1e-12)
+    assert np.all(np.abs(cold.U) <= 2.0 + 1e-9)
+
+
+def test_rti_cold_start_that_does_not_converge_is_a_failed_solve_with_fallback():
+    plant = two_dof()
+    mpc = MPC(plant, MPCSettings(**SNAP, method="rti", hessian="gauss-newton", max_iter=1), [-1.0, -1.0])
+    result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=3, fallback="zero")
+    assert set(result.status) == {"not converged in max_iter = 1 steps"}
+    assert result.summary()["failed_solves"] == 3
+    np.testing.assert_array_equal(result.u, 0.0)
+
+
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
     result, summary = run_scenario(five_dof(), "vibration-suppression", steps=150)
     assert summary["failed_solves"] == 0
@@ -171,6 +207,8 @@ def test_bad_settings_and_shapes_are_user_errors():
         MPC(two_dof(), MPCSettings(), [0, 0], input_matrix=np.ones((3, 1)))
     with pytest.raises(UserError, match="hessian"):
         MPCSettings(hessian="bfgs")
+    with pytest.raises(UserError, match="Gauss-Newton scheme"):
+        MPCSettings(method="rti")  # the default Hessian is exact
     with pytest.raises(UserError, match="Q has shape"):
         MPC(two_dof(), MPCSettings(Q=(1, 2, 3)), [0, 0])
     with pytest.raises(UserError, match="unknown scenario"):
