@@ -4,17 +4,19 @@ The second is what a user without this project would do: wrap the torch model's
 one-period step (RK4 over the latent ODE, written with the torch functions of
 ``training.loss``) in a ``casadi.Callback`` with a torch-autograd Jacobian, and
 hand that to the same MPC. Both run the snap-through scenario in closed loop on
-the true two-dof plant, in the same process, with identical MPC settings
-(latent tracking, LQR terminal cost, L-BFGS Hessian: the Callback has no second
-derivatives), and the median solve time per MPC step is compared. The CasADi
-ROM is also timed with exact and Gauss-Newton Hessians and with the gcc-compiled
-NLP, which the Callback cannot offer.
+the true two-dof plant, in the same process, with identical MPC settings: the
+scenario's (real-time iteration, 10 x 0.3 s, LQR terminal cost) with latent
+tracking, so that every model evaluation goes through the Callback; the median
+solve time per MPC step is compared. Also timed: the CasADi ROM's RTI from
+gcc-compiled C (which the Callback cannot offer), and IPOPT to convergence with
+L-BFGS (both models: the Callback has no second derivatives), Gauss-Newton and
+exact Hessians.
 
 Without ``--run`` the ROM is a random ``training.model.LLNN`` of the paper's
 two-dof size (Table 2), rebuilt by ``llnn_sym.rom.rom_from_arrays``: solve
 times depend on the network's size, not on how well it was trained.
 
-    python benchmarks/mpc_speed.py [--steps 5] [--horizon 30] [--run RUN_DIR] [--json]
+    python benchmarks/mpc_speed.py [--steps 10] [--horizon N] [--run RUN_DIR] [--json]
 """
 from __future__ import annotations
 
@@ -146,47 +148,56 @@ def time_variant(label, model, settings, steps, discrete=None) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=5, help="closed-loop MPC steps per variant")
-    ap.add_argument("--horizon", type=int, default=30)
+    ap.add_argument("--steps", type=int, default=10, help="closed-loop MPC steps per variant")
+    ap.add_argument("--horizon", type=int, help="shooting intervals (default: the scenario's)")
     ap.add_argument("--run", help="a trained two-dof run folder instead of a random model")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-extras", action="store_true",
-                    help="skip the exact / Gauss-Newton Hessian and compiled variants")
+                    help="only the RTI variants (skip IPOPT)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
     cfg, net = trained_model(args.run) if args.run else random_model(args.seed)
     rom = rom_from_arrays(cfg, weight_arrays(net), sym="MX", name="rom")
-    base = dataclasses.replace(get_scenario("snap-through").settings, horizon=args.horizon, cost="latent",
-                               Q=10.0, hessian="limited-memory", max_iter=500)
+    scenario = get_scenario("snap-through").settings
+    base = dataclasses.replace(scenario, horizon=args.horizon or scenario.horizon, cost="latent", Q=10.0)
+    ipopt = dataclasses.replace(base, method="ipopt", max_iter=500)
     callback = TorchStep("torch_step", torch_step(net, base.period), 2 * cfg.m, cfg.n)
     x, u = np.array(rom.lift([0.1, -0.2], [0.3, 0.1])).ravel(), np.array([0.5, -1.0])
     same = np.array(discretize(rom, base.period)(x, u)).ravel()
     np.testing.assert_allclose(np.array(callback(x, u)).ravel(), same, rtol=1e-9, atol=1e-12)  # one model
     rows = []
     for label, settings, discrete in tqdm([
-        ("casadi-rom, L-BFGS", base, None),
-        ("torch-callback, L-BFGS", base, callback),
+        ("casadi-rom, RTI", base, None),
+        ("torch-callback, RTI", base, callback),
+        ("casadi-rom, RTI, compiled C", dataclasses.replace(base, codegen="c"), None),
         *([] if args.no_extras else [
-            ("casadi-rom, exact Hessian", dataclasses.replace(base, hessian="exact"), None),
-            ("casadi-rom, exact Hessian, compiled C", dataclasses.replace(base, hessian="exact", codegen="c"), None),
-            ("casadi-rom, Gauss-Newton", dataclasses.replace(base, hessian="gauss-newton"), None),
-            ("casadi-rom, Gauss-Newton, compiled C", dataclasses.replace(base, hessian="gauss-newton", codegen="c"),
-             None),
+            ("casadi-rom, IPOPT L-BFGS", dataclasses.replace(ipopt, hessian="limited-memory"), None),
+            ("torch-callback, IPOPT L-BFGS", dataclasses.replace(ipopt, hessian="limited-memory"), callback),
+            ("casadi-rom, IPOPT Gauss-Newton", ipopt, None),
+            ("casadi-rom, IPOPT Gauss-Newton, compiled C", dataclasses.replace(ipopt, codegen="c"), None),
+            ("casadi-rom, IPOPT exact Hessian", dataclasses.replace(ipopt, hessian="exact"), None),
         ]),
     ], desc="variants", unit="variant"):
         rows.append(time_variant(label, rom, settings, args.steps, discrete))
-    ratio = rows[1]["solve_time_median_s"] / rows[0]["solve_time_median_s"]
+    median = {r["variant"]: r["solve_time_median_s"] for r in rows}
+    ratio = median["torch-callback, RTI"] / median["casadi-rom, RTI"]
+    ratios = {"callback_over_casadi_rti": ratio,
+              "callback_over_compiled_rti": median["torch-callback, RTI"] / median["casadi-rom, RTI, compiled C"]}
+    if not args.no_extras:
+        ratios["callback_over_casadi_ipopt_lbfgs"] = (median["torch-callback, IPOPT L-BFGS"]
+                                                     / median["casadi-rom, IPOPT L-BFGS"])
     out = dict(benchmark="mpc_speed", scenario="snap-through", model="random" if not args.run else args.run,
-               horizon=args.horizon, period_s=base.period, steps=args.steps, variants=rows,
-               callback_over_casadi_median_ratio=ratio, torch_threads=1,
+               horizon=base.horizon, period_s=base.period, steps=args.steps, variants=rows,
+               median_ratios=ratios, torch_threads=1,
                machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread")
     for r in rows:
         print(f"{r['variant']:42s} median {r['solve_time_median_s'] * 1e3:9.1f} ms  max "
               f"{r['solve_time_max_s'] * 1e3:9.1f} ms  RTF {r['real_time_factor']:7.2f}  "
               f"iters {r['iterations_median']:5.0f}  build {r['build_s']:6.1f} s  failed {r['failed_solves']}")
-    print(f"torch Callback / CasADi ROM median solve time: {ratio:.2f}x")
+    for key, value in ratios.items():
+        print(f"median solve time ratio {key}: {value:.2f}x")
     if args.json:
         print(json.dumps(out))
 

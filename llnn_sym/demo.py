@@ -215,7 +215,7 @@ def run_demo(
             s = mpc[1]
             note["result"] = (f"final q = {_vec(s['final_q'])} (target (-1, -1)), max |u| {s['max_abs_u']:.2f}, "
                               f"median solve {1e3 * s['solve_time_median_s']:.1f} ms per {s['control_period_s']:g} s "
-                              f"period, {s['failed_solves']} failed solves")
+                              f"period (real-time factor {s['real_time_factor']:.2f}), {s['failed_solves']} failed solves")
             summary["mpc"] = s
 
     with pipe.step("energy contours and the HTML report") as note:
