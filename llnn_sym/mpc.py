@@ -23,7 +23,7 @@ Two methods solve it:
                     solution shifted by one period (primal and dual).
 ``method="rti"``    the real-time iteration (Diehl et al. 2005, acados' SQP_RTI):
                     ONE Gauss-Newton SQP step per period from the shifted plan, a
-                    convex QP (qpOASES) on the model linearized along it, full
+                    convex QP (CasADi's qrqp) on the model linearized along it, full
                     step. A cold start (the first period, or after a failure)
                     iterates to convergence. The plan converges over the periods
                     while the closed loop runs, for a fraction of IPOPT's cost.
@@ -341,8 +341,8 @@ class MPC:
 
         ``qp_data(w, p) -> (H, grad, g, A)``: the Gauss-Newton QP at the iterate w,
         H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A;
-        ``qp``: qpOASES on those sparsities, for the step dw; ``residual(w, p) -> r``,
-        the cost is |r|^2.
+        ``qp``: CasADi's sparse active-set ``qrqp`` on those sparsities, for the step dw;
+        ``residual(w, p) -> r``, the cost is |r|^2.
         """
         Jr = ca.jacobian(r, w)
         data = ca.Function("rti_qp_data", [w, p], [2 * ca.mtimes(Jr.T, Jr), 2 * ca.mtimes(Jr.T, r), g,
@@ -441,7 +441,7 @@ class MPC:
         With ``method="rti"`` a warm solve is one SQP step (status ``"rti step"``);
         a cold one iterates until converged (``"converged"``) and fails after
         ``max_iter`` steps (``"not converged in max_iter = K steps"``); a QP that
-        fails gives ``"QP failed: <qpOASES status>"``.
+        fails gives ``"QP failed: <qrqp status>"``.
         """
         x0 = _vector(x0, 2 * self.model.m, "x0")
         guess = self._guess if self._guess is not None else self._cold_guess(x0)

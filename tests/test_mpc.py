@@ -151,6 +151,15 @@ def test_rti_cold_start_that_does_not_converge_is_a_failed_solve_with_fallback()
     assert set(result.status) == {"not converged in max_iter = 1 steps"}
     assert result.summary()["failed_solves"] == 3
     np.testing.assert_array_equal(result.u, 0.0)
+    # the infeasible state bound of the IPOPT test: failed QPs, "hold" repeats the last input
+    settings = MPCSettings(**{**SNAP, "y_max": (0.3, np.inf, np.inf, np.inf)}, method="rti", hessian="gauss-newton")
+    push = MultiSine(dof=0, amplitudes=(4.0,), frequencies=(0.0,), phases=(np.pi / 2,))
+    result = run_closed_loop(MPC(plant, settings, [0.0, 0.0]), plant, [0.0, 0.0], steps=30, disturbance=push)
+    failed = np.flatnonzero(~result.success)
+    assert result.success[0] and failed.size > 0
+    assert all(result.status[k].startswith("QP failed") for k in failed)
+    for k in failed:
+        np.testing.assert_array_equal(result.u[k], result.u[k - 1])
 
 
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
