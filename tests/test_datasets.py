@@ -1,4 +1,5 @@
 """Datasets: RK4 against a tight reference, energy balance, equations of motion, noise, files."""
+import dataclasses
 import json
 
 import numpy as np
@@ -7,7 +8,7 @@ from scipy.integrate import cumulative_simpson, solve_ivp
 
 from llnn_sym import DatasetError, UserError, get_system
 from llnn_sym.cli import main as llnn
-from training.datasets import RECIPES, Dataset, add_noise, generate, load_dataset
+from training.datasets import RECIPES, Dataset, add_noise, generate, load_dataset, smooth
 
 SYSTEMS = ["two-dof", "five-dof"]
 #: Seeds of 3-series datasets that stay smooth: for two-dof, a spring passing close to zero
@@ -178,6 +179,29 @@ def test_noise_statistics_match_the_stated_std():
     assert not np.array_equal(other.q, noisy.q)
     with pytest.raises(UserError, match="already has noise"):
         add_noise(noisy, 0.05, seed=0)
+
+
+def test_smoothing_cuts_the_noise_and_keeps_the_response():
+    clean = generate("five-dof", series=6, recipe="noisy", seed=4, progress=False)
+    noisy = add_noise(clean, 0.05, seed=4)
+    smoothed = smooth(noisy, 21)
+    for name in ("q", "qdot", "qddot"):
+        std = getattr(clean, name).std(axis=(0, 1))
+        before = (getattr(noisy, name) - getattr(clean, name)).std(axis=(0, 1)) / std
+        after = (getattr(smoothed, name) - getattr(clean, name)).std(axis=(0, 1)) / std
+        assert np.all(after < before / 2.5), name  # white noise: ~3x smaller in std
+        # the clean response (frequencies <= 12 rad/s at 100 samples/s) is nearly untouched
+        change = (getattr(smooth(clean, 21), name) - getattr(clean, name)).std(axis=(0, 1)) / std
+        assert np.all(change < 5e-3), name
+    # a cubic passes exactly
+    t = clean.t
+    cubic = dataclasses.replace(clean, q=np.repeat((t ** 3 - 2 * t)[..., None], clean.n, axis=2))
+    np.testing.assert_allclose(smooth(cubic, 21).q, cubic.q, atol=1e-9)
+    assert smoothed.meta["smoothing"] == dict(kind="Savitzky-Golay", window=21, polyorder=3,
+                                              arrays=["q", "qdot", "qddot", "f"])
+    for bad in (20, 3, 2001):
+        with pytest.raises(UserError, match="smoothing window must be an odd integer"):
+            smooth(noisy, bad)
 
 
 # --------------------------------------------------------------------------- files

@@ -29,7 +29,10 @@ class DataConfig:
     ``system``, ``series``, ``recipe``, ``noise`` and ``seed`` are the arguments of
     :func:`training.datasets.generate`; ``validation_fraction`` of the series
     (chosen with ``seed``) is held out for validation, early stopping and the
-    learning-rate schedule.
+    learning-rate schedule. ``smooth`` > 0 runs :func:`training.datasets.smooth`
+    (a Savitzky-Golay filter of that many samples, odd) over every series of the
+    dataset, generated or given, before training: noise reduction for noisy
+    measurements; 0 (the default) leaves the data as it is.
     """
 
     system: str = "two-dof"
@@ -38,10 +41,14 @@ class DataConfig:
     noise: float = 0.0
     seed: int = 0
     validation_fraction: float = 0.2
+    smooth: int = 0
 
     def __post_init__(self):
         _check_positive_int(self, "data", "series")
         _check_int(self, "data", "seed", 0)
+        _check_int(self, "data", "smooth", 0)
+        if self.smooth and (self.smooth % 2 == 0 or self.smooth < 5):
+            raise ConfigError(f"data.smooth must be 0 (off) or an odd number of samples >= 5, got {self.smooth}")
         _check_range(self, "data", "noise", 0.0, math.inf)
         _check_range(self, "data", "validation_fraction", 0.0, 1.0, open_=True)
 

@@ -392,6 +392,34 @@ def add_noise(ds: Dataset, level: float, seed: int) -> Dataset:
     return dataclasses.replace(ds, **noisy, meta=meta)
 
 
+def smooth(ds: Dataset, window: int, polyorder: int = 3) -> Dataset:
+    """The dataset with every measured signal smoothed along time (noise reduction).
+
+    A Savitzky-Golay filter (``scipy.signal.savgol_filter``, ``mode="interp"``) of
+    ``window`` samples and degree ``polyorder`` is run over the time axis of q, qdot,
+    qddot and f of every series and DOF, each array on its own. It passes polynomials
+    of degree ``polyorder`` exactly, so a response sampled well above its frequencies
+    is nearly untouched while white noise shrinks (about 2.5x in std for 31 samples).
+    ``meta["smoothing"]`` records the filter.
+
+    Raises
+    ------
+    UserError
+        If ``window`` is not an odd integer > ``polyorder`` + 1 and <= the samples per series.
+    """
+    from scipy.signal import savgol_filter
+
+    samples = ds.t.shape[1]
+    if not (isinstance(window, int) and window % 2 == 1 and polyorder + 1 < window <= samples):
+        raise UserError(f"smoothing window must be an odd integer in ({polyorder + 1}, {samples}] "
+                        f"(samples per series), got {window!r}")
+    smoothed = {name: savgol_filter(getattr(ds, name), window, polyorder, axis=1, mode="interp")
+                for name in SIGNALS}
+    meta = dict(ds.meta, smoothing=dict(kind="Savitzky-Golay", window=window, polyorder=polyorder,
+                                        arrays=list(SIGNALS)))
+    return dataclasses.replace(ds, **smoothed, meta=meta)
+
+
 # --------------------------------------------------------------------------- loading
 def load_dataset(path, n: int | None = None) -> Dataset:
     """Read and validate a dataset .npz file.

@@ -30,7 +30,7 @@ from llnn_sym.errors import ConfigError, UserError
 
 from . import run_folder as rf
 from .config import RunConfig
-from .datasets import Dataset, generate
+from .datasets import Dataset, generate, smooth
 from .loss import LossScales, loss_terms
 from .model import LLNN, load_weight_arrays, weight_arrays
 from .rollout import rollout_error
@@ -58,9 +58,10 @@ EpochCallback = Callable[[int, LLNN], bool]
 
 def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> Dataset:
     """The given dataset, checked against the config's system and model.n, or the config's
-    default dataset (``training.datasets.generate`` with the ``[data]`` table)."""
+    default dataset (``training.datasets.generate`` with the ``[data]`` table); smoothed
+    when ``data.smooth`` is set."""
+    d = cfg.data
     if data is None:
-        d = cfg.data
         data = generate(d.system, series=d.series, recipe=d.recipe, noise=d.noise, seed=d.seed,
                         progress=progress)
     system = data.meta.get("system")
@@ -74,7 +75,7 @@ def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> 
             f"the dataset has n = {data.n} DOFs (last axis of q) but the config's model.n = "
             f"{cfg.model.n}; use a dataset of that system or --set model.n={data.n}"
         )
-    return data
+    return smooth(data, d.smooth) if d.smooth else data
 
 
 def fingerprint(data: Dataset) -> str:
