@@ -75,6 +75,26 @@ def test_resume_after_interruption_continues_bitwise(tmp_path, two_dof_data):
         np.testing.assert_array_equal(wa[k], wb[k])
 
 
+def test_weight_average_is_validated_saved_and_resumed_bitwise(tmp_path, two_dof_data):
+    raw = train(tiny_config(epochs=3), tmp_path / "raw", two_dof_data, progress=False)
+    # a vanishing decay averages nothing: the raw run, to float32 rounding
+    near = train(tiny_config(epochs=3, ema_decay=1e-9), tmp_path / "near", two_dof_data, progress=False)
+    for a, b in zip(raw.history, near.history):
+        assert b["val_loss"] == pytest.approx(a["val_loss"], rel=1e-4)
+    ema_cfg = tiny_config(epochs=4, ema_decay=0.9)
+    straight = train(ema_cfg, tmp_path / "a", two_dof_data, progress=False)
+    assert [r["val_loss"] for r in straight.history[:3]] != [r["val_loss"] for r in raw.history]
+    with pytest.raises(KeyboardInterrupt):
+        train(ema_cfg, tmp_path / "b", two_dof_data, progress=False, callback=_interrupt_at(3))
+    resumed = train(ema_cfg, tmp_path / "b", two_dof_data, progress=False, resume=True)
+    assert [r["val_loss"] for r in resumed.history] == [r["val_loss"] for r in straight.history]
+    wa, wb = (load_file(str(p / "model.safetensors")) for p in (tmp_path / "a", tmp_path / "b"))
+    for k in wa:
+        np.testing.assert_array_equal(wa[k], wb[k])
+    with pytest.raises(ConfigError, match=r"train.ema_decay must be in \[0, 1\)"):
+        TrainConfig(ema_decay=1.0)
+
+
 def test_cosine_schedule_decays_from_lr_to_min_lr_and_resumes_bitwise(tmp_path, two_dof_data):
     cfg = tiny_config(epochs=5, scheduler="cosine", lr=1e-2, damping_lr=4e-2, min_lr=1e-4,
                       early_stopping_patience=0)

@@ -86,6 +86,11 @@ class TrainConfig:
         (Algorithm 2's latent ODE, RK4 on the data's grid) from the start of every
         validation series for this many seconds, and the weights of the lowest mean
         relative q/qdot error are saved (:func:`training.rollout.rollout_error`).
+    ema_decay : float
+        0 (default): off. In [0, 1): an exponential moving average of the weights,
+        ``ema = decay * ema + (1 - decay) * weights`` after every optimizer step, is
+        what is validated, selected and saved (the training loss is the raw
+        model's); it smooths the epoch-to-epoch swings of the saved model.
     time_budget_s : float
         Stop after this much training wall time, summed over resumed segments (0: none).
     checkpoint_every : int
@@ -114,6 +119,7 @@ class TrainConfig:
     early_stopping_patience: int = 50
     rollout_seconds: float = 0.0
     rollout_every: int = 5
+    ema_decay: float = 0.0
     time_budget_s: float = 0.0
     checkpoint_every: int = 10
     normalize: bool = True
@@ -127,6 +133,8 @@ class TrainConfig:
         _check_range(self, "train", "scheduler_factor", 0.0, 1.0, open_=True)
         _check_range(self, "train", "time_budget_s", 0.0, math.inf)
         _check_range(self, "train", "rollout_seconds", 0.0, math.inf)
+        if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
+            raise ConfigError(f"train.ema_decay must be in [0, 1) (0: off), got {self.ema_decay!r}")
         for key in ("batch_size", "epochs", "checkpoint_every", "rollout_every"):
             _check_positive_int(self, "train", key)
         for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads"):

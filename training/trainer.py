@@ -6,7 +6,8 @@ eq. 17 (:func:`training.loss.loss_terms`) with ReduceLROnPlateau on the
 validation loss or a fixed cosine decay (``train.scheduler``), early stopping
 and a time budget. The saved weights are those of the best validation loss or,
 with ``train.rollout_seconds``, of the best rollout error on the validation
-series (:func:`training.rollout.rollout_error`). Every
+series (:func:`training.rollout.rollout_error`); with ``train.ema_decay`` the
+model validated and saved is the moving average of the weights. Every
 ``train.checkpoint_every`` epochs it writes the resume file, the best weights so
 far, history.csv and metrics.json, so an interrupted run resumes
 (``resume=True``) losing at most one checkpoint interval; the continuation is the
@@ -15,6 +16,7 @@ same as without the interruption. A non-finite loss stops the run with
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import math
@@ -179,6 +181,7 @@ def train(
         scales = LossScales.unit(n, dtype)
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
+    ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
     damping = [model.alpha_raw, model.beta_raw]
     networks = [p for p in model.parameters() if all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
@@ -202,6 +205,10 @@ def train(
         if ckpt["data_fingerprint"] != data_id:
             raise ConfigError(f"cannot resume {run_dir}: it was trained on a different dataset")
         model.load_state_dict(ckpt["model"])
+        if ema is not None:
+            if ckpt.get("ema") is None:
+                raise ConfigError(f"cannot resume {run_dir} with train.ema_decay: it was trained without")
+            ema.model.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         shuffle.set_state(ckpt["shuffle_rng"])
@@ -211,13 +218,16 @@ def train(
     run_dir.mkdir(parents=True, exist_ok=True)
     rf.write_config(run_dir, cfg)
 
+    judged = model if ema is None else ema.model  # what is validated, selected and saved
+
     def checkpoint(stop_reason=None):
-        best = state["best_weights"] or weight_arrays(model)
+        best = state["best_weights"] or weight_arrays(judged)
         rf.write_weights(run_dir, best, {"format": "llnn-sym weights", "epoch": str(state["best_epoch"])})
         rf.write_history(run_dir, state["history"])
         rf.write_metrics(run_dir, _metrics(cfg, state, len(train_t[0]), stop_reason))
         rf.write_resume(run_dir, dict(
-            model=model.state_dict(), optimizer=optimizer.state_dict(),
+            model=model.state_dict(), ema=None if ema is None else ema.model.state_dict(),
+            optimizer=optimizer.state_dict(),
             scheduler=scheduler.state_dict(), shuffle_rng=shuffle.get_state(),
             torch_rng=torch.get_rng_state(), numpy_rng=np.random.get_state(),
             config=cfg.to_dict(), data_fingerprint=data_id, **state,
@@ -254,9 +264,11 @@ def train(
                 optimizer.zero_grad(set_to_none=True)
                 terms.total.backward()
                 optimizer.step()
+                if ema is not None:
+                    ema.update(model)
                 w = idx.numel() / N
                 sums += w * np.array([terms.total.item(), terms.recon.item(), terms.force.item()])
-            val = _evaluate(model, val_t, cfg, scales)
+            val = _evaluate(judged, val_t, cfg, scales)
             if not math.isfinite(val[0]):
                 raise TrainingDiverged(
                     f"the validation loss became {val[0]} in epoch {epoch}; the last good "
@@ -268,15 +280,15 @@ def train(
             state["epoch"] = epoch
             row = dict(epoch=epoch, train_loss=sums[0], train_recon=sums[1], train_force=sums[2],
                        val_loss=val[0], val_recon=val[1], val_force=val[2],
-                       lr=optimizer.param_groups[0]["lr"], alpha=model.alpha.item(),
-                       beta=model.beta.item(), elapsed_s=state["elapsed"])
+                       lr=optimizer.param_groups[0]["lr"], alpha=judged.alpha.item(),
+                       beta=judged.beta.item(), elapsed_s=state["elapsed"])
             score = val[0]
             if tc.rollout_seconds:
                 rolled = epoch % tc.rollout_every == 0
-                score = rollout_error(model, val_ds, tc.rollout_seconds) if rolled else math.inf
+                score = rollout_error(judged, val_ds, tc.rollout_seconds) if rolled else math.inf
                 row["val_rollout"] = score if rolled else None
             if score < state["best_val"]:
-                state.update(best_val=score, best_epoch=epoch, best_weights=weight_arrays(model))
+                state.update(best_val=score, best_epoch=epoch, best_weights=weight_arrays(judged))
             state["history"].append(row)
             bar.update(1)
             bar.set_postfix(train=f"{sums[0]:.3g}", val=f"{val[0]:.3g}", lr=f"{row['lr']:.2g}",
@@ -291,8 +303,21 @@ def train(
     checkpoint(stop_reason)
     metrics = _metrics(cfg, state, N, stop_reason)
     best = LLNN(cfg.model).to(dtype)
-    load_weight_arrays(best, state["best_weights"] or weight_arrays(model))
+    load_weight_arrays(best, state["best_weights"] or weight_arrays(judged))
     return TrainResult(best, metrics, state["history"], run_dir)
+
+
+class _Average:
+    """An exponential moving average of a model's parameters (buffers copied as they are)."""
+
+    def __init__(self, model: LLNN, decay: float):
+        self.model, self.decay = copy.deepcopy(model), decay
+        self.model.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: LLNN) -> None:
+        for avg, p in zip(self.model.parameters(), model.parameters()):
+            avg.lerp_(p, 1.0 - self.decay)
 
 
 def cosine_rate(lr: float, min_lr: float, epoch: int, epochs: int) -> float:
