@@ -12,7 +12,10 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 - ``two-dof``: the config as shipped;
 - ``two-dof-noisy``: ``data.noise=0.05`` (5 % noise on the data);
 - ``five-dof``: the config as shipped;
-- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05``.
+- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=21``:
+  the paper's noisy recipe, then a 21-sample Savitzky-Golay filter over every series
+  (``training.datasets.smooth``). Our addition: trained on the raw noisy data the
+  model fails (paper case e_q1 1.56; benchmarks/RESULTS.md, "Noisy data").
 
 Reported per run: e_q_i and e_qdot_i per DOF; per experiment: their mean and
 sample variance (ddof 1) over the seeds, next to the paper's numbers (the paper
@@ -84,7 +87,7 @@ EXPERIMENTS = {e.name: e for e in (
     Experiment("two-dof-noisy", "two-dof", CONFIGS / "two_dof.toml", ("data.noise=0.05",), True),
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
-               ("data.recipe=noisy", "data.series=100", "data.noise=0.05"), True),
+               ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=21"), True),
 )}
 
 
