@@ -122,13 +122,16 @@ class MPCSettings:
         as the true systems, too large for neural-network ROMs. By default the
         NLP calls the one-period model F (and its derivatives) N times by ``map``.
     warm_start : {"primal-dual", "primal", "none"}
+        What the next solve starts from: the shifted plan with IPOPT's
+        multipliers, the plan only, or a cold guess. ``rti`` uses no multipliers
+        (its Hessian needs none); with ``"none"`` every RTI solve is a cold one.
     max_iter : int
         IPOPT iterations per solve; for ``rti``, SQP steps of a cold start.
     tol : float
         IPOPT tolerance; for ``rti``, a cold start has converged when no
         variable moves by more than ``tol`` in a step.
     verbose : bool
-        Show IPOPT's output.
+        Show IPOPT's output (``rti`` prints nothing).
     """
 
     horizon: int = 30
@@ -163,7 +166,8 @@ class MPCSettings:
                 raise UserError(f"MPC {name} = {getattr(self, name)!r}; expected one of {', '.join(allowed)}")
         if self.method == "rti" and self.hessian != "gauss-newton":
             raise UserError(f"MPC method 'rti' is a Gauss-Newton scheme: set hessian='gauss-newton' "
-                            f"(got {self.hessian!r})")
+                            f"(got {self.hessian!r}), or method='ipopt' for this Hessian "
+                            "(CLI: --hessian gauss-newton, or --method ipopt)")
         if self.model_sym not in (None, "SX", "MX"):
             raise UserError(f"MPC model_sym = {self.model_sym!r}; expected None, SX or MX")
         if not (isinstance(self.horizon, int) and self.horizon >= 1):
@@ -263,6 +267,7 @@ class MPC:
         if np.any(self._u_lo > self._u_hi):
             raise UserError(f"MPC input bounds: u_min {self._u_lo} exceeds u_max {self._u_hi}")
         self._solver, self._sizes = self._build()
+        self._bound_args = self._bounds()
         self._guess: dict | None = None
         self.set_target(target_q, target_qdot, target_u)
 
@@ -344,9 +349,8 @@ class MPC:
         ``qp``: CasADi's sparse active-set ``qrqp`` on those sparsities, for the step dw;
         ``residual(w, p) -> r``, the cost is |r|^2.
         """
-        Jr = ca.jacobian(r, w)
-        data = ca.Function("rti_qp_data", [w, p], [2 * ca.mtimes(Jr.T, Jr), 2 * ca.mtimes(Jr.T, r), g,
-                                                   ca.jacobian(g, w)],
+        H, grad = _gauss_newton(r, w)
+        data = ca.Function("rti_qp_data", [w, p], [H, grad, g, ca.jacobian(g, w)],
                            ["w", "p"], ["H", "grad", "g", "A"])
         if self.settings.expand:
             data = data.expand()
@@ -425,6 +429,9 @@ class MPC:
         lbg, ubg = np.zeros(n_eq), np.zeros(n_eq)
         if self._y_bounds is not None:
             lbg, ubg = np.r_[lbg, self._y_bounds[0]], np.r_[ubg, self._y_bounds[1]]
+        for name, lo, hi in (("x_min / x_max", x_lo, x_hi), ("y_min / y_max", lbg, ubg)):
+            if np.any(lo > hi):
+                raise UserError(f"MPC bounds {name}: a lower bound exceeds its upper bound")
         return dict(lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
 
     def reset(self) -> None:
@@ -445,7 +452,7 @@ class MPC:
         """
         x0 = _vector(x0, 2 * self.model.m, "x0")
         guess = self._guess if self._guess is not None else self._cold_guess(x0)
-        args = dict(p=self._parameters(x0), **self._bounds(), **guess)
+        args = dict(p=self._parameters(x0), **self._bound_args, **guess)
         if self.settings.method == "rti":
             return self._solve_rti(args, warm=self._guess is not None)
         N, nx, nu = self.settings.horizon, self._sizes["nx"], self.n_u
@@ -476,14 +483,18 @@ class MPC:
         start = time.perf_counter()
         steps, status = 0, "rti step" if warm else f"not converged in max_iter = {s.max_iter} steps"
         for steps in range(1, 2 if warm else s.max_iter + 1):
-            H, grad, g, A = data(w, p)
-            g = np.array(g, float).ravel()
-            sol = qp(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w,
-                     lba=args["lbg"] - g, uba=args["ubg"] - g)
-            if not qp.stats()["success"]:
-                status = f"QP failed: {qp.stats()['return_status']}"
+            try:
+                H, grad, g, A = data(w, p)
+                g = np.array(g, float).ravel()
+                sol = qp(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w,
+                         lba=args["lbg"] - g, uba=args["ubg"] - g)
+            except RuntimeError as exc:
+                status = f"solver error: {str(exc).strip().splitlines()[-1]}"
                 break
             dw = np.array(sol["x"], float).ravel()
+            if not qp.stats()["success"] or not np.all(np.isfinite(dw)):
+                status = f"QP failed: {qp.stats()['return_status'] if qp.stats()['success'] else 'non-finite step'}"
+                break
             w = w + dw
             if not warm and np.max(np.abs(dw)) <= s.tol:
                 status = "converged"
@@ -517,10 +528,15 @@ def _gauss_newton_hessian(w: ca.MX, p: ca.MX, r: ca.MX, ng: int) -> ca.Function:
     a tracking optimum with small residuals.
     """
     lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", ng)
-    Jr = ca.jacobian(r, w)
-    H = 2 * lam_f * ca.mtimes(Jr.T, Jr)
-    return ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [ca.triu(H)],
+    H, _ = _gauss_newton(r, w)
+    return ca.Function("nlp_hess_l", [w, p, lam_f, lam_g], [ca.triu(lam_f * H)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
+
+def _gauss_newton(r: ca.MX, w: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """(2 J_r^T J_r, 2 J_r^T r): the Gauss-Newton Hessian and the gradient of |r(w)|^2."""
+    Jr = ca.jacobian(r, w)
+    return 2 * ca.mtimes(Jr.T, Jr), 2 * ca.mtimes(Jr.T, r)
 
 
 def _compile(functions: dict, build_dir: str) -> str:

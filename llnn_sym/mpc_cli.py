@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
     parser.add_argument("--method", choices=METHODS,
                         help="'ipopt' to convergence or 'rti', one Gauss-Newton SQP step per period "
-                             "(default: the scenario's; rti needs --hessian gauss-newton)")
+                             "(default: the scenario's; rti implies --hessian gauss-newton)")
     parser.add_argument("--hessian", choices=HESSIANS, help="Hessian (default: the scenario's)")
     parser.add_argument("--codegen", choices=CODEGEN, help="'c': solve from gcc-compiled generated C")
     parser.add_argument("--expand", action="store_true", help="expand the whole NLP to SX (small models)")
@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _overrides(args) -> dict:
     out = {k: getattr(args, k) for k in ("horizon", "period", "method", "hessian", "codegen", "max_iter")
            if getattr(args, k) is not None}
+    if out.get("method") == "rti" and "hessian" not in out:
+        out["hessian"] = "gauss-newton"  # the only Hessian of the real-time iteration
     if args.expand:
         out["expand"] = True
     if args.show_solver:

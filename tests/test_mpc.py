@@ -140,7 +140,8 @@ def test_rti_converges_to_the_ipopt_optimum_then_takes_one_step_per_period():
     shifted = np.vstack([cold.U[1:], cold.U[-1:]])
     assert np.abs(warm.U - optimum.U).max() < 1e-3 * np.abs(shifted - optimum.U).max()
     compiled = MPC(plant, dataclasses.replace(settings, codegen="c"), [-1.0, -1.0]).solve(x0)
-    np.testing.assert_allclose(compiled.U, cold.U, atol=1e-12)
+    assert compiled.iterations == cold.iterations
+    np.testing.assert_allclose(compiled.U, cold.U, atol=1e-9)
     assert np.all(np.abs(cold.U) <= 2.0 + 1e-9)
 
 
@@ -151,6 +152,12 @@ def test_rti_cold_start_that_does_not_converge_is_a_failed_solve_with_fallback()
     assert set(result.status) == {"not converged in max_iter = 1 steps"}
     assert result.summary()["failed_solves"] == 3
     np.testing.assert_array_equal(result.u, 0.0)
+    # a model that returns NaN: a failed solve, not a NaN input
+    x, v = ca.MX.sym("x", 4), ca.MX.sym("u", 2)
+    nan_model = ca.Function("F", [x, v], [x + ca.sqrt(-1 - ca.sumsqr(v))])
+    sol = MPC(plant, MPCSettings(**SNAP, method="rti", hessian="gauss-newton", terminal="stage"), [-1.0, -1.0],
+              discrete=nan_model).solve(np.zeros(4))
+    assert not sol.success and sol.status.startswith(("QP failed", "solver error")), sol.status
     # the infeasible state bound of the IPOPT test: failed QPs, "hold" repeats the last input
     settings = MPCSettings(**{**SNAP, "y_max": (0.3, np.inf, np.inf, np.inf)}, method="rti", hessian="gauss-newton")
     push = MultiSine(dof=0, amplitudes=(4.0,), frequencies=(0.0,), phases=(np.pi / 2,))

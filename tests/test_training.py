@@ -16,7 +16,7 @@ from training.datasets import Dataset, generate
 from training.loss import physical_force
 from training.model import LLNN, _inv_softplus, weight_arrays
 from training.rollout import rollout_error
-from training.trainer import TrainingDiverged, cosine_rate, train
+from training.trainer import TrainingDiverged, _Average, cosine_rate, train
 from training.validate import Case, relative_errors, simulate_model
 
 TINY_MODEL = dict(n=2, m=2, encoder_width=8, decoder_width=8, potential_depth=1,
@@ -84,6 +84,21 @@ def test_weight_average_is_validated_saved_and_resumed_bitwise(tmp_path, two_dof
     ema_cfg = tiny_config(epochs=4, ema_decay=0.9)
     straight = train(ema_cfg, tmp_path / "a", two_dof_data, progress=False)
     assert [r["val_loss"] for r in straight.history[:3]] != [r["val_loss"] for r in raw.history]
+    saved = load_file(str(tmp_path / "a" / "model.safetensors"))  # the average, not the raw weights
+    train(tiny_config(epochs=4), tmp_path / "raw4", two_dof_data, progress=False)
+    raw_saved = load_file(str(tmp_path / "raw4" / "model.safetensors"))
+    assert any(not np.array_equal(saved[k], raw_saved[k]) for k in saved)
+    # the update itself: avg <- decay avg + (1 - decay) weights, parameters only
+    model = LLNN(ModelConfig(**TINY_MODEL))
+    avg = _Average(model, 0.9)
+    before = [p.detach().clone() for p in avg.model.parameters()]
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    avg.update(model)
+    for b0, a1, p in zip(before, avg.model.parameters(), model.parameters()):
+        torch.testing.assert_close(a1, 0.9 * b0 + 0.1 * p, rtol=1e-6, atol=1e-6)
+    assert all(not p.requires_grad for p in avg.model.parameters())
     with pytest.raises(KeyboardInterrupt):
         train(ema_cfg, tmp_path / "b", two_dof_data, progress=False, callback=_interrupt_at(3))
     resumed = train(ema_cfg, tmp_path / "b", two_dof_data, progress=False, resume=True)

@@ -399,7 +399,7 @@ def smooth(ds: Dataset, window: int, polyorder: int = 3) -> Dataset:
     ``window`` samples and degree ``polyorder`` is run over the time axis of q, qdot,
     qddot and f of every series and DOF, each array on its own. It passes polynomials
     of degree ``polyorder`` exactly, so a response sampled well above its frequencies
-    is nearly untouched while white noise shrinks (about 2.5x in std for 31 samples).
+    is nearly untouched while white noise shrinks (about 3x in std for 21 samples).
     ``meta["smoothing"]`` records the filter.
 
     Raises

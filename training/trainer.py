@@ -77,6 +77,9 @@ def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> 
             f"the dataset has n = {data.n} DOFs (last axis of q) but the config's model.n = "
             f"{cfg.model.n}; use a dataset of that system or --set model.n={data.n}"
         )
+    if d.smooth > data.t.shape[1]:
+        raise ConfigError(f"data.smooth = {d.smooth} samples is longer than the dataset's series "
+                          f"({data.t.shape[1]} samples)")
     return smooth(data, d.smooth) if d.smooth else data
 
 
@@ -205,9 +208,10 @@ def train(
         if ckpt["data_fingerprint"] != data_id:
             raise ConfigError(f"cannot resume {run_dir}: it was trained on a different dataset")
         model.load_state_dict(ckpt["model"])
+        if (ema is None) != (ckpt.get("ema") is None):  # the saved scores are of the other model
+            raise ConfigError(f"cannot resume {run_dir}: train.ema_decay cannot be switched on or off "
+                              "on --resume")
         if ema is not None:
-            if ckpt.get("ema") is None:
-                raise ConfigError(f"cannot resume {run_dir} with train.ema_decay: it was trained without")
             ema.model.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -308,7 +312,8 @@ def train(
 
 
 class _Average:
-    """An exponential moving average of a model's parameters (buffers copied as they are)."""
+    """An exponential moving average of a model's parameters (its buffers, the fixed
+    normalization, copied once)."""
 
     def __init__(self, model: LLNN, decay: float):
         self.model, self.decay = copy.deepcopy(model), decay
