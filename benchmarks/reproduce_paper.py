@@ -10,7 +10,8 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 (``training.validate.validate``) on the paper's validation case:
 
 - ``two-dof``: the config as shipped;
-- ``two-dof-noisy``: ``data.noise=0.05`` (5 % noise on the data);
+- ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21`` (5 % noise on the data, then the
+  smoothing below; raw, it beats the paper too, by less);
 - ``five-dof``: the config as shipped;
 - ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=21``:
   the paper's noisy recipe, then a 21-sample Savitzky-Golay filter over every series
@@ -27,9 +28,9 @@ Outputs in ``--out``: ``table.md`` (also printed), ``results.json`` and one
 response plot per run, ``EXPERIMENT-sSEED.png`` (``training.validate.plot``).
 Run folders go to ``--runs-dir`` (default ``OUT/runs``) as ``EXPERIMENT-sSEED``;
 a folder whose metrics.json has a stop reason (a finished run) and whose
-config.toml is the experiment's is reused without training, and an unfinished
-one with a checkpoint is resumed, so an interrupted reproduction can be rerun
-with the same command.
+config.toml is the experiment's is reused without training (one of another
+config is refused), and an unfinished one with a checkpoint is resumed, so an
+interrupted reproduction can be rerun with the same command.
 
 ``--evaluate SPECS`` skips training and evaluates existing run folders or
 ``pretrained:NAME`` models (experiment from their ``data.system`` and ``data.noise``).
@@ -84,7 +85,8 @@ class Experiment:
 
 EXPERIMENTS = {e.name: e for e in (
     Experiment("two-dof", "two-dof", CONFIGS / "two_dof.toml", (), False),
-    Experiment("two-dof-noisy", "two-dof", CONFIGS / "two_dof.toml", ("data.noise=0.05",), True),
+    Experiment("two-dof-noisy", "two-dof", CONFIGS / "two_dof.toml",
+               ("data.noise=0.05", "data.smooth=21"), True),
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
                ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=21"), True),
@@ -196,9 +198,14 @@ def _trained(exp: Experiment, seed: int, run_dir: Path, quick: bool):
     cfg = experiment_config(exp, seed, quick)
     metrics = run_dir / METRICS
     if metrics.is_file() and json.loads(metrics.read_text()).get("stop_reason"):
-        if read_config(run_dir).to_dict() == cfg.to_dict():
-            model, _ = _load(run_dir)
-            return model, cfg, "reused"
+        if read_config(run_dir).to_dict() != cfg.to_dict():
+            from llnn_sym.errors import UserError
+
+            raise UserError(f"{run_dir} holds a finished run of another config than experiment "
+                            f"{exp.name} seed {seed} (a shipped config changed?); move it away or "
+                            "use another --runs-dir")
+        model, _ = _load(run_dir)
+        return model, cfg, "reused"
     resume = (run_dir / RESUME).is_file()
     train(cfg, run_dir, resume=resume, progress=False)
     model, _ = _load(run_dir)  # the saved (selected) weights in float64, as `llnn validate` sees them

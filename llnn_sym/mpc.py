@@ -492,8 +492,11 @@ class MPC:
                 status = f"solver error: {str(exc).strip().splitlines()[-1]}"
                 break
             dw = np.array(sol["x"], float).ravel()
-            if not qp.stats()["success"] or not np.all(np.isfinite(dw)):
-                status = f"QP failed: {qp.stats()['return_status'] if qp.stats()['success'] else 'non-finite step'}"
+            if not qp.stats()["success"]:
+                status = f"QP failed: {qp.stats()['return_status']}"
+                break
+            if not np.all(np.isfinite(dw)):
+                status = "QP failed: non-finite step"
                 break
             w = w + dw
             if not warm and np.max(np.abs(dw)) <= s.tol:

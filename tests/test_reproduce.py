@@ -50,6 +50,11 @@ def test_quick_two_dof_table_json_and_reuse(tmp_path, capsys):
     resumed = json.loads((out / "results.json").read_text())["runs"][0]
     assert resumed["status"] == "resumed" and resumed["stop_reason"] == "epochs"
     assert resumed["e_q"] == run["e_q"]
+    # a finished folder of another config is refused, not overwritten or continued
+    config = out / "runs" / "two-dof-s0" / "config.toml"
+    config.write_text(config.read_text().replace("epochs = 2", "epochs = 3"))
+    assert reproduce.main(argv) == 2
+    assert "holds a finished run of another config" in capsys.readouterr().err
 
 
 def test_unknown_experiment_is_a_user_error(tmp_path, capsys):
