@@ -13,10 +13,11 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 - ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21`` (5 % noise on the data, then the
   smoothing below; raw, it beats the paper too, by less);
 - ``five-dof``: the config as shipped;
-- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=21``:
-  the paper's noisy recipe, then a 21-sample Savitzky-Golay filter over every series
-  (``training.datasets.smooth``). Our addition: trained on the raw noisy data the
-  model fails (paper case e_q1 1.56; benchmarks/RESULTS.md, "Noisy data").
+- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=21
+  train.epochs=300``: the paper's noisy recipe, then a 21-sample Savitzky-Golay filter over
+  every series (``training.datasets.smooth``), trained 300 epochs (its runs select epochs
+  100-200). Our addition: trained on the raw noisy data the model fails (paper case e_q1
+  1.56; benchmarks/RESULTS.md, "Noisy data").
 
 Reported per run: e_q_i and e_qdot_i per DOF; per experiment: their mean and
 sample variance (ddof 1) over the seeds, next to the paper's numbers (the paper
@@ -36,8 +37,8 @@ interrupted reproduction can be rerun with the same command.
 ``pretrained:NAME`` models (experiment from their ``data.system`` and ``data.noise``).
 
 Cost: the full reproduction is 12 trainings, one at a time on one torch thread:
-~7 min each for two-dof (the shipped run took 396 s) and ~9-15 min for five-dof
-(554 s shipped; the noisy recipe has 100 series), about 2 hours on a free core
+~7 min each for two-dof (the shipped run took 396 s) and ~10-20 min for five-dof
+(the shipped 600-epoch run took 1240 s; the noisy recipe has 100 series), 2-3 hours on a free core
 and **several hours on this shared 2-core machine**; the validations add ~10 s
 per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
 the whole pipeline, a few seconds per run; its numbers mean nothing.
@@ -89,7 +90,8 @@ EXPERIMENTS = {e.name: e for e in (
                ("data.noise=0.05", "data.smooth=21"), True),
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
-               ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=21"), True),
+               ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=21",
+                "train.epochs=300"), True),
 )}
 
 

@@ -21,11 +21,14 @@ def test_two_dof_beats_the_paper_on_every_error():
 
 
 def test_five_dof_matches_its_recorded_accuracy():
-    """Recorded in benchmarks/RESULTS.md (Five-dof recipe, run d): better than the paper on e_q of DOFs 2-5."""
+    """Recorded in benchmarks/RESULTS.md (Five-dof recipe, run f): better than the paper on e_q of
+    DOFs 1, 2, 3 and 5 and on e_qdot3."""
     v = validate_paper_case(load_model("pretrained:five-dof"), get_system("five-dof"))
-    np.testing.assert_allclose(v.e_q, [0.174, 0.0984, 0.0471, 0.0404, 0.0150], rtol=0.02)
-    np.testing.assert_allclose(v.e_qdot, [0.402, 0.189, 0.102, 0.0835, 0.0342], rtol=0.02)
-    assert np.all(v.e_q[1:] < np.array(PAPER_ERRORS["five-dof"]["e_q"][1:]))
+    np.testing.assert_allclose(v.e_q, [0.0974, 0.0560, 0.0316, 0.0456, 0.0132], rtol=0.02)
+    np.testing.assert_allclose(v.e_qdot, [0.302, 0.1667, 0.0909, 0.0674, 0.0246], rtol=0.02)
+    paper = PAPER_ERRORS["five-dof"]
+    assert np.all(v.e_q[[0, 1, 2, 4]] < np.array(paper["e_q"])[[0, 1, 2, 4]])
+    assert v.e_qdot[2] < paper["e_qdot"][2]
 
 
 @pytest.mark.parametrize("name", ["two-dof", "five-dof"])
