@@ -182,8 +182,7 @@ def main() -> None:
     ], desc="variants", unit="variant"):
         rows.append(time_variant(label, rom, settings, args.steps, discrete))
     median = {r["variant"]: r["solve_time_median_s"] for r in rows}
-    ratio = median["torch-callback, RTI"] / median["casadi-rom, RTI"]
-    ratios = {"callback_over_casadi_rti": ratio,
+    ratios = {"callback_over_casadi_rti": median["torch-callback, RTI"] / median["casadi-rom, RTI"],
               "callback_over_compiled_rti": median["torch-callback, RTI"] / median["casadi-rom, RTI, compiled C"]}
     if not args.no_extras:
         ratios["callback_over_casadi_ipopt_lbfgs"] = (median["torch-callback, IPOPT L-BFGS"]
