@@ -1,7 +1,7 @@
 """``export_rom``: a run folder -> a verified ROM folder (the contract of DESIGN.md).
 
     ROM_DIR/NAME.casadi   one per contract function (``llnn_sym.rom.CONTRACT``)
-    ROM_DIR/rom.json      n, m, alpha, beta, kinetic variant, names, versions,
+    ROM_DIR/rom.json      n, m, alpha, beta, kinetic and damping variants, names, versions,
                           sha256 of the weights and of every file, verification
     ROM_DIR/c/            rom.c, rom.h and librom.so
 
@@ -158,6 +158,8 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
         "m": system.m,
         "alpha": system.params["alpha"],
         "beta": system.params["beta"],
+        "damping": config.damping,
+        **({"damping_matrix": system.params["damping_matrix"].tolist()} if config.damping == "reference" else {}),
         "kinetic": config.kinetic,
         "activation": config.activation,
         "mass_epsilon": config.mass_epsilon,

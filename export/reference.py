@@ -5,6 +5,7 @@ evaluated here from the torch :class:`training.model.LLNN` with automatic
 differentiation (``torch.func``), batched over samples, in float64:
 
     mass = d2T/dzdot2,  stiffness = d2V/dz2,  damping = alpha M + beta K
+        (for model.damping = "reference" at z0 = encode(0), zdot = 0)
     latent_force = d/dt dT/dzdot - dT/dz + dV/dz + C zdot          (paper eq. 13)
     force_q = J_enc^T latent_force(z, J_enc qdot, J_enc qddot + (dJ_enc/dt) qdot)  (eq. 14)
     ode: zddot = M^-1 (J_dec^T u - latent_force(z, zdot, 0))          (Algorithm 2)
@@ -46,6 +47,8 @@ class TorchReference:
         return hessian(self._V)(z)
 
     def _damping(self, z, zd):
+        if self.model.cfg.damping == "reference":  # frozen at z0 = encode(0), zdot = 0
+            z, zd = self.model.encode(torch.zeros(self.model.cfg.n, dtype=z.dtype)), torch.zeros_like(zd)
         return self.model.alpha * self._mass(z, zd) + self.model.beta * self._stiffness(z)
 
     def _latent_force(self, z, zd, zdd):

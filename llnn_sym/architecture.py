@@ -11,11 +11,20 @@ from .errors import ConfigError
 
 ACTIVATION_NAMES = ("gelu", "elu", "softplus", "tanh")
 KINETIC_VARIANTS = ("structured", "mlp")
+DAMPING_VARIANTS = ("hessian", "reference")
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """Architecture of an L-LNN (paper Table 2)."""
+    """Architecture of an L-LNN (paper Table 2).
+
+    ``damping`` chooses the damping law: ``hessian`` is the paper's position-dependent
+    Rayleigh damping C(z) = alpha H_T(z) + beta H_V(z) (eq. 13); ``reference`` is
+    classical Rayleigh damping, the same combination frozen at the reference
+    configuration q = 0: C = alpha H_T(z0) + beta H_V(z0) with z0 = encode(0), a
+    constant matrix (for systems whose viscous damping does not stiffen with the
+    springs, such as C = c K_linear; q = 0 should be a stable equilibrium).
+    """
 
     n: int
     m: int
@@ -30,6 +39,7 @@ class ModelConfig:
     kinetic_depth: int = 1
     kinetic_width: int = 128
     mass_epsilon: float = 1e-3
+    damping: str = "hessian"
 
     def __post_init__(self):
         if self.activation == "relu":
@@ -45,6 +55,10 @@ class ModelConfig:
         if self.kinetic not in KINETIC_VARIANTS:
             raise ConfigError(
                 f"model.kinetic = {self.kinetic!r}; expected one of {', '.join(KINETIC_VARIANTS)}"
+            )
+        if self.damping not in DAMPING_VARIANTS:
+            raise ConfigError(
+                f"model.damping = {self.damping!r}; expected one of {', '.join(DAMPING_VARIANTS)}"
             )
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)

@@ -446,6 +446,9 @@ def _steps_section(steps: Sequence[Step]) -> str:
 
 def _model_rows(model: MechanicalSystem, info: dict) -> list[list[str]]:
     rows = [["physical DOFs n", str(model.n)], ["latent dimension m", str(model.m)]]
+    if "damping" in model.params:
+        rows.append(["damping law", {"hessian": "Rayleigh on the Hessians (paper eq. 13)",
+                                     "reference": "Rayleigh, frozen at q = 0"}[model.params["damping"]]])
     for key in ("alpha", "beta"):
         if key in model.params:
             rows.append([f"Rayleigh {key}", f"{float(model.params[key]):.5g}"])

@@ -9,19 +9,23 @@ physical units:
     V(z)     = energy_scale P(z)
     structured T: M(z) = energy_scale (L(z) L(z)^T + eps I) in closed form
     mlp T:        T(z, zdot) = energy_scale K([z; zdot]),  M = d2T/dzdot2
-    damping       C = alpha M + beta K                       (RayleighDamping)
+    damping       C = alpha M + beta K                       (RayleighDamping, paper eq. 13)
+                  or, with model.damping = "reference", that matrix at z0 = encode(0),
+                  a constant                                 (ConstantDamping)
 
 Every derived quantity (mass, stiffness, forces, ode, lift, output) then comes
 from :class:`MechanicalSystem`. :func:`rom_functions` names them as the exported
 folder's contract (``encode(q) -> z``, ``ode(x, u) -> xdot``, ...), and
 :func:`load_rom` rebuilds a system from an exported folder's ``.casadi`` files.
 The system's ``params`` hold the metadata: ``alpha``, ``beta``, ``kinetic``
-(variant), ``activation``, ``mass_epsilon`` and the training normalization
+(variant), ``activation``, ``mass_epsilon``, ``damping`` (variant; ``damping_matrix``
+(m, m) for ``reference``) and the training normalization
 ``q_shift``, ``q_scale`` ((n,) arrays, the range the model was trained on) and
 ``energy_scale``.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import tomllib
@@ -33,7 +37,7 @@ import numpy as np
 
 from .architecture import ModelConfig
 from .errors import ConfigError, ModelFolderError
-from .mechanics import MechanicalSystem, RayleighDamping
+from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
 from .specs import resolve_run_dir
 
@@ -56,7 +60,7 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 ROM_FILE = "rom.json"
 #: scalar metadata a ROM folder's rom.json carries into ``MechanicalSystem.params``
-_PARAMS = ("alpha", "beta", "kinetic", "activation", "mass_epsilon", "energy_scale")
+_PARAMS = ("alpha", "beta", "kinetic", "activation", "mass_epsilon", "damping", "energy_scale")
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.toml"
 
@@ -149,7 +153,7 @@ def rom_from_arrays(
         def kinetic_energy(z, zdot):
             return energy_scale * kin(ca.vertcat(z, zdot))
 
-    return MechanicalSystem(
+    system = MechanicalSystem(
         name=name,
         m=m,
         n=n,
@@ -168,11 +172,18 @@ def rom_from_arrays(
             kinetic=config.kinetic,
             activation=config.activation,
             mass_epsilon=config.mass_epsilon,
+            damping=config.damping,
             q_shift=shift,
             q_scale=scale,
             energy_scale=energy_scale,
         ),
     )
+    if config.damping == "reference":  # the Rayleigh matrix frozen at z0 = encode(0)
+        z0 = system.encode_function(ca.DM.zeros(n))
+        C0 = np.array(system.damping_function(z0, ca.DM.zeros(m)))
+        system = dataclasses.replace(system, damping=ConstantDamping(C0),
+                                     params={**system.params, "damping_matrix": C0})
+    return system
 
 
 # --------------------------------------------------------------------------- run folders
@@ -403,7 +414,7 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
         potential=lambda z: f["potential"](z),
         kinetic=kinetic,
         mass=mass,
-        damping=RayleighDamping(float(meta["alpha"]), float(meta["beta"])),
+        damping=_damping_law(meta, path, m),
         encoder=lambda q: f["encode"](q),
         decoder=lambda z: f["decode"](z),
         sym=sym,
@@ -411,3 +422,15 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
         physical_names=tuple(meta.get("physical_names", [f"q{i + 1}" for i in range(n)])),
         params=params,
     )
+
+
+def _damping_law(meta: dict, rom_dir: Path, m: int):
+    """The damping law rom.json describes: Rayleigh (alpha, beta), or with ``"damping":
+    "reference"`` the constant ``damping_matrix`` (m, m)."""
+    if meta.get("damping", "hessian") != "reference":
+        return RayleighDamping(float(meta["alpha"]), float(meta["beta"]))
+    C = np.asarray(meta.get("damping_matrix", []), dtype=float)
+    if C.shape != (m, m):
+        raise ModelFolderError(f"{Path(rom_dir) / ROM_FILE}: damping_matrix has shape {C.shape}, "
+                               f"expected ({m}, {m}) for damping = 'reference'")
+    return ConstantDamping(C)

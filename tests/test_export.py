@@ -26,11 +26,11 @@ TINY = dict(encoder_width=5, decoder_width=5, potential_depth=2, potential_width
 needs_cc = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
 
 
-def make_run(folder: Path, kinetic: str, n=2, m=2, seed=0) -> Path:
+def make_run(folder: Path, kinetic: str, n=2, m=2, seed=0, damping="hessian") -> Path:
     """A run folder of a random model: config.toml with a [model] table, model.safetensors."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation="gelu", **TINY)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation="gelu", damping=damping, **TINY)
     model = LLNN(cfg).double()
     model.set_normalization(rng.normal(size=n) * 0.1, rng.uniform(0.5, 2, size=n), 2.0)
     with torch.no_grad():
@@ -39,18 +39,21 @@ def make_run(folder: Path, kinetic: str, n=2, m=2, seed=0) -> Path:
     folder.mkdir(parents=True)
     save_file(weight_arrays(model), str(folder / "model.safetensors"))
     table = "".join(f"{k} = {v}\n" for k, v in TINY.items())
-    (folder / "config.toml").write_text(f'[model]\nn = {n}\nm = {m}\nkinetic = "{kinetic}"\n{table}')
+    (folder / "config.toml").write_text(
+        f'[model]\nn = {n}\nm = {m}\nkinetic = "{kinetic}"\ndamping = "{damping}"\n{table}')
     return folder
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """One exported structured ROM (with C) and one mlp ROM (without C)."""
+    """Exported ROMs: structured (with C), mlp (without C), structured with reference damping."""
     root = tmp_path_factory.mktemp("export")
     out = {}
-    for kinetic, c in (("structured", find_compiler() is not None), ("mlp", False)):
-        run = make_run(root / f"run-{kinetic}", kinetic)
-        out[kinetic] = (run, export_rom(run, root / f"rom-{kinetic}", c=c, samples=16, progress=False))
+    for key, kinetic, damping, c in (("structured", "structured", "hessian", find_compiler() is not None),
+                                     ("mlp", "mlp", "hessian", False),
+                                     ("reference", "structured", "reference", False)):
+        run = make_run(root / f"run-{key}", kinetic, damping=damping)
+        out[key] = (run, export_rom(run, root / f"rom-{key}", c=c, samples=16, progress=False))
     return out
 
 
@@ -69,7 +72,7 @@ def test_folder_holds_the_contract(exported):
     assert max(result.torch_difference.values()) < 1e-12
 
 
-@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+@pytest.mark.parametrize("kinetic", ["structured", "mlp", "reference"])
 def test_load_rom_round_trip_reproduces_every_function(exported, kinetic):
     run, result = exported[kinetic]
     loaded, rebuilt = rom_functions(load_rom(result.rom_dir)), rom_functions(rom_from_run(run))
@@ -78,6 +81,22 @@ def test_load_rom_round_trip_reproduces_every_function(exported, kinetic):
         args = [rng.normal(size=f.size_in(i)) * 0.5 for i in range(f.n_in())]
         np.testing.assert_allclose(np.array(loaded[name](*args)), np.array(f(*args)),
                                    rtol=1e-12, atol=1e-14, err_msg=name)
+
+
+def test_reference_damping_is_carried_by_rom_json(exported, tmp_path):
+    run, result = exported["reference"]
+    meta = json.loads((result.rom_dir / "rom.json").read_text())
+    C0 = np.array(meta["damping_matrix"])
+    assert meta["damping"] == "reference" and C0.shape == (2, 2)
+    np.testing.assert_allclose(C0, rom_from_run(run).params["damping_matrix"], rtol=1e-15)
+    np.testing.assert_array_equal(load_rom(result.rom_dir).damping.C, C0)
+    assert "damping_matrix" not in json.loads((exported["mlp"][1].rom_dir / "rom.json").read_text())
+    broken = tmp_path / "rom"
+    shutil.copytree(result.rom_dir, broken)
+    meta["damping_matrix"] = [[1.0, 0.0]]
+    (broken / "rom.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFolderError, match=r"damping_matrix has shape \(1, 2\), expected \(2, 2\)"):
+        load_rom(broken)
 
 
 @needs_cc

@@ -5,16 +5,17 @@ import torch
 
 from llnn_sym.architecture import ModelConfig
 from training.loss import (LossScales, decode_state, latent_input, latent_kinematics,
-                           latent_mass, loss_terms, physical_force, physical_force_literal)
+                           latent_force, latent_mass, loss_terms, physical_force, physical_force_literal)
 from training.model import ACTIVATIONS, LLNN
 
 F64 = torch.float64
 
 
-def tiny(kinetic, activation="gelu", n=3, m=2, seed=0):
+def tiny(kinetic, activation="gelu", n=3, m=2, seed=0, damping="hessian"):
     torch.manual_seed(seed)
     cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, encoder_width=8,
-                      decoder_width=8, potential_depth=2, potential_width=8, kinetic_width=8)
+                      decoder_width=8, potential_depth=2, potential_width=8, kinetic_width=8,
+                      damping=damping)
     model = LLNN(cfg).double()
     model.set_normalization(torch.linspace(-0.3, 0.2, n, dtype=F64), torch.linspace(0.7, 2.0, n, dtype=F64), 2.5)
     with torch.no_grad():  # alpha, beta away from their initial values, distinct
@@ -30,8 +31,9 @@ def batch(n, B=6, seed=1):
 
 @pytest.mark.parametrize("activation", sorted(ACTIVATIONS))
 @pytest.mark.parametrize("kinetic", ["structured", "mlp"])
-def test_fast_path_equals_literal_algorithm_1(kinetic, activation):
-    model = tiny(kinetic, activation)
+@pytest.mark.parametrize("damping", ["hessian", "reference"])
+def test_fast_path_equals_literal_algorithm_1(kinetic, activation, damping):
+    model = tiny(kinetic, activation, damping=damping)
     q, qd, qdd, f = batch(3)
     qh_fast, f_fast = physical_force(model, q, qd, qdd)
     qh_lit, f_lit = physical_force_literal(model, q, qd, qdd)
@@ -81,6 +83,24 @@ def test_latent_mass_and_decoder_maps_match_torch_func(kinetic):
     torch.testing.assert_close(qd, torch.einsum("bij,bj->bi", J, zd))
     f = torch.randn(4, 3, dtype=F64)
     torch.testing.assert_close(latent_input(model, z, f), torch.einsum("bij,bi->bj", J, f))
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_reference_damping_is_the_rayleigh_matrix_at_encode_0_for_every_state(kinetic):
+    model = tiny(kinetic, damping="reference")
+    z0 = model.encode(torch.zeros(3, dtype=F64))
+    C0 = (model.alpha * torch.func.hessian(lambda v: model.T(z0, v))(torch.zeros(2, dtype=F64))
+          + model.beta * torch.func.hessian(model.V)(z0))
+    z, zd = torch.randn(2, 5, 2, dtype=F64)
+    zero = torch.zeros_like(zd)
+    damping_force = latent_force(model, z, zd, zero) - latent_force(model, z, zero, zero)
+    undamped = tiny(kinetic, damping="reference")  # same weights, no damping: the rest of f_z
+    with torch.no_grad():
+        undamped.alpha_raw.fill_(-50.0)
+        undamped.beta_raw.fill_(-50.0)
+    damping_force -= latent_force(undamped, z, zd, zero) - latent_force(undamped, z, zero, zero)
+    torch.testing.assert_close(damping_force, zd @ C0, rtol=1e-10, atol=1e-12)
+    assert C0.abs().max() > 0.05
 
 
 def test_loss_terms_are_the_normalized_eq_17():

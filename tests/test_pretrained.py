@@ -20,15 +20,15 @@ def test_two_dof_beats_the_paper_on_every_error():
     assert np.all(v.e_qdot < np.array(paper["e_qdot"])), v.e_qdot
 
 
-def test_five_dof_matches_its_recorded_accuracy():
-    """Recorded in benchmarks/RESULTS.md (Five-dof recipe, run f): better than the paper on e_q of
-    DOFs 1, 2, 3 and 5 and on e_qdot3."""
+def test_five_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():
+    """Recorded in benchmarks/RESULTS.md ("What limits five-dof", linear autoencoder and
+    reference damping, seed 0)."""
     v = validate_paper_case(load_model("pretrained:five-dof"), get_system("five-dof"))
-    np.testing.assert_allclose(v.e_q, [0.0974, 0.0560, 0.0316, 0.0456, 0.0132], rtol=0.02)
-    np.testing.assert_allclose(v.e_qdot, [0.302, 0.1667, 0.0909, 0.0674, 0.0246], rtol=0.02)
+    np.testing.assert_allclose(v.e_q, [0.01331, 0.007136, 0.0057, 0.004311, 0.009601], rtol=0.02)
+    np.testing.assert_allclose(v.e_qdot, [0.04417, 0.02277, 0.01523, 0.01007, 0.008175], rtol=0.02)
     paper = PAPER_ERRORS["five-dof"]
-    assert np.all(v.e_q[[0, 1, 2, 4]] < np.array(paper["e_q"])[[0, 1, 2, 4]])
-    assert v.e_qdot[2] < paper["e_qdot"][2]
+    assert np.all(v.e_q < 0.5 * np.array(paper["e_q"])), v.e_q
+    assert np.all(v.e_qdot < 0.5 * np.array(paper["e_qdot"])), v.e_qdot
 
 
 @pytest.mark.parametrize("name", ["two-dof", "five-dof"])

@@ -16,11 +16,11 @@ from training.model import LLNN, weight_arrays  # noqa: E402
 TINY = dict(encoder_width=6, decoder_width=6, potential_depth=2, potential_width=8, kinetic_width=16)
 
 
-def random_model(kinetic="structured", activation="gelu", n=3, m=2, seed=0):
+def random_model(kinetic="structured", activation="gelu", n=3, m=2, seed=0, damping="hessian"):
     """A random LLNN with non-trivial normalization and damping, and its arrays."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, **TINY)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, damping=damping, **TINY)
     model = LLNN(cfg).double()
     with torch.no_grad():
         for p in model.parameters():
@@ -56,6 +56,24 @@ def test_every_function_matches_torch(kinetic, activation):
     report = compare(rom_functions(rom_from_arrays(cfg, arrays)), flat, batch, 1e-11, "test")
     assert set(report) == {"encode", "decode", "kinetic", "potential", "mass", "stiffness", "damping",
                            "latent_force", "force_q", "ode", "ode_implicit", "lift", "output"}
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_reference_damping_matches_torch_and_is_the_matrix_at_encode_0(kinetic):
+    cfg, model, arrays = random_model(kinetic, damping="reference")
+    ref = TorchReference(model)
+    batch = latent_samples(ref.evaluate, *physical_samples(arrays, 12, seed=1))
+    flat = lambda name, args: ref.evaluate(name, *args).reshape(12, -1)  # noqa: E731
+    rom = rom_from_arrays(cfg, arrays)
+    compare(rom_functions(rom), flat, batch, 1e-11, "test")  # raises on any difference
+    hessian_rom = rom_from_arrays(ModelConfig(**{**cfg.to_dict(), "damping": "hessian"}), arrays)
+    z0 = hessian_rom.encode_function(np.zeros(3))
+    C0 = np.array(hessian_rom.damping_function(z0, np.zeros(2)))
+    np.testing.assert_allclose(rom.params["damping_matrix"], C0, rtol=1e-14)
+    for z, zdot in ((np.array([0.4, -1.0]), np.array([2.0, 0.3])), (np.array([-2.0, 1.5]), np.zeros(2))):
+        np.testing.assert_allclose(np.array(rom.damping_function(z, zdot)), C0, rtol=1e-14)
+    assert np.abs(C0 - np.array(hessian_rom.damping_function([0.4, -1.0], [2.0, 0.3]))).max() > 1e-3
+    assert rom.params["damping"] == "reference" and hessian_rom.params["damping"] == "hessian"
 
 
 def test_sx_rebuild_equals_mx_rebuild():

@@ -218,6 +218,8 @@ def test_bad_config_keys_and_values_name_the_key(tmp_path):
         good + "[train]\nlr = 'fast'\n": r"train.lr = 'fast' must be of type float",
         good + "[train]\nbatch_size = 0\n": r"train.batch_size must be an integer >= 1",
         good + "[train]\ndtype = 'float16'\n": r"train.dtype = 'float16'",
+        "[model]\nn = 2\nm = 2\ndamping = 'modal'\n":
+            r"model.damping = 'modal'; expected one of hessian, reference",
         good + "[data]\nsmooth = 20\n": r"data.smooth must be 0 \(off\) or an odd number",
         good + "[optim]\nlr = 1\n": r"unknown table\(s\) optim",
         "[model]\nn = 2\nm = 2\nactivation = 'relu'\n": r"relu.*Hessian is zero",

@@ -149,7 +149,22 @@ def latent_force(model: LLNN, z, zdot, zddot):
         inertial_mixed, HT_zdot, dT_dz = _structured_kinetic_terms(model, act, z, zdot, zddot)
     else:
         inertial_mixed, HT_zdot, dT_dz = _mlp_kinetic_terms(model, act, z, zdot, zddot)
-    return inertial_mixed + model.alpha * HT_zdot - dT_dz + es * (model.beta * HV_zdot + dV)
+    if model.cfg.damping == "reference":
+        damping = zdot @ reference_damping(model)
+    else:
+        damping = model.alpha * HT_zdot + es * model.beta * HV_zdot
+    return inertial_mixed - dT_dz + es * dV + damping
+
+
+def reference_damping(model: LLNN):
+    """C0 = alpha H_T(z0) + beta H_V(z0), z0 = encode(0): the constant damping matrix of
+    ``model.damping = "reference"``, (m, m), symmetric."""
+    act = _activation_derivatives(model.cfg.activation)
+    m = model.cfg.m
+    z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
+    _, HV = _mlp_grad_hvp(model.potential, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype))
+    HT = latent_mass(model, z0, torch.zeros_like(z0))[0]
+    return model.alpha * HT + model.beta * model.energy_scale * 0.5 * (HV + HV.T)
 
 
 def _structured_kinetic_terms(model: LLNN, act, z, zdot, zddot):
@@ -246,9 +261,16 @@ def physical_force_literal(model: LLNN, q, qdot, qddot):
     H_V = _rows_jacobian(dV, z)
     T_zdot_z = _rows_jacobian(dT_dzdot, z)  # [i, j] = d2T / dzdot_i dz_j
     mv = lambda A, v: torch.einsum("bij,bj->bi", A, v)
+    C = model.alpha * H_T + model.beta * H_V
+    if model.cfg.damping == "reference":  # the same combination at z0 = encode(0), zdot = 0
+        z0 = model.encode(q.new_zeros(1, q.shape[1]))
+        zd0 = z0.new_zeros(z0.shape).requires_grad_(True)
+        dV0 = torch.autograd.grad(model.V(z0).sum(), z0, create_graph=True)[0]
+        dT0 = torch.autograd.grad(model.T(z0, zd0).sum(), zd0, create_graph=True)[0]
+        C = model.alpha * _rows_jacobian(dT0, zd0) + model.beta * _rows_jacobian(dV0, z0)
     f_z = (  # 10
         mv(H_T, zddot)
-        + mv(model.alpha * H_T + model.beta * H_V, zdot)
+        + mv(C.expand(H_T.shape), zdot)
         + dV
         + mv(T_zdot_z, zdot)
         - dT_dz
