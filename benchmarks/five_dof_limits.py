@@ -72,7 +72,7 @@ def main(argv=None) -> None:
     reference = run(truth)
     modes = np.linalg.eigh(chain_matrix(5, 1.0))[1]
     models = [(f"damping law: C(q) = {b} H_V(q) (eq. 13), full chain",
-               dataclasses.replace(truth, damping=RayleighDamping(0.0, b))) for b in (0.9, 0.885, 0.87)]
+               dataclasses.replace(truth, damping=RayleighDamping(0.0, b))) for b in (0.9, 0.87, 0.8)]
     models += [
         ("reduction: Galerkin on linear modes 1-4", galerkin(truth, modes[:, :4], "modes")),
         ("reduction: Galerkin on modes 1-3 + the forced DOF", galerkin(truth, np.c_[modes[:, :3], np.eye(5)[:, 4]], "static")),

@@ -22,8 +22,9 @@ class ModelConfig:
     Rayleigh damping C(z) = alpha H_T(z) + beta H_V(z) (eq. 13); ``reference`` is
     classical Rayleigh damping, the same combination frozen at the reference
     configuration q = 0: C = alpha H_T(z0) + beta H_V(z0) with z0 = encode(0), a
-    constant matrix (for systems whose viscous damping does not stiffen with the
-    springs, such as C = c K_linear; q = 0 should be a stable equilibrium).
+    constant matrix (H_T taken at zdot = 0 for the mlp kinetic energy; for systems
+    whose viscous damping does not stiffen with the springs, such as C = c K_linear;
+    it dissipates when H_V(z0) is positive semidefinite, e.g. q = 0 a stable equilibrium).
     """
 
     n: int

@@ -35,7 +35,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .architecture import ModelConfig
+from .architecture import DAMPING_VARIANTS, ModelConfig
 from .errors import ConfigError, ModelFolderError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
@@ -111,7 +111,8 @@ def rom_from_arrays(
     -------
     MechanicalSystem
         m latent coordinates z, n physical coordinates q, with encoder/decoder,
-        Rayleigh damping and, for the structured T, the closed-form mass matrix.
+        Rayleigh damping (``config.damping``: on the Hessians, or frozen at z0 = encode(0))
+        and, for the structured T, the closed-form mass matrix.
 
     Raises
     ------
@@ -406,7 +407,7 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
             return kinetic_fn(z, zdot)
 
     params = {k: meta[k] for k in _PARAMS if k in meta}
-    params.update({k: np.asarray(meta[k], float) for k in ("q_shift", "q_scale") if k in meta})
+    params.update({k: np.asarray(meta[k], float) for k in ("q_shift", "q_scale", "damping_matrix") if k in meta})
     return MechanicalSystem(
         name=meta.get("name", path.name),
         m=m,
@@ -427,7 +428,11 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
 def _damping_law(meta: dict, rom_dir: Path, m: int):
     """The damping law rom.json describes: Rayleigh (alpha, beta), or with ``"damping":
     "reference"`` the constant ``damping_matrix`` (m, m)."""
-    if meta.get("damping", "hessian") != "reference":
+    variant = meta.get("damping", "hessian")
+    if variant not in DAMPING_VARIANTS:
+        raise ModelFolderError(f"{Path(rom_dir) / ROM_FILE}: damping = {variant!r}; expected one of "
+                               f"{', '.join(DAMPING_VARIANTS)}")
+    if variant == "hessian":
         return RayleighDamping(float(meta["alpha"]), float(meta["beta"]))
     C = np.asarray(meta.get("damping_matrix", []), dtype=float)
     if C.shape != (m, m):

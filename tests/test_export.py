@@ -89,13 +89,19 @@ def test_reference_damping_is_carried_by_rom_json(exported, tmp_path):
     C0 = np.array(meta["damping_matrix"])
     assert meta["damping"] == "reference" and C0.shape == (2, 2)
     np.testing.assert_allclose(C0, rom_from_run(run).params["damping_matrix"], rtol=1e-15)
-    np.testing.assert_array_equal(load_rom(result.rom_dir).damping.C, C0)
+    loaded = load_rom(result.rom_dir)
+    np.testing.assert_array_equal(loaded.damping.C, C0)
+    np.testing.assert_array_equal(loaded.params["damping_matrix"], C0)
     assert "damping_matrix" not in json.loads((exported["mlp"][1].rom_dir / "rom.json").read_text())
     broken = tmp_path / "rom"
     shutil.copytree(result.rom_dir, broken)
     meta["damping_matrix"] = [[1.0, 0.0]]
     (broken / "rom.json").write_text(json.dumps(meta))
     with pytest.raises(ModelFolderError, match=r"damping_matrix has shape \(1, 2\), expected \(2, 2\)"):
+        load_rom(broken)
+    meta["damping"] = "modal"
+    (broken / "rom.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelFolderError, match=r"damping = 'modal'; expected one of hessian, reference"):
         load_rom(broken)
 
 

@@ -162,7 +162,7 @@ def reference_damping(model: LLNN):
     act = _activation_derivatives(model.cfg.activation)
     m = model.cfg.m
     z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
-    _, HV = _mlp_grad_hvp(model.potential, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype))
+    _, HV = _mlp_grad_hvp(model.potential, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype, device=z0.device))
     HT = latent_mass(model, z0, torch.zeros_like(z0))[0]
     return model.alpha * HT + model.beta * model.energy_scale * 0.5 * (HV + HV.T)
 

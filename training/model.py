@@ -11,6 +11,7 @@ This module fixes the model's mathematics, which the symbolic rebuild
                    in ``numpy.tril_indices(m)`` order, its diagonal through softplus
     mlp T:         T(z, zdot) = energy_scale * K([z; zdot])
     Rayleigh:      C = alpha H_T + beta H_V                        (paper eq. 13)
+                   or, with damping = "reference", that matrix at z0 = encode(0), zdot = 0
 
 Every MLP is ``Linear -> act -> ... -> Linear`` (the activation after each hidden
 layer, none after the last). Saved arrays (see :func:`weight_arrays`):
@@ -71,7 +72,7 @@ class LLNN(nn.Module):
         self.register_buffer("q_shift", torch.zeros(n))
         self.register_buffer("q_scale", torch.ones(n))
         self.register_buffer("energy_scale", torch.tensor(1.0))
-        # alpha = softplus(raw) >= 0 and beta likewise: Rayleigh damping dissipates.
+        # alpha = softplus(raw) >= 0 and beta likewise: Rayleigh damping dissipates where H_V >= 0.
         self.alpha_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
         self.beta_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
         rows, cols = np.tril_indices(m)
