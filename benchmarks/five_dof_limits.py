@@ -7,7 +7,7 @@ the true chain; the errors are Algorithm 2's. No learning is involved.
 
 - *damping law*: the full chain with the paper's position-dependent Rayleigh law
   C(q) = beta H_V(q) (eq. 13, which an L-LNN with ``model.damping = "hessian"``
-  is restricted to) instead of the constant C = 0.9 K; three betas, as a trained
+  is restricted to) instead of the constant C = 0.9 K; betas 0.9, 0.87, 0.8, as a trained
   model may lower beta to compensate. ``damping = "reference"`` represents the
   truth's law exactly.
 - *reduction*: Galerkin ROMs with 4 coordinates, q = B z, B orthonormal (5, 4):
