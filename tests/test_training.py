@@ -1,6 +1,7 @@
 """Trainer, config and run folder: tiny real runs (two-dof data, small networks, float64)."""
 import dataclasses
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -146,6 +147,15 @@ def test_rollout_error_is_algorithm_2_on_the_series_and_selects_the_saved_weight
         errors += [relative_errors(val.q[s, :51], q), relative_errors(val.qdot[s, :51], qd)]
     assert rollout_error(model, val, 0.5) == pytest.approx(np.mean(errors), rel=1e-3)
     assert rollout_error(model, val, 0.5) == pytest.approx(metrics["best_val_rollout"], rel=1e-9)
+
+
+def test_rollout_error_of_a_blown_up_model_is_inf_and_silent(two_dof_data):
+    model = LLNN(ModelConfig(**TINY_MODEL)).to(torch.float64)
+    with torch.no_grad():
+        model.potential[-1].weight.mul_(-1e6)  # V ~ -1e6 |q|^2: the response explodes
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's overflow warnings would be raised here
+        assert rollout_error(model, two_dof_data, 2.0) == float("inf")
 
 
 def test_same_seed_same_result_other_seed_other_result(tmp_path, two_dof_data):

@@ -62,8 +62,9 @@ def rollout_error(model, series: Dataset, seconds: float) -> float:
             zds.append(zd)
         z_all, zd_all = torch.stack(zs, 1).reshape(-1, m), torch.stack(zds, 1).reshape(-1, m)
         q, qd = (x.reshape(series.series, steps + 1, -1).numpy() for x in decode_state(model, z_all, zd_all))
-    errors = [_relative(series.q[:, : steps + 1], q), _relative(series.qdot[:, : steps + 1], qd)]
-    value = float(np.mean(errors))
+    with np.errstate(over="ignore", invalid="ignore"):  # a blown-up response scores inf, silently
+        errors = [_relative(series.q[:, : steps + 1], q), _relative(series.qdot[:, : steps + 1], qd)]
+        value = float(np.mean(errors))
     return value if np.isfinite(value) else float("inf")
 
 
