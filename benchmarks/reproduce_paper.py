@@ -13,11 +13,13 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 - ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21`` (5 % noise on the data, then the
   smoothing below; raw, it beats the paper too, by less);
 - ``five-dof``: the config as shipped;
-- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=21
-  train.epochs=300``: the paper's noisy recipe, then a 21-sample Savitzky-Golay filter over
+- ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=81
+  train.epochs=300``: the paper's noisy recipe, then an 81-sample Savitzky-Golay filter over
   every series (``training.datasets.smooth``), trained 300 epochs (its runs select epochs
-  100-200). Our addition: trained on the raw noisy data the model fails (paper case e_q1
-  1.56; benchmarks/RESULTS.md, "Noisy data").
+  200-250). Our addition: trained on the raw noisy data the model fails (paper case e_q1
+  1.56; benchmarks/RESULTS.md, "Noisy data"); 81 samples halve the noise left by 21 and,
+  since the filter commutes with the linear equations of motion, keep the physics
+  (RESULTS, "Five-dof noisy: a wider smoothing window").
 
 Reported per run: e_q_i and e_qdot_i per DOF; per experiment: their mean and
 sample variance (ddof 1) over the seeds, next to the paper's numbers (the paper
@@ -90,7 +92,7 @@ EXPERIMENTS = {e.name: e for e in (
                ("data.noise=0.05", "data.smooth=21"), True),
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
-               ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=21",
+               ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=81",
                 "train.epochs=300"), True),
 )}
 

@@ -204,6 +204,18 @@ def test_smoothing_cuts_the_noise_and_keeps_the_response():
             smooth(noisy, bad)
 
 
+def test_a_wide_smoothing_window_changes_the_response_but_keeps_the_equations_of_motion():
+    """The filter is linear and time-invariant, so it commutes with the linear part of the EOM."""
+    system = get_system("five-dof")
+    clean = generate("five-dof", series=3, recipe="noisy", seed=2, progress=False)
+    wide = smooth(clean, 81)
+    rms = lambda a: np.sqrt(np.mean(a ** 2))  # noqa: E731
+    assert rms(wide.qdot - clean.qdot) > 0.03 * rms(clean.qdot)  # 12 rad/s keeps 19 % of its amplitude
+    force = _mapped(system.force_function, wide.q, wide.qdot, wide.qddot)
+    assert rms(force - wide.f) < 1e-3 * rms(wide.f)  # a response of the same system to the smoothed f
+    assert rms(force - clean.f) > 3e-2 * rms(clean.f)  # ... and not to the raw f
+
+
 # --------------------------------------------------------------------------- files
 @pytest.fixture(scope="module")
 def small() -> Dataset:

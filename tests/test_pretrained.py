@@ -13,11 +13,14 @@ def test_both_paper_systems_are_shipped():
     assert {"two-dof", "five-dof"} <= set(pretrained_names())
 
 
-def test_two_dof_beats_the_paper_on_every_error():
+def test_two_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():
+    """Recorded in benchmarks/RESULTS.md (the session-4 reproduction, 400 epochs, seed 0)."""
     v = validate_paper_case(load_model("pretrained:two-dof"), get_system("two-dof"))
+    np.testing.assert_allclose(v.e_q, [0.003967, 0.00583], rtol=0.02)
+    np.testing.assert_allclose(v.e_qdot, [0.008593, 0.006506], rtol=0.02)
     paper = PAPER_ERRORS["two-dof"]
-    assert np.all(v.e_q < np.array(paper["e_q"])), v.e_q
-    assert np.all(v.e_qdot < np.array(paper["e_qdot"])), v.e_qdot
+    assert np.all(v.e_q < 0.5 * np.array(paper["e_q"])), v.e_q
+    assert np.all(v.e_qdot < 0.5 * np.array(paper["e_qdot"])), v.e_qdot
 
 
 def test_five_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():

@@ -399,8 +399,13 @@ def smooth(ds: Dataset, window: int, polyorder: int = 3) -> Dataset:
     ``window`` samples and degree ``polyorder`` is run over the time axis of q, qdot,
     qddot and f of every series and DOF, each array on its own. It passes polynomials
     of degree ``polyorder`` exactly, so a response sampled well above its frequencies
-    is nearly untouched while white noise shrinks (about 3x in std for 21 samples).
-    ``meta["smoothing"]`` records the filter.
+    is nearly untouched while white noise shrinks (std x 0.33 for 21 samples, x 0.17 for 81).
+    A wider window also damps the response itself (81 samples at dt = 0.01: gain 0.74
+    at 8 rad/s, 0.19 at 12 rad/s), but the filter is linear and time-invariant and the
+    same on every array, so it commutes with the linear part of the equations of motion:
+    the smoothed series are, up to the nonlinear terms and the series' ends, a response
+    of the same system to the smoothed force (five-dof, 81 samples: EOM residual 1e-4
+    of the force's rms). ``meta["smoothing"]`` records the filter.
 
     Raises
     ------
