@@ -10,8 +10,10 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 (``training.validate.validate``) on the paper's validation case:
 
 - ``two-dof``: the config as shipped;
-- ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21`` (5 % noise on the data, then the
-  smoothing below; raw, it beats the paper too, by less);
+- ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21 train.epochs=200`` (5 % noise on the
+  data, then the smoothing below; raw, it beats the paper too, by less). 200 epochs, not the
+  config's 400: on noisy series the selection score sits at the noise floor from epoch ~80
+  on, so a longer schedule only widens the range it picks from (RESULTS, "Session 4");
 - ``five-dof``: the config as shipped;
 - ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=81
   train.epochs=300``: the paper's noisy recipe, then an 81-sample Savitzky-Golay filter over
@@ -25,7 +27,8 @@ Reported per run: e_q_i and e_qdot_i per DOF; per experiment: their mean and
 sample variance (ddof 1) over the seeds, next to the paper's numbers (the paper
 quotes variances of order 1e-5 for two-dof and 1e-4 for five-dof). The
 inference time-step check validates the same model on the paper case sampled at
-dt = 0.01 and dt = 0.02 (the paper: identical to two decimals).
+dt = 0.01 and dt = 0.02 (the paper: identical to two decimals); they agree to two
+decimals when every error differs by less than 0.005.
 
 Outputs in ``--out``: ``table.md`` (also printed), ``results.json`` and one
 response plot per run, ``EXPERIMENT-sSEED.png`` (``training.validate.plot``).
@@ -39,8 +42,9 @@ interrupted reproduction can be rerun with the same command.
 ``pretrained:NAME`` models (experiment from their ``data.system`` and ``data.noise``).
 
 Cost: the full reproduction is 12 trainings, one at a time on one torch thread:
-~7 min each for two-dof (the shipped run took 396 s) and ~10-20 min for five-dof
-(the shipped 600-epoch run took 1240 s; the noisy recipe has 100 series), 2-3 hours on a free core
+~14 min each for two-dof (the shipped 400-epoch run took 869 s; the noisy experiment's
+200 epochs half that) and ~12-20 min for five-dof (the shipped 600-epoch run took 993 s;
+the noisy recipe's 300 epochs on 100 series ~14 min), 2-3 hours on a free core
 and **several hours on this shared 2-core machine**; the validations add ~10 s
 per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
 the whole pipeline, a few seconds per run; its numbers mean nothing.
@@ -89,7 +93,7 @@ class Experiment:
 EXPERIMENTS = {e.name: e for e in (
     Experiment("two-dof", "two-dof", CONFIGS / "two_dof.toml", (), False),
     Experiment("two-dof-noisy", "two-dof", CONFIGS / "two_dof.toml",
-               ("data.noise=0.05", "data.smooth=21"), True),
+               ("data.noise=0.05", "data.smooth=21", "train.epochs=200"), True),
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
                ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=81",
@@ -238,8 +242,10 @@ def _evaluate(model, system: str, plot_path: Path, quick: bool) -> dict:
     if first["e_q"] is not None and second["e_q"] is not None:
         a = np.array(first["e_q"] + first["e_qdot"])
         b = np.array(second["e_q"] + second["e_qdot"])
-        check = dict(max_abs_difference=float(np.max(np.abs(a - b))),
-                     equal_to_two_decimals=bool(np.all(np.round(a, 2) == np.round(b, 2))))
+        diff = float(np.max(np.abs(a - b)))
+        # |a - b| < half a unit of the second decimal; rounding both could still differ at a
+        # rounding boundary (0.1850 vs 0.1848), which says nothing about the time step
+        check = dict(max_abs_difference=diff, agree_to_two_decimals=diff < 0.005)
     return dict(e_q=first["e_q"], e_qdot=first["e_qdot"], by_dt=errors, dt_check=check,
                 plot=plot_path.name if first["e_q"] is not None else None)
 
@@ -295,12 +301,12 @@ def format_table(results: dict) -> str:
                              + f" | {f(mean)} | {g(var)} | {ratio} |")
     lines += ["", f"Inference time step: the paper case sampled at dt = {results['dts'][0]:g} "
               f"and {results['dts'][1]:g} s.", "",
-              "| experiment | seed | run | max abs difference of all e_q, e_qdot | equal to two decimals |",
+              "| experiment | seed | run | max abs difference of all e_q, e_qdot | agree to two decimals (< 0.005) |",
               "|---|---|---|---|---|"]
     for r in results["runs"]:
         c = r["dt_check"]
         lines.append(f"| {r['experiment']} | {r['seed']} | {r['run']} | "
-                     + (f"{c['max_abs_difference']:.1e} | {'yes' if c['equal_to_two_decimals'] else 'no'} |"
+                     + (f"{c['max_abs_difference']:.1e} | {'yes' if c['agree_to_two_decimals'] else 'no'} |"
                         if c else "— | simulation failed |"))
     return "\n".join(lines) + "\n"
 

@@ -77,4 +77,4 @@ def test_evaluate_a_shipped_model_without_training(tmp_path):
     assert (out / "pretrained-two-dof.png").is_file() and not (out / "runs").exists()
     # the shipped model is trained: its errors over the first 2 s are small at both dt
     assert max(run["e_q"] + run["e_qdot"]) < 0.1
-    assert run["dt_check"]["equal_to_two_decimals"]
+    assert run["dt_check"]["agree_to_two_decimals"]
