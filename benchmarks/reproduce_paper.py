@@ -11,7 +11,7 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
 
 - ``two-dof``: the config as shipped;
 - ``two-dof-noisy``: ``data.noise=0.05 data.smooth=21 train.epochs=200`` (5 % noise on the
-  data, then the smoothing below; raw, it beats the paper too, by less). 200 epochs, not the
+  data, then the smoothing below; raw, it beats 3 of the paper's 4 means). 200 epochs, not the
   config's 400: on noisy series the selection score sits at the noise floor from epoch ~80
   on, so a longer schedule only widens the range it picks from (RESULTS, "Session 4");
 - ``five-dof``: the config as shipped;

@@ -150,9 +150,10 @@ def test_rollout_error_is_algorithm_2_on_the_series_and_selects_the_saved_weight
 
 
 def test_rollout_error_of_a_blown_up_model_is_inf_and_silent(two_dof_data):
+    torch.manual_seed(0)  # an initialization whose scaled V explodes with an overflow (checked)
     model = LLNN(ModelConfig(**TINY_MODEL)).to(torch.float64)
     with torch.no_grad():
-        model.potential[-1].weight.mul_(-1e6)  # V ~ -1e6 |q|^2: the response explodes
+        model.potential[-1].weight.mul_(-1e6)  # a steep, non-convex V: the response explodes
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # numpy's overflow warnings would be raised here
         assert rollout_error(model, two_dof_data, 2.0) == float("inf")

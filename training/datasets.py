@@ -404,8 +404,8 @@ def smooth(ds: Dataset, window: int, polyorder: int = 3) -> Dataset:
     at 8 rad/s, 0.19 at 12 rad/s), but the filter is linear and time-invariant and the
     same on every array, so it commutes with the linear part of the equations of motion:
     the smoothed series are, up to the nonlinear terms and the series' ends, a response
-    of the same system to the smoothed force (five-dof, 81 samples: EOM residual 1e-4
-    of the force's rms). ``meta["smoothing"]`` records the filter.
+    of the same system to the smoothed force (five-dof noisy recipe, 81 samples: EOM
+    residual < 1e-4 of the force's rms). ``meta["smoothing"]`` records the filter.
 
     Raises
     ------
