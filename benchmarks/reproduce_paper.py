@@ -16,11 +16,12 @@ each seed (``train.seed``; the data seed stays the config's), then Algorithm 2
   on, so a longer schedule only widens the range it picks from (RESULTS, "Session 4");
 - ``five-dof``: the config as shipped;
 - ``five-dof-noisy``: ``data.recipe=noisy data.series=100 data.noise=0.05 data.smooth=81
-  train.epochs=300``: the paper's noisy recipe, then an 81-sample Savitzky-Golay filter over
-  every series (``training.datasets.smooth``), trained 300 epochs (its runs select epochs
-  200-250). Our addition: trained on the raw noisy data the model fails (paper case e_q1
-  1.56; benchmarks/RESULTS.md, "Noisy data"); 81 samples halve the noise left by 21 and,
-  since the filter commutes with the linear equations of motion, keep the physics
+  train.epochs=300 train.lambda=0.15``: the paper's noisy recipe, then an 81-sample
+  Savitzky-Golay filter over every series (``training.datasets.smooth``), trained 300
+  epochs (its runs select epochs 130-235) with 3x the clean config's force weight. Our
+  addition: trained on the raw noisy data the model fails (paper case e_q1 1.56;
+  benchmarks/RESULTS.md, "Noisy data"); 81 samples halve the noise left by 21 and, since
+  the filter commutes with the linear part of the equations of motion, keep the physics
   (RESULTS, "Five-dof noisy: a wider smoothing window").
 
 Reported per run: e_q_i and e_qdot_i per DOF; per experiment: their mean and
@@ -97,7 +98,7 @@ EXPERIMENTS = {e.name: e for e in (
     Experiment("five-dof", "five-dof", CONFIGS / "five_dof.toml", (), False),
     Experiment("five-dof-noisy", "five-dof", CONFIGS / "five_dof.toml",
                ("data.recipe=noisy", "data.series=100", "data.noise=0.05", "data.smooth=81",
-                "train.epochs=300"), True),
+                "train.epochs=300", "train.lambda=0.15"), True),
 )}
 
 
