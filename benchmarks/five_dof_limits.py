@@ -41,7 +41,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "five_do
 def galerkin(truth: MechanicalSystem, basis: np.ndarray, name: str) -> MechanicalSystem:
     """The Galerkin projection of the five-dof chain on span(basis), basis (n, k)."""
     B = np.linalg.qr(basis)[0]
-    C = chain_matrix(truth.m, truth.params["c"])
+    C = np.asarray(truth.damping.C)  # the chain's constant damping matrix (ConstantDamping)
     return MechanicalSystem(
         name=name, m=B.shape[1], n=truth.m,
         potential=lambda z: truth.potential(ca.mtimes(ca.DM(B), z)),
