@@ -28,6 +28,6 @@ def test_pod_basis_is_orthonormal_and_keeps_a_low_rank_signal():
     assert np.allclose(basis.modes.T @ basis.modes, np.eye(3), atol=1e-12)
     assert basis.captured() == pytest.approx(1.0)
     assert np.allclose(basis.reconstruct(basis.project(X)), X, atol=1e-10)
-    assert np.abs(shapes.T @ basis.modes).max(axis=0) == pytest.approx(np.ones(3))
+    assert np.linalg.svd(shapes.T @ basis.modes, compute_uv=False) == pytest.approx(np.ones(3))  # same span
     with pytest.raises(ValueError, match="POD rank"):
         pod_basis(X, 31)
