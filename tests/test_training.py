@@ -135,7 +135,7 @@ def test_rollout_error_is_algorithm_2_on_the_series_and_selects_the_saved_weight
     assert list(rolled) == [2, 4]
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["best_epoch"] == min(rolled, key=rolled.get)
-    assert metrics["selected_on"] == "val_rollout (0.5 s)"
+    assert metrics["selected_on"] == "val_rollout (0.5 s, active)"
     _, val = two_dof_data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
     model, _ = rf.load_model(tmp_path)
     errors = []  # independently: DOP853 per series, the force as the series' sine

@@ -20,6 +20,9 @@ from llnn_sym.errors import ConfigError
 
 DTYPES = ("float32", "float64")
 SCHEDULERS = ("plateau", "cosine")
+SCALES = ("per-dof", "global")
+PROJECTIONS = ("paper", "consistent")
+SELECTIONS = ("active", "global")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +102,30 @@ class TrainConfig:
         Fit q_shift, q_scale, energy_scale to the training data (part of the saved
         model) and divide the residuals of eq. 17 by q_scale and the force RMS
         (see :class:`training.loss.LossScales`). ``false``: eq. 17 in physical units.
+    scale : {"per-dof", "global"}
+        How ``normalize`` fits q_scale: ``per-dof`` is each DOF's std, floored at 1 %
+        of the largest (so a DOF that barely moves does not blow up its residual);
+        ``global`` is one scale for all DOFs, the rms std (for large models whose DOFs
+        differ by orders of magnitude, e.g. axial and transverse displacements).
+    pod : bool
+        Fix the linear autoencoder (``model.encoder_depth = decoder_depth = 0``) to the
+        POD basis of the normalized training displacements: decode z = Phi S z,
+        encode = S^-1 Phi^T, with S the rms of each POD coordinate (so z is O(1)).
+        Encoder and decoder are then one coordinate map by construction
+        (E(D(z)) = z, J_enc J_dec = I) and are not trained.
+    projection : {"paper", "consistent"}
+        What the force term fits. ``paper``: f_q = J_enc^T f_z against the measured f
+        (eq. 14), while Algorithm 2 drives the latent ODE with J_dec^T f: two models
+        unless J_enc J_dec = I. ``consistent``: J_enc^T f_z against J_enc^T J_dec^T f,
+        i.e. the latent force against the generalized force J_dec^T f that simulation
+        uses (the target is not differentiated). With ``pod`` both give the same
+        gradients (J_enc^T J_dec^T = Phi Phi^T, and f - Phi Phi^T f is constant).
+    selection : {"active", "global"}
+        The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
+        per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
+        largest; all DOFs of the paper's systems); ``global``, the mean of the global
+        relative errors ||Q - Q_hat||_F / ||Q||_F of q and qdot
+        (:mod:`llnn_sym.metrics`).
     threads : int
         torch intra-op threads (0: torch's default). 1 is the default: these nets are
         small, and on a shared 2-core CPU one thread ran a training step 5-15x faster
@@ -123,6 +150,10 @@ class TrainConfig:
     time_budget_s: float = 0.0
     checkpoint_every: int = 10
     normalize: bool = True
+    scale: str = "per-dof"
+    pod: bool = False
+    projection: str = "paper"
+    selection: str = "active"
     threads: int = 1
 
     def __post_init__(self):
@@ -141,10 +172,12 @@ class TrainConfig:
             _check_int(self, "train", key, 0)
         if self.dtype not in DTYPES:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
-        if self.scheduler not in SCHEDULERS:
-            raise ConfigError(
-                f"train.scheduler = {self.scheduler!r}; expected one of {', '.join(SCHEDULERS)}"
-            )
+        for key, allowed in (("scheduler", SCHEDULERS), ("scale", SCALES),
+                             ("projection", PROJECTIONS), ("selection", SELECTIONS)):
+            if getattr(self, key) not in allowed:
+                raise ConfigError(
+                    f"train.{key} = {getattr(self, key)!r}; expected one of {', '.join(allowed)}"
+                )
 
 
 _TOML_NAMES = {"lambda_": "lambda"}  # field -> TOML key, where Python reserves the key
@@ -157,6 +190,17 @@ class RunConfig:
     model: ModelConfig
     data: DataConfig = dataclasses.field(default_factory=DataConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        if self.train.pod and (self.model.encoder_depth or self.model.decoder_depth):
+            raise ConfigError(
+                "train.pod = true fixes a linear autoencoder to the POD basis: it needs "
+                f"model.encoder_depth = 0 and model.decoder_depth = 0 (got {self.model.encoder_depth} "
+                f"and {self.model.decoder_depth})"
+            )
+        if self.model.m > self.model.n:
+            raise ConfigError(f"model.m = {self.model.m} latent coordinates must not exceed "
+                              f"model.n = {self.model.n} DOFs")
 
     def to_dict(self) -> dict[str, dict]:
         """``{"model": {...}, "data": {...}, "train": {...}}`` with TOML key names."""

@@ -307,11 +307,29 @@ class LossTerms:
     force: torch.Tensor
 
 
+def consistent_force(model: LLNN, q, f):
+    """J_enc^T J_dec^T f at z = encode(q), (B, n) each -> (B, n), not differentiated.
+
+    The physical force as the latent ODE of Algorithm 2 sees it (J_dec^T f), brought
+    back to the DOFs the way eq. 14 brings f_z (J_enc^T), so that the force term of
+    ``projection = "consistent"`` fits the model that is simulated.
+    """
+    with torch.no_grad():
+        s = model.q_scale
+        jet = _mlp_jet(model.encoder, _activation_derivatives(model.cfg.activation),
+                       (q - model.q_shift) / s, torch.zeros_like(q))
+        return project_force(model, jet, latent_input(model, jet.y, f))
+
+
 def loss_terms(
-    model: LLNN, q, qdot, qddot, f, lam: float, scales: LossScales, literal: bool = False
+    model: LLNN, q, qdot, qddot, f, lam: float, scales: LossScales, literal: bool = False,
+    projection: str = "paper",
 ) -> LossTerms:
-    """Eq. 17 on a batch (B, n); ``literal=True`` uses :func:`physical_force_literal`."""
+    """Eq. 17 on a batch (B, n); ``literal=True`` uses :func:`physical_force_literal`;
+    ``projection = "consistent"`` fits f_q to :func:`consistent_force` instead of f."""
     q_hat, f_q = (physical_force_literal if literal else physical_force)(model, q, qdot, qddot)
+    if projection == "consistent":
+        f = consistent_force(model, q, f)
     recon = (((q_hat - q) / scales.q_scale) ** 2).mean()
     force = (((f_q - f) / scales.f_scale) ** 2).mean()
     return LossTerms(recon + lam * force, recon, force)

@@ -5,9 +5,15 @@ simulated response. :func:`rollout_error` simulates the learned latent ODE of Al
     H_T zddot = J_dec^T f_q(t) - f_z(z, zdot, 0),
 from the first sample of every given series, all series at once, by classical RK4 on the
 series' own time grid (the force at half steps linearly interpolated between samples),
-decodes q and qdot, and returns the mean over series and DOFs of
-    (||q_i - q_i_NN|| / ||q_i|| + ||qdot_i - qdot_i_NN|| / ||qdot_i||) / 2
-over the first ``seconds`` of the series. It runs in float64 on a copy of the model.
+decodes q and qdot, and scores the first ``seconds`` of the series by one of
+(:mod:`llnn_sym.metrics`):
+
+``active``  the mean over series and active DOFs (rms >= 1 % of the largest) of
+            (||q_i - q_i_NN|| / ||q_i|| + ||qdot_i - qdot_i_NN|| / ||qdot_i||) / 2;
+``global``  (||Q - Q_NN||_F / ||Q||_F + ||Qdot - Qdot_NN||_F / ||Qdot||_F) / 2 over all
+            series, samples and DOFs.
+
+It runs in float64 on a copy of the model.
 """
 from __future__ import annotations
 
@@ -16,12 +22,14 @@ import copy
 import numpy as np
 import torch
 
+from llnn_sym.metrics import active_dofs, global_error
+
 from .datasets import Dataset
 from .loss import decode_state, latent_force, latent_input, latent_kinematics, latent_mass
 
 
-def rollout_error(model, series: Dataset, seconds: float) -> float:
-    """Mean relative rollout error of ``model`` on the first ``seconds`` of every series.
+def rollout_error(model, series: Dataset, seconds: float, metric: str = "active") -> float:
+    """Relative rollout error of ``model`` on the first ``seconds`` of every series.
 
     Parameters
     ----------
@@ -30,6 +38,8 @@ def rollout_error(model, series: Dataset, seconds: float) -> float:
         Held-out series (t (S, N), q, qdot, f (S, N, n)) on a uniform time grid.
     seconds : float
         Horizon; at least two samples are used. A response that blows up scores inf.
+    metric : {"active", "global"}
+        See the module docstring.
     """
     model = copy.deepcopy(model).to(torch.float64)
     t = series.t[0]
@@ -62,9 +72,12 @@ def rollout_error(model, series: Dataset, seconds: float) -> float:
             zds.append(zd)
         z_all, zd_all = torch.stack(zs, 1).reshape(-1, m), torch.stack(zds, 1).reshape(-1, m)
         q, qd = (x.reshape(series.series, steps + 1, -1).numpy() for x in decode_state(model, z_all, zd_all))
+    pairs = [(series.q[:, : steps + 1], q), (series.qdot[:, : steps + 1], qd)]
     with np.errstate(over="ignore", invalid="ignore"):  # a blown-up response scores inf, silently
-        errors = [_relative(series.q[:, : steps + 1], q), _relative(series.qdot[:, : steps + 1], qd)]
-        value = float(np.mean(errors))
+        if metric == "global":
+            value = float(np.mean([global_error(true, pred) for true, pred in pairs]))
+        else:
+            value = float(np.mean([_relative(true, pred)[:, active_dofs(true)].mean() for true, pred in pairs]))
     return value if np.isfinite(value) else float("inf")
 
 

@@ -25,9 +25,12 @@ def main(args: argparse.Namespace) -> int:
     data = load_dataset(args.data, n=cfg.model.n) if args.data else None
     result = train(cfg, args.out, data, resume=args.resume, progress=not args.quiet)
     m = result.metrics
-    best = (f"best validation rollout error {m['best_val_rollout']:.4g}" if m["best_val_rollout"] is not None
-            else f"best validation loss {m['best_val_loss']:.4g}")
-    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best} at epoch {m['best_epoch']}, "
-          f"alpha {m['alpha']:.4g}, "
+    if not m["best_epoch"]:
+        best = "no epoch had a finite validation score: the last epoch's weights are saved"
+    elif m["best_val_rollout"] is not None:
+        best = f"best validation rollout error {m['best_val_rollout']:.4g} at epoch {m['best_epoch']}"
+    else:
+        best = f"best validation loss {m['best_val_loss']:.4g} at epoch {m['best_epoch']}"
+    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, alpha {m['alpha']:.4g}, "
           f"beta {m['beta']:.4g}, {m['train_seconds']:.1f} s")
     return 0

@@ -34,7 +34,7 @@ from . import run_folder as rf
 from .config import RunConfig
 from .datasets import Dataset, generate, smooth
 from .loss import LossScales, loss_terms
-from .model import LLNN, load_weight_arrays, weight_arrays
+from .model import LLNN, linear_layers, load_weight_arrays, weight_arrays
 from .rollout import rollout_error
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -96,20 +96,63 @@ def _flat(ds: Dataset, dtype) -> tuple[torch.Tensor, ...]:
                  for k in ("q", "qdot", "qddot", "f"))
 
 
-def fit_normalization(q: np.ndarray, f: np.ndarray) -> dict:
-    """q_shift = mean(q), q_scale = std(q) per DOF, energy_scale = rms(f) * rms(q_scale).
+def fit_normalization(q: np.ndarray, f: np.ndarray, scale: str = "per-dof") -> dict:
+    """q_shift = mean(q), q_scale = std(q), energy_scale = rms(f) * rms(q_scale).
 
     Parameters
     ----------
     q, f : (N, n) ndarray
         Training samples.
+    scale : {"per-dof", "global"}
+        ``per-dof``: each DOF's std, floored at 1 % of the largest; ``global``: the
+        rms of the DOFs' stds, for every DOF.
     """
-    q_scale = q.std(axis=0)
-    q_scale = np.maximum(q_scale, 1e-6 * max(q_scale.max(), 1e-12))
+    std = q.std(axis=0)
+    largest = max(std.max(), 1e-12)
+    if scale == "global":
+        q_scale = np.full_like(std, max(float(np.sqrt(np.mean(std**2))), 1e-12))
+    else:
+        q_scale = np.maximum(std, 0.01 * largest)
     f_rms = float(np.sqrt(np.mean(f**2)))
     f_rms = f_rms if f_rms > 0 else 1.0
     return dict(q_shift=q.mean(axis=0), q_scale=q_scale, f_scale=f_rms,
                 energy_scale=f_rms * float(np.sqrt(np.mean(q_scale**2))))
+
+
+def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
+    """Set a linear autoencoder to the POD basis of the normalized training q, and freeze it.
+
+    decode(z) = q_shift + q_scale * (Phi S z), encode(q) = S^-1 Phi^T (q - q_shift) / q_scale,
+    S = diag(sigma_i / sqrt(N)) the rms of each POD coordinate, so E(D(z)) = z exactly.
+    The energy scale becomes the rms of the latent generalized force J_dec^T f, the size
+    of dV/dz for z of order one.
+
+    Parameters
+    ----------
+    q, f : (N, n) ndarray
+        Training samples.
+
+    Returns
+    -------
+    dict with ``captured`` (energy fraction of the m modes) and ``energy_scale``.
+    """
+    from llnn_sym.pod import pod_basis
+
+    shift, scale = model.q_shift.double().numpy(), model.q_scale.double().numpy()
+    basis = pod_basis((q - shift) / scale, model.cfg.m)
+    rms = basis.singular_values[: basis.r] / np.sqrt(q.shape[0])
+    decoder = basis.modes * rms  # (n, m): J_dec / q_scale
+    energy_scale = float(np.sqrt(np.mean(((f * scale) @ decoder) ** 2))) or 1.0
+    (enc,), (dec,) = linear_layers(model.encoder), linear_layers(model.decoder)
+    with torch.no_grad():
+        enc.weight.copy_(torch.as_tensor(basis.modes.T / rms[:, None]))
+        dec.weight.copy_(torch.as_tensor(decoder))
+        enc.bias.zero_()
+        dec.bias.zero_()
+        model.energy_scale.fill_(energy_scale)
+    model.encoder.requires_grad_(False)
+    model.decoder.requires_grad_(False)
+    return dict(captured=basis.captured(), energy_scale=energy_scale)
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -119,7 +162,7 @@ def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8
     with torch.no_grad():
         for i in range(0, N, chunk):
             part = [x[i: i + chunk] for x in tensors]
-            t = loss_terms(model, *part, cfg.train.lambda_, scales)
+            t = loss_terms(model, *part, cfg.train.lambda_, scales, projection=cfg.train.projection)
             w = part[0].shape[0] / N
             total, recon, force = total + w * t.total.item(), recon + w * t.recon.item(), force + w * t.force.item()
     return total, recon, force
@@ -177,16 +220,18 @@ def train(
     model = LLNN(cfg.model).to(dtype)
     n = cfg.model.n
     if tc.normalize:
-        norm = fit_normalization(train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
+        norm = fit_normalization(train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n), tc.scale)
         model.set_normalization(norm["q_shift"], norm["q_scale"], norm["energy_scale"])
         scales = LossScales(torch.as_tensor(norm["q_scale"], dtype=dtype), norm["f_scale"])
     else:
         scales = LossScales.unit(n, dtype)
+    if tc.pod:
+        fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
     damping = [model.alpha_raw, model.beta_raw]
-    networks = [p for p in model.parameters() if all(p is not d for d in damping)]
+    networks = [p for p in model.parameters() if p.requires_grad and all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
                                  lr=tc.lr)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
@@ -228,7 +273,7 @@ def train(
         best = state["best_weights"] or weight_arrays(judged)
         rf.write_weights(run_dir, best, {"format": "llnn-sym weights", "epoch": str(state["best_epoch"])})
         rf.write_history(run_dir, state["history"])
-        rf.write_metrics(run_dir, _metrics(cfg, state, len(train_t[0]), stop_reason))
+        rf.write_metrics(run_dir, _metrics(cfg, state, len(train_t[0]), stop_reason, best))
         rf.write_resume(run_dir, dict(
             model=model.state_dict(), ema=None if ema is None else ema.model.state_dict(),
             optimizer=optimizer.state_dict(),
@@ -258,7 +303,8 @@ def train(
             sums = np.zeros(3)
             for i in range(0, N, tc.batch_size):
                 idx = perm[i: i + tc.batch_size]
-                terms = loss_terms(model, *(x[idx] for x in train_t), tc.lambda_, scales)
+                terms = loss_terms(model, *(x[idx] for x in train_t), tc.lambda_, scales,
+                                   projection=tc.projection)
                 if not torch.isfinite(terms.total):
                     raise TrainingDiverged(
                         f"the training loss became {terms.total.item()} in epoch {epoch}; "
@@ -287,9 +333,9 @@ def train(
                        lr=optimizer.param_groups[0]["lr"], alpha=judged.alpha.item(),
                        beta=judged.beta.item(), elapsed_s=state["elapsed"])
             score = val[0]
-            if tc.rollout_seconds:
-                rolled = epoch % tc.rollout_every == 0
-                score = rollout_error(judged, val_ds, tc.rollout_seconds) if rolled else math.inf
+            if tc.rollout_seconds:  # every rollout_every epochs, and always at the last one
+                rolled = epoch % tc.rollout_every == 0 or epoch == tc.epochs
+                score = rollout_error(judged, val_ds, tc.rollout_seconds, tc.selection) if rolled else math.inf
                 row["val_rollout"] = score if rolled else None
             if score < state["best_val"]:
                 state.update(best_val=score, best_epoch=epoch, best_weights=weight_arrays(judged))
@@ -305,9 +351,10 @@ def train(
     finally:
         bar.close()
     checkpoint(stop_reason)
-    metrics = _metrics(cfg, state, N, stop_reason)
+    saved = state["best_weights"] or weight_arrays(judged)
+    metrics = _metrics(cfg, state, N, stop_reason, saved)
     best = LLNN(cfg.model).to(dtype)
-    load_weight_arrays(best, state["best_weights"] or weight_arrays(judged))
+    load_weight_arrays(best, saved)
     return TrainResult(best, metrics, state["history"], run_dir)
 
 
@@ -338,23 +385,25 @@ def _last_checkpoint(state, tc) -> int:
     return (state["epoch"] // tc.checkpoint_every) * tc.checkpoint_every
 
 
-def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason) -> dict:
+def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason, saved: dict) -> dict:
+    """The run's summary; ``saved`` are the weight arrays written (the best, or the last
+    epoch's while no epoch had a finite score: then ``best_epoch`` is 0)."""
     hist = state["history"]
     last = hist[-1] if hist else {}
-    best = state["best_weights"]
     epochs = len(hist)
     rollout = cfg.train.rollout_seconds > 0
     best_row = hist[state["best_epoch"] - 1] if hist and state["best_epoch"] else {}
     return dict(  # alpha, beta: of the saved (best-validation) weights
         epochs=state["epoch"],
         best_epoch=state["best_epoch"],
-        selected_on=f"val_rollout ({cfg.train.rollout_seconds:g} s)" if rollout else "val_loss",
+        selected_on=(f"val_rollout ({cfg.train.rollout_seconds:g} s, {cfg.train.selection})"
+                     if rollout else "val_loss"),
         best_val_loss=best_row.get("val_loss"),
         best_val_rollout=best_row.get("val_rollout") if rollout else None,
         final_train_loss=last.get("train_loss"),
         final_val_loss=last.get("val_loss"),
-        alpha=float(best["damping.alpha"]) if best else None,
-        beta=float(best["damping.beta"]) if best else None,
+        alpha=float(saved["damping.alpha"]),
+        beta=float(saved["damping.beta"]),
         lr=last.get("lr"),
         train_seconds=state["elapsed"],
         train_samples=n_train,

@@ -1,0 +1,102 @@
+"""Training at scale: global normalization, the POD autoencoder (one coordinate map), the
+consistent force projection and selection on global errors, on a small Duffing chain."""
+import numpy as np
+import pytest
+import torch
+
+from llnn_sym.architecture import ModelConfig
+from llnn_sym.errors import ConfigError
+from llnn_sym.metrics import global_error
+from llnn_sym.pod import pod_basis
+from training.config import RunConfig, TrainConfig
+from training.datasets import generate
+from training.loss import LossScales, consistent_force, loss_terms, physical_force
+from training.model import LLNN
+from training.rollout import rollout_error
+from training.trainer import fit_normalization, fix_pod_autoencoder, train
+
+N, M = 8, 3
+MODEL = dict(n=N, m=M, encoder_depth=0, decoder_depth=0, potential_depth=1, potential_width=16,
+             kinetic_width=8, damping="reference")
+
+
+@pytest.fixture(scope="module")
+def chain_data():
+    return generate(f"duffing-{N}", series=6, recipe="noisy", seed=2, duration=3.0, progress=False)
+
+
+def pod_model(data, dtype=torch.float64):
+    model = LLNN(ModelConfig(**MODEL)).to(dtype)
+    q, f = data.q.reshape(-1, N), data.f.reshape(-1, N)
+    norm = fit_normalization(q, f, "global")
+    model.set_normalization(norm["q_shift"], norm["q_scale"], norm["energy_scale"])
+    fix_pod_autoencoder(model, q, f)
+    return model, norm
+
+
+def test_global_scale_is_one_number_and_per_dof_scales_are_floored():
+    q = np.random.default_rng(0).normal(size=(100, 3)) * [1.0, 1e-3, 1e-12]
+    per_dof = fit_normalization(q, q, "per-dof")["q_scale"]
+    assert per_dof[1] == pytest.approx(0.01 * per_dof[0])  # floored at 1 % of the largest
+    glob = fit_normalization(q, q, "global")["q_scale"]
+    assert np.all(glob == glob[0]) and glob[0] == pytest.approx(np.sqrt(np.mean(q.std(0) ** 2)))
+
+
+def test_pod_autoencoder_is_one_coordinate_map_and_spans_the_pod_basis(chain_data):
+    model, norm = pod_model(chain_data)
+    q = torch.as_tensor(chain_data.q.reshape(-1, N))
+    z = model.encode(q)
+    assert torch.allclose(model.encode(model.decode(z)), z, atol=1e-12)  # E(D(z)) = z
+    J_enc = torch.autograd.functional.jacobian(lambda x: model.encode(x), q[0])
+    J_dec = torch.autograd.functional.jacobian(lambda x: model.decode(x), z[0])
+    assert torch.allclose(J_enc @ J_dec, torch.eye(M, dtype=q.dtype), atol=1e-12)
+    assert z.std(0, correction=0).numpy() == pytest.approx(np.ones(M), rel=1e-9)  # O(1) latent coordinates
+    basis = pod_basis((chain_data.q.reshape(-1, N) - norm["q_shift"]) / norm["q_scale"], M)
+    span = np.linalg.qr(J_dec.numpy())[0]
+    assert np.linalg.svd(basis.modes.T @ span, compute_uv=False) == pytest.approx(np.ones(M))
+    assert not any(p.requires_grad for p in (*model.encoder.parameters(), *model.decoder.parameters()))
+
+
+def test_consistent_projection_is_the_generalized_force_and_gives_pod_the_same_gradients(chain_data):
+    model, norm = pod_model(chain_data)
+    q, qd, qdd, f = (torch.as_tensor(a[:2].reshape(-1, N)[:64]) for a in
+                     (chain_data.q, chain_data.qdot, chain_data.qddot, chain_data.f))
+    P = model.decoder[0].weight * model.q_scale[:, None]  # J_dec (n, m), constant
+    E = model.encoder[0].weight / model.q_scale  # J_enc (m, n)
+    assert torch.allclose(consistent_force(model, q, f), f @ P @ E, atol=1e-12)
+    scales = LossScales(torch.as_tensor(norm["q_scale"]), norm["f_scale"])
+    grads = []
+    for projection in ("paper", "consistent"):
+        model.zero_grad()
+        loss_terms(model, q, qd, qdd, f, 1.0, scales, projection=projection).total.backward()
+        grads.append(torch.cat([p.grad.ravel() for p in model.parameters() if p.grad is not None]))
+    assert torch.allclose(grads[0], grads[1], rtol=1e-9, atol=1e-12)
+
+
+def test_rollout_scores_active_and_global_errors(chain_data):
+    model, _ = pod_model(chain_data)
+    active, glob = (rollout_error(model, chain_data, 1.0, metric) for metric in ("active", "global"))
+    assert np.isfinite(active) and np.isfinite(glob) and active != glob
+
+
+def test_pod_config_needs_a_linear_autoencoder_and_m_at_most_n():
+    with pytest.raises(ConfigError, match="encoder_depth = 0"):
+        RunConfig(ModelConfig(**{**MODEL, "encoder_depth": 1}), train=TrainConfig(pod=True))
+    with pytest.raises(ConfigError, match="must not exceed"):
+        RunConfig(ModelConfig(**{**MODEL, "m": N + 1}))
+    with pytest.raises(ConfigError, match="train.selection"):
+        TrainConfig(selection="mean")
+
+
+def test_a_pod_run_trains_selects_on_global_error_and_scores_the_last_epoch(tmp_path, chain_data):
+    cfg = RunConfig(ModelConfig(**MODEL), train=TrainConfig(
+        epochs=3, rollout_every=5, rollout_seconds=1.0, selection="global", scale="global", pod=True,
+        projection="consistent", dtype="float64", lr=3e-3, batch_size=256))
+    data = chain_data
+    data.meta["system"] = "two-dof"  # the config's default data.system
+    result = train(cfg, tmp_path, data, progress=False)
+    m = result.metrics
+    assert m["best_epoch"] == 3 and m["selected_on"] == "val_rollout (1 s, global)"
+    assert np.isfinite(m["best_val_rollout"]) and m["alpha"] is not None
+    z = result.model.encode(torch.as_tensor(chain_data.q[0]))
+    assert torch.allclose(result.model.encode(result.model.decode(z)), z, atol=1e-10)
