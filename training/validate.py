@@ -29,6 +29,7 @@ from scipy.integrate import solve_ivp
 
 from llnn_sym.compare import paper_case as symbolic_paper_case
 from llnn_sym.errors import UserError
+from llnn_sym.metrics import active_dofs, global_error
 from llnn_sym.systems import get_system
 
 #: Integrator settings (documented in the module docstring and the README).
@@ -149,8 +150,28 @@ class ValidationResult:
     e_v: np.ndarray
     case: Case
 
+    @property
+    def global_e_q(self) -> float:
+        """||Q - Q_hat||_F / ||Q||_F over all DOFs and samples."""
+        return global_error(self.q_true, self.q_pred)
+
+    @property
+    def global_e_v(self) -> float:
+        return global_error(self.qdot_true, self.qdot_pred)
+
+    @property
+    def active(self) -> np.ndarray:
+        """DOFs whose true rms is >= 1 % of the largest (n,) bool."""
+        return active_dofs(self.q_true)
+
+    @property
+    def worst_active_e_q(self) -> float:
+        return float(self.e_q[self.active].max()) if self.active.any() else 0.0
+
     def to_json(self) -> dict:
-        return {"e_q": self.e_q.tolist(), "e_v": self.e_v.tolist()}
+        return {"e_q": self.e_q.tolist(), "e_v": self.e_v.tolist(), "global_e_q": self.global_e_q,
+                "global_e_qdot": self.global_e_v, "worst_active_e_q": self.worst_active_e_q,
+                "active_dofs": int(self.active.sum())}
 
 
 class SimulationFailed(UserError):

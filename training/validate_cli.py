@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dt", type=float, default=0.01, help="sampling step [s] (default 0.01)")
     parser.add_argument("--system", help="true system to compare with (default: the run's data.system)")
     parser.add_argument("--json", action="store_true",
-                        help='print {"e_q": [...], "e_v": [...]} as the last line')
+                        help='print {"e_q": [...], "e_v": [...], "global_e_q": ..., ...} as the last line')
     parser.add_argument("--plot", metavar="FILE.png", help="plot true vs predicted q_i and qdot_i")
 
 
@@ -48,8 +48,14 @@ def main(args: argparse.Namespace) -> int:
         case = Case(parse_force(args.force, n), vec(args.q0, "--q0"), vec(args.qdot0, "--qdot0"),
                     args.t_end, args.dt, f"F = ({args.force}), q0 = ({args.q0 or 0})")
     result = validate(model, system, case)
-    for i in range(n):
+    shown = range(n) if n <= 20 else np.argsort(-np.where(result.active, result.e_q, -1))[:5]
+    if n > 20:
+        print("the 5 active DOFs with the largest e_q:")
+    for i in shown:
         print(f"DOF {i + 1}: e_q = {result.e_q[i]:.4g}  e_qdot = {result.e_v[i]:.4g}")
+    print(f"global e_q = {result.global_e_q:.4g}  e_qdot = {result.global_e_v:.4g} (Frobenius over all "
+          f"DOFs); worst active-DOF e_q = {result.worst_active_e_q:.4g} ({int(result.active.sum())} of {n} "
+          "DOFs active: rms >= 1 % of the largest)")
     if args.plot:
         plot(result, args.plot)
         print(f"plot written to {args.plot}")
