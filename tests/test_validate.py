@@ -96,7 +96,9 @@ def test_validate_cli_json_last_line_and_plot(tiny_run, tmp_path, capsys):
     png = tmp_path / "v.png"
     assert llnn(["validate", str(tiny_run), "--case", "paper", "--json", "--plot", str(png)]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert set(out) == {"e_q", "e_v"} and len(out["e_q"]) == len(out["e_v"]) == 2
+    assert set(out) == {"e_q", "e_v", "global_e_q", "global_e_qdot", "worst_active_e_q", "active_dofs"}
+    assert len(out["e_q"]) == len(out["e_v"]) == 2 and out["active_dofs"] == 2
+    assert out["worst_active_e_q"] == max(out["e_q"]) and 0 < out["global_e_q"] <= max(out["e_q"])
     assert all(np.isfinite(out["e_q"])) and png.stat().st_size > 10_000
     args = ["validate", str(tiny_run), "--force", "sin(t), 0", "--q0", "0.1,0", "--t-end", "1", "--json"]
     assert llnn(args) == 0
