@@ -122,10 +122,12 @@ def fit_normalization(q: np.ndarray, f: np.ndarray, scale: str = "per-dof") -> d
 def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
     """Set a linear autoencoder to the POD basis of the normalized training q, and freeze it.
 
-    decode(z) = q_shift + q_scale * (Phi S z), encode(q) = S^-1 Phi^T (q - q_shift) / q_scale,
-    S = diag(sigma_i / sqrt(N)) the rms of each POD coordinate, so E(D(z)) = z exactly.
-    The energy scale becomes the rms of the latent generalized force J_dec^T f, the size
-    of dV/dz for z of order one.
+    decode(z) = q_shift + q_scale * s Phi z, encode(q) = Phi^T (q - q_shift) / (s q_scale),
+    with s the rms of the m POD coordinates, so E(D(z)) = z exactly and z is of order one.
+    One scale s for all coordinates keeps them isotropic: a per-coordinate scale would
+    stretch the weakly excited ones, and eq. 14 would weight their latent force residuals
+    by the inverse squares of their amplitudes. The energy scale becomes the rms of the
+    latent generalized force J_dec^T f, the size of dV/dz for z of order one.
 
     Parameters
     ----------
@@ -140,12 +142,12 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
 
     shift, scale = model.q_shift.double().numpy(), model.q_scale.double().numpy()
     basis = pod_basis((q - shift) / scale, model.cfg.m)
-    rms = basis.singular_values[: basis.r] / np.sqrt(q.shape[0])
+    rms = float(np.sqrt(np.mean(basis.singular_values[: basis.r] ** 2) / q.shape[0]))
     decoder = basis.modes * rms  # (n, m): J_dec / q_scale
     energy_scale = float(np.sqrt(np.mean(((f * scale) @ decoder) ** 2))) or 1.0
     (enc,), (dec,) = linear_layers(model.encoder), linear_layers(model.decoder)
     with torch.no_grad():
-        enc.weight.copy_(torch.as_tensor(basis.modes.T / rms[:, None]))
+        enc.weight.copy_(torch.as_tensor(basis.modes.T / rms))
         dec.weight.copy_(torch.as_tensor(decoder))
         enc.bias.zero_()
         dec.bias.zero_()
@@ -153,6 +155,45 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
     model.encoder.requires_grad_(False)
     model.decoder.requires_grad_(False)
     return dict(captured=basis.captured(), energy_scale=energy_scale)
+
+
+def init_mass_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
+                       f: torch.Tensor) -> np.ndarray:
+    """Start the structured mass W(z) at the mass of a linear least-squares fit of the
+    latent equations of motion, J_dec^T f = M zddot + D zdot + K (z - z0) + b.
+
+    The networks start at O(1) times ``energy_scale``, which sizes the potential from
+    the force, while the latent mass may be orders of magnitude larger (slow,
+    quasi-static data: the inertia is a small part of the force); starting it there
+    spares the optimizer that climb. The diagonal of L(z) is set through the last
+    layer's bias, L_ii = sqrt(M_ii / energy_scale), where the fit's M_ii is positive.
+
+    Parameters
+    ----------
+    q, qdot, qddot, f : (N, n) tensors
+        Training samples (a subsample is enough).
+
+    Returns
+    -------
+    (m,) ndarray: the fitted diagonal M_ii / energy_scale.
+    """
+    from .loss import latent_input, latent_kinematics
+
+    m = model.cfg.m
+    with torch.no_grad():
+        z, zd, zdd, _ = latent_kinematics(model, q, qdot, qddot)
+        target = latent_input(model, z, f)
+        z0 = model.encode(q.new_zeros(1, q.shape[1]))
+        A = torch.cat([zdd, zd, z - z0, torch.ones_like(z[:, :1])], 1).double().numpy()
+        coef = np.linalg.lstsq(A, target.double().numpy(), rcond=None)[0]
+        ratio = np.diag(coef[:m]) / float(model.energy_scale)
+        last = linear_layers(model.kinetic)[-1]
+        rows, cols = model._tril_rows, model._tril_cols
+        for k in np.flatnonzero((rows == cols).numpy()):
+            i = int(rows[k])
+            if ratio[i] > 0:
+                last.bias[k] = math.log(math.expm1(math.sqrt(ratio[i])))
+    return ratio
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -227,6 +268,8 @@ def train(
         scales = LossScales.unit(n, dtype)
     if tc.pod:
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
+    if tc.mass_init == "fit":
+        init_mass_from_fit(model, *(x[:: max(1, x.shape[0] // 20000)] for x in train_t))
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
