@@ -15,3 +15,8 @@ class ConfigError(UserError):
 
 class ModelFolderError(UserError):
     """A run or ROM folder with a missing or corrupted file."""
+
+
+class IntegrationError(UserError):
+    """A time integration that did not converge or left the finite numbers (reduce the step,
+    the load or the initial amplitude)."""

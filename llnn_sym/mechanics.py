@@ -210,6 +210,14 @@ class MechanicalSystem:
         return self._function("potential", [q], [self.potential(q)], ["q"], ["V"])
 
     @functools.cached_property
+    def tangent_function(self) -> ca.Function:
+        """``tangent(q) -> [f_int, K]``: internal force dV/dq (m,) and its sparse Jacobian d2V/dq2."""
+        (q,) = self._syms(("q", self.m))
+        V = self.potential(q)
+        K, f_int = ca.hessian(V, q)
+        return self._function("tangent", [q], [f_int, K], ["q"], ["f_int", "K"])
+
+    @functools.cached_property
     def mass_function(self) -> ca.Function:
         """``mass(q, qdot) -> M`` (m, m)."""
         q, qd = self._syms(("q", self.m), ("qdot", self.m))

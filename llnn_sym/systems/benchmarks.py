@@ -13,7 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from .mechanics import ConstantDamping, MechanicalSystem
+from ..mechanics import ConstantDamping, MechanicalSystem
 
 
 def two_dof(
@@ -80,15 +80,5 @@ def five_dof(**params) -> MechanicalSystem:
     return duffing_chain(5, **params)
 
 
+#: The paper's systems by name (``duffing-N`` and the FE structures: see :func:`get_system`).
 SYSTEMS = {"two-dof": two_dof, "five-dof": five_dof}
-
-
-def get_system(name: str, **params) -> MechanicalSystem:
-    """A benchmark system by name (``two-dof``, ``five-dof`` or ``duffing-N``)."""
-    if name in SYSTEMS:
-        return SYSTEMS[name](**params)
-    if name.startswith("duffing-") and name[8:].isdigit():
-        return duffing_chain(int(name[8:]), **params)
-    raise ValueError(
-        f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)} or duffing-N"
-    )

@@ -1,0 +1,37 @@
+"""Every built-in system by name."""
+from __future__ import annotations
+
+from ..mechanics import MechanicalSystem
+from .beam import SUPPORTS, Beam
+from .benchmarks import SYSTEMS, duffing_chain
+
+#: Name prefix -> builder of a system with an integer size: ``duffing-N`` (N masses),
+#: ``beam-N`` (clamped-clamped, N elements) and ``cantilever-N`` (N elements).
+SIZED = {
+    "duffing": lambda size, **params: duffing_chain(size, **params),
+    **{name: (lambda size, _s=support, **params: Beam(elements=size, support=_s, **params).system)
+       for name, support in SUPPORTS.items()},
+}
+
+
+def get_system(name: str, **params) -> MechanicalSystem:
+    """A built-in system by name.
+
+    ``two-dof``, ``five-dof``, ``duffing-N`` (a Duffing chain of N masses),
+    ``beam-N`` (a clamped-clamped von Karman beam of N elements, n = 3(N - 1) DOFs)
+    or ``cantilever-N`` (clamped-free, n = 3N). ``params`` go to the builder.
+
+    Raises
+    ------
+    ValueError
+        For an unknown name (the message lists the valid ones).
+    """
+    if name in SYSTEMS:
+        return SYSTEMS[name](**params)
+    prefix, _, size = name.rpartition("-")
+    if prefix in SIZED and size.isdigit():
+        return SIZED[prefix](int(size), **params)
+    raise ValueError(
+        f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)}, "
+        + ", ".join(f"{p}-N" for p in SIZED)
+    )
