@@ -33,6 +33,8 @@ from llnn_sym import __version__
 from llnn_sym.errors import DatasetError, UserError
 from llnn_sym.systems import get_system
 
+from .modal_data import ModalRecipe, generate_modal
+
 #: Arrays every dataset file must hold, with their axes.
 REQUIRED_ARRAYS = {"t": "(S, N)", "q": "(S, N, n)", "qdot": "(S, N, n)", "qddot": "(S, N, n)",
                    "f": "(S, N, n)"}
@@ -76,9 +78,10 @@ class Recipe:
         return dofs
 
 
-#: family -> recipe name -> Recipe. ``five-dof`` is ``duffing-5``: the chain recipes
-#: apply to every ``duffing-N``.
-RECIPES: dict[str, dict[str, Recipe]] = {
+#: family -> recipe name -> Recipe (harmonic forcing from rest, RK4) or ModalRecipe (global
+#: modes, implicit; training/modal_data.py). ``five-dof`` is ``duffing-5``: the chain recipes
+#: apply to every ``duffing-N``; the beam recipes to ``beam-N`` and ``cantilever-N``.
+RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
     "two-dof": {
         "paper": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0), "section 3.2"),
         "noisy": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0),
@@ -88,18 +91,43 @@ RECIPES: dict[str, dict[str, Recipe]] = {
         "paper": Recipe(70, (-1,), (-1.0, 1.0), (0.0, 5.0), "section 3.2: force on the last DOF"),
         "noisy": Recipe(100, (1, -1), (-1.0, 1.0), (0.0, 12.0),
                         "section 4.2: forces on DOF 2 and the last DOF"),
+        "global": ModalRecipe(40, 4, "modal", (0.05, 0.5), (0.0, 1.0), (0.5, 1.5), 8, 4.0, 50,
+                              2, "ours: loads on the first 4 chain modes and initial "
+                                 "displacements in their span"),
+    },
+    "beam-N": {
+        "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 2,
+                             "ours: loads on the first 4 bending modes and initial "
+                             "displacements in their span, up to 2 thicknesses"),
+        "points": ModalRecipe(16, 4, "points", (0.05, 0.5), (0.0, 0.0), (0.2, 1.2), 8, 8.0, 50,
+                              2, "ours: point loads at x/L = 0.2, 0.5, 0.7 from rest",
+                              points=(0.2, 0.5, 0.7)),
+        "free": ModalRecipe(16, 4, "none", (0.0, 0.0), (0.5, 3.0), (0.0, 0.0), 1, 8.0, 50, 2,
+                            "ours: free motion from displacements in the span of the first "
+                            "4 bending modes, 0.5 to 3 thicknesses"),
     },
 }
+#: The recipe ``generate`` uses when none is given, by family.
+DEFAULT_RECIPE = {"two-dof": "paper", "duffing-N": "paper", "beam-N": "modal"}
 
 
-def _recipe(system_name: str, recipe: str) -> Recipe:
-    family = "two-dof" if system_name == "two-dof" else "duffing-N"
+def _family(system_name: str) -> str:
+    if system_name == "two-dof":
+        return "two-dof"
+    if system_name.startswith(("beam-", "cantilever-")):
+        return "beam-N"
+    return "duffing-N"
+
+
+def _recipe(system_name: str, recipe: str | None):
+    family = _family(system_name)
+    recipe = DEFAULT_RECIPE[family] if recipe is None else recipe
     if recipe not in RECIPES[family]:
         raise UserError(
             f"unknown recipe {recipe!r} for {system_name}; expected one of "
             f"{', '.join(RECIPES[family])}"
         )
-    return RECIPES[family][recipe]
+    return recipe, RECIPES[family][recipe]
 
 
 # --------------------------------------------------------------------------- the dataset
@@ -209,31 +237,41 @@ def generate(
     system: str,
     *,
     series: int | None = None,
-    recipe: str = "paper",
+    recipe: str | None = None,
     noise: float = 0.0,
     seed: int = 0,
-    duration: float = 10.0,
-    dt: float = 0.01,
+    duration: float | None = None,
+    dt: float | None = None,
     progress: bool = True,
 ) -> Dataset:
-    """Simulate a benchmark system under random harmonic forcing (paper section 3.2).
+    """Simulate a benchmark system under the random forcing of a recipe.
+
+    The paper's recipes (section 3.2) force DOFs harmonically from rest (RK4); the
+    global-mode recipes (:class:`~training.modal_data.ModalRecipe`: ``beam-N`` and
+    ``cantilever-N``'s ``modal``, ``points``, ``free``, ``duffing-N``'s ``global``) load the
+    lowest modes by random multi-sines from random modal initial displacements and
+    integrate implicitly (see training/modal_data.py).
 
     Parameters
     ----------
     system : str
-        ``two-dof``, ``five-dof`` or ``duffing-N`` (see :func:`llnn_sym.get_system`).
+        ``two-dof``, ``five-dof``, ``duffing-N``, ``beam-N`` or ``cantilever-N``
+        (see :func:`llnn_sym.get_system`).
     series : int, optional
         Number of series S (default: the recipe's).
-    recipe : str
-        A key of ``RECIPES[family]``: ``paper`` or ``noisy``.
+    recipe : str, optional
+        A key of ``RECIPES[family]`` (default ``DEFAULT_RECIPE[family]``: ``paper``, for
+        beams ``modal``).
     noise : float
         Relative noise level (0.05 for the paper's 5 %), see :func:`add_noise`.
     seed : int
         Seeds the forcing draw (``numpy.random.default_rng([seed, 0])``: amplitudes
         (S, k) first, then frequencies (S, k), k = number of forced DOFs) and,
         separately, the noise (see :func:`add_noise`).
-    duration, dt : float
-        Simulated time and RK4 step; N = duration / dt + 1 samples including t = 0.
+    duration, dt : float, optional
+        Simulated time and sample interval; N = duration / dt + 1 samples including
+        t = 0. Default: 10 s and 0.01 s (the RK4 step) for the paper's recipes, the
+        recipe's multiples of the first linear period T1 for the global-mode ones.
     progress : bool
         Show a progress bar over the time steps.
 
@@ -242,7 +280,7 @@ def generate(
     Dataset
     """
     sysm = _system(system)
-    rec = _recipe(sysm.name, recipe)
+    recipe, rec = _recipe(sysm.name, recipe)
     S = rec.series if series is None else int(series)
     if S < 1:
         raise UserError(f"--series must be at least 1, got {series}")
@@ -250,8 +288,14 @@ def generate(
         raise UserError(f"--noise must be >= 0, got {noise}")
     if int(seed) != seed or seed < 0:
         raise UserError(f"--seed must be a non-negative integer, got {seed}")
-    if not (dt > 0 and duration > 0):
-        raise UserError(f"duration and dt must be positive, got duration={duration}, dt={dt}")
+    for name, value in (("duration", duration), ("dt", dt)):
+        if value is not None and not value > 0:
+            raise UserError(f"{name} must be positive, got {value}")
+    if isinstance(rec, ModalRecipe):
+        ds = _generate_global(sysm, recipe, rec, S, seed, duration, dt, progress)
+        return add_noise(ds, noise, seed) if noise > 0 else ds
+    duration = 10.0 if duration is None else duration
+    dt = 0.01 if dt is None else dt
     steps = int(round(duration / dt))
     if abs(steps * dt - duration) > 1e-9 * duration:
         raise UserError(f"duration {duration} is not a whole number of steps dt = {dt}")
@@ -294,6 +338,32 @@ def generate(
     ds = Dataset(t=np.tile(t, (S, 1)), q=q, qdot=qdot, qddot=qddot, f=f,
                  forcing_amplitude=amplitude, forcing_omega=omega, meta=meta)
     return add_noise(ds, noise, seed) if noise > 0 else ds
+
+
+def _generate_global(sysm, recipe: str, rec: ModalRecipe, S: int, seed: int, duration, dt,
+                     progress: bool) -> Dataset:
+    """A global-mode dataset (training/modal_data.py) as a :class:`Dataset`."""
+    out = generate_modal(sysm, rec, S, seed, duration, dt, progress)
+    t = out["t"]
+    meta = dict(
+        format="llnn-sym dataset",
+        system=sysm.name,
+        params=dict(sysm.params),
+        recipe=recipe,
+        recipe_details=out["details"],
+        seed=int(seed),
+        series=S,
+        samples=t.size,
+        dt=out["dt"],
+        duration=out["duration"],
+        initial_state=out["initial_state"],
+        integrator=out["integrator"],
+        noise=0.0,
+        package_version=__version__,
+    )
+    zeros = np.zeros((S, sysm.n))
+    return Dataset(t=np.tile(t, (S, 1)), q=out["q"], qdot=out["qdot"], qddot=out["qddot"],
+                   f=out["f"], forcing_amplitude=zeros, forcing_omega=zeros, meta=meta)
 
 
 def _system(name: str):

@@ -33,6 +33,7 @@ import functools
 import casadi as ca
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg
 
 from ..mechanics import ConstantDamping, MechanicalSystem
 from ..structural import linear_modes, to_casadi, to_scipy
@@ -234,6 +235,26 @@ class Beam:
         """C = a M + b K(0), (n, n)."""
         a, b = self.rayleigh
         return sp.csc_matrix(a * self.mass_matrix + b * self.linear_stiffness)
+
+    def condense_axial(self, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """States (S, n) with the axial DOFs in static balance with the transverse ones.
+
+        V is quadratic in u, so u = argmin_u V(u, w, theta) is one exact Newton step
+        K_uu du = -dV/du; the axial velocity follows by differentiating that balance,
+        K_uu udot = -K_u,(w,theta) (wdot, thetadot). A displaced shape in the span of
+        the bending modes is thus released without exciting the (stiff) axial modes.
+        """
+        q, qdot = np.array(q, float), np.array(qdot, float)
+        u = self.dofs("u")
+        bending = np.setdiff1d(np.arange(self.n), u)
+        tangent = self.system.tangent_function
+        for s in range(q.shape[0]):
+            f_int, K = tangent(q[s])
+            K = to_scipy(K)
+            lu = scipy.sparse.linalg.splu(sp.csc_matrix(K[u][:, u]))
+            q[s, u] -= lu.solve(np.asarray(f_int).ravel()[u])
+            qdot[s, u] = -lu.solve(K[u][:, bending] @ qdot[s, bending])
+        return q, qdot
 
     # ------------------------------------------------------------------ loads
     def point_load(self, x: float, direction: str = "w") -> np.ndarray:
