@@ -99,7 +99,7 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
         "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 2,
                              "ours: loads on the first 4 bending modes and initial "
                              "displacements in their span, up to 2 thicknesses"),
-        "points": ModalRecipe(16, 4, "points", (0.05, 0.5), (0.0, 0.0), (0.2, 1.2), 8, 8.0, 50,
+        "points": ModalRecipe(16, 4, "points", (0.2, 1.5), (0.0, 0.0), (0.2, 1.2), 8, 8.0, 50,
                               2, "ours: point loads at x/L = 0.2, 0.5, 0.7 from rest",
                               points=(0.2, 0.5, 0.7)),
         "free": ModalRecipe(16, 4, "none", (0.0, 0.0), (0.5, 3.0), (0.0, 0.0), 1, 8.0, 50, 2,
