@@ -1,6 +1,7 @@
 """Datasets: RK4 against a tight reference, energy balance, equations of motion, noise, files."""
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from scipy.integrate import cumulative_simpson, solve_ivp
 
 from llnn_sym import DatasetError, UserError, get_system
 from llnn_sym.cli import main as llnn
-from training.datasets import RECIPES, Dataset, add_noise, generate, load_dataset, smooth
+from training.datasets import RECIPES, Dataset, Recipe, add_noise, generate, load_dataset, smooth
 
 SYSTEMS = ["two-dof", "five-dof"]
 #: Seeds of 3-series datasets that stay smooth: for two-dof, a spring passing close to zero
@@ -350,6 +351,9 @@ def test_cli_writes_a_loadable_file(tmp_path, capsys):
 
 
 def test_recipes_table_is_documented():
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
     for family in RECIPES.values():
-        for recipe in family.values():
-            assert recipe.source.startswith("section")
+        for name, recipe in family.items():
+            paper = isinstance(recipe, Recipe)
+            assert recipe.source.startswith("section" if paper else "ours")
+            assert f"| {name} |" in readme
