@@ -164,14 +164,11 @@ def integrate_implicit(
     tangent = form.batch_tangent(len(_AVF_S) * S)
     banded = _Banded(form, S)
     base = banded.band(2.0 * M / h**2 + C / h)
-    mass_lu = scipy.linalg.cho_factor(M.toarray()) if n <= 64 else None
-    mass_band = banded.band(M)[: banded.bw + 1, :n]
+    mass_band = banded.band(M)[: banded.bw + 1, :n]  # upper band of one block
 
     def accelerate(f_ext, v_, f_int):
         """M^-1 (f - C v - f_int), (S, n)."""
         rhs = (f_ext - v_ @ C.T - f_int).T  # (n, S)
-        if mass_lu is not None:
-            return scipy.linalg.cho_solve(mass_lu, rhs).T
         return scipy.linalg.solveh_banded(mass_band, rhs, check_finite=False).T
 
     def checked_force(time):
@@ -220,7 +217,6 @@ def integrate_implicit(
                     f"atol {atol:g} + rtol {rtol:g} x max|q|); reduce the step (substeps), the load "
                     "or the initial amplitude")
             v1 = 2.0 * (q1 - q) / h - v
-            a = (v1 - v) / h  # the step's mean acceleration: the next predictor's
             q, v, f0 = q1, v1, f1
         f_int = tangent(np.concatenate([q] * len(_AVF_S)))[0][:S]
         out["q"][k + 1], out["qdot"][k + 1] = q, v

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.sparse.linalg
 
 from llnn_sym.implicit import integrate_implicit
 from llnn_sym.mechanics import MechanicalSystem
@@ -84,8 +85,6 @@ def _load_shapes(system: MechanicalSystem, form: ConstantMassForm, rec: ModalRec
         raise ValueError(f"point loads need a beam system, got {system.name}")
     beam: Beam = beam_of(system)
     shapes = np.stack([beam.point_load(x * beam.length) for x in rec.points], axis=1)
-    import scipy.sparse.linalg
-
     static = scipy.sparse.linalg.splu(form.linear_stiffness.tocsc()).solve(shapes)  # (n, J)
     unit = scale / np.abs(static[response]).max(axis=0)
     bands = np.tile([rec.band[0] * omega[0], rec.band[1] * omega[-1]], (len(rec.points), 1))
