@@ -26,12 +26,13 @@ import dataclasses
 import json
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
 from llnn_sym.compare import paper_case, relative_errors
+from llnn_sym.galerkin import galerkin_rom
 from llnn_sym.integrate import simulate
-from llnn_sym.mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
+from llnn_sym.mechanics import MechanicalSystem, RayleighDamping
+from llnn_sym.pod import PODBasis
 from llnn_sym.systems import chain_matrix, get_system
 
 PAPER = dict(e_q=[0.12, 0.10, 0.079, 0.043, 0.023], e_qdot=[0.21, 0.16, 0.094, 0.033, 0.018])
@@ -41,13 +42,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "training" / "configs" / "five_do
 def galerkin(truth: MechanicalSystem, basis: np.ndarray, name: str) -> MechanicalSystem:
     """The Galerkin projection of the five-dof chain on span(basis), basis (n, k)."""
     B = np.linalg.qr(basis)[0]
-    C = np.asarray(truth.damping.C)  # the chain's constant damping matrix (ConstantDamping)
-    return MechanicalSystem(
-        name=name, m=B.shape[1], n=truth.m,
-        potential=lambda z: truth.potential(ca.mtimes(ca.DM(B), z)),
-        mass=lambda z: ca.DM(B.T @ B), damping=ConstantDamping(B.T @ C @ B),
-        encoder=lambda q: ca.mtimes(ca.DM(B.T), q), decoder=lambda z: ca.mtimes(ca.DM(B), z),
-    )
+    return galerkin_rom(truth, PODBasis(B, np.ones(B.shape[1]), np.zeros(truth.n)), name)
 
 
 def training_pod(k: int = 4) -> np.ndarray:
