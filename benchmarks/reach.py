@@ -245,7 +245,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     for case_name, case in cases.items():
         truth_runs[case_name], truth_s[case_name] = timed(spec.simulate_truth, truth, case)
     paper = None
-    if spec.paper:
+    if spec.paper and not args.quick:
         pcase = paper_case(name)
         paper = (pcase, simulate_truth(name, pcase))
 
@@ -256,7 +256,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     if paper is not None:
         out["paper_case"] = paper[0].description
     for model in args.models:
-        print(f"[reach] {name}: {model}", file=sys.stderr, flush=True)
+        print(f"[reach] {name}: {model} ({time.strftime('%H:%M:%S')})", file=sys.stderr, flush=True)
         if model == "llnn":
             trained = None
             if not args.evaluate:
@@ -330,7 +330,7 @@ def main(argv=None) -> int:
     parser.add_argument("--evaluate", action="store_true", help="evaluate shipped or given runs, train nothing")
     parser.add_argument("--run", action="append", default=[], metavar="SYSTEM=PATH",
                         help="with --evaluate: the L-LNN run folder (default pretrained:<system>)")
-    parser.add_argument("--quick", action="store_true", help="tiny version (6 series, 2 epochs, 2 s cases)")
+    parser.add_argument("--quick", action="store_true", help="tiny version (6 series, 2 epochs, 2 s cases, no paper case)")
     parser.add_argument("--out", type=Path, help="folder for data and L-LNN runs (default: a temporary one)")
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object")
     args = parser.parse_args(argv)

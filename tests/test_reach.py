@@ -1,0 +1,102 @@
+"""benchmarks/reach.py and its parts: the JSON schema, the baselines and the held-out cases."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from llnn_sym.linearize import linearize
+from llnn_sym.systems import chain_matrix, get_system
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, module)
+    spec.loader.exec_module(module)
+    return module
+
+
+reach = _load("reach")
+baselines, held_out = sys.modules["baselines"], sys.modules["held_out"]
+CASE_KEYS = {"global_e_q", "worst_active_e_q", "global_e_qdot", "worst_active_e_qdot", "simulate_s"}
+
+
+def run_json(capsys, *argv) -> dict:
+    assert reach.main(["--quick", "--json", *argv]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
+    out = run_json(capsys, "--systems", "five-dof", "--m", "five-dof=5", "--models", "llnn,pod-galerkin,linear")
+    (system,) = out["systems"]
+    assert system["system"] == "five-dof" and system["n"] == 5 and system["m"] == 5
+    assert set(system["cases"]) == {"out-of-band", "chirp", "static-decay", "modal-decay", "rough-decay"}
+    models = {m["model"]: m for m in system["models"]}
+    assert list(models) == ["llnn", "pod-galerkin", "linear"]
+    for entry in models.values():
+        assert {"n", "m", "train_s", "peak_rss_mb"} <= set(entry)
+        assert set(entry["cases"]) == set(system["cases"])
+        assert all(set(c) == CASE_KEYS for c in entry["cases"].values())
+    assert models["llnn"]["peak_rss_mb"] > 50 and models["llnn"]["train_s"] > 0
+    galerkin = models["pod-galerkin"]["cases"].values()
+    assert max(c["global_e_q"] for c in galerkin) < 1e-5  # r = n: the truth in rotated coordinates
+    assert max(c["worst_active_e_q"] for c in galerkin) < 1e-5
+    assert models["linear"]["cases"]["static-decay"]["global_e_q"] > 1e-2  # the cubic springs matter
+
+
+def test_opinf_is_fitted_and_selected_on_validation(capsys):
+    pytest.importorskip("opinf")
+    out = run_json(capsys, "--systems", "five-dof", "--models", "opinf")
+    (entry,) = out["systems"][0]["models"]
+    assert entry["m"] == 4 and entry["state_dim"] == 8
+    selection = entry["details"]["selection"]
+    assert {s["structure"] for s in selection} == {"quadratic", "cubic"} and len(selection) == 6
+    best = min(selection, key=lambda s: s["validation_global_e_q"])
+    assert (best["structure"], best["regularizer"]) == (entry["details"]["structure"], entry["details"]["regularizer"])
+    assert entry["details"]["inputs"] == [5]  # the paper recipe forces DOF 5 only
+    assert np.isfinite(best["validation_global_e_q"])
+    assert all(isinstance(c["global_e_q"], float) for c in entry["cases"].values())  # inf if it blew up
+
+
+def test_linearized_system_is_the_truths_linearization():
+    truth = get_system("five-dof")
+    lin = baselines.linearized_system(truth)
+    x0 = np.zeros(10)
+    np.testing.assert_allclose(linearize(lin, x0)[0].A, linearize(truth, x0)[0].A, atol=1e-12)
+    x = np.r_[np.full(5, 0.5), np.zeros(5)]  # away from 0 only the truth has the cubic term
+    K = chain_matrix(5, 1.0)
+    np.testing.assert_allclose(np.array(lin.ode(x, np.zeros(5))).ravel()[5:], -K @ x[:5], atol=1e-12)
+
+
+def test_held_out_cases_trace_like_numpy_and_leave_the_training_distribution():
+    truth = get_system("five-dof")
+    spec = reach.SYSTEMS["five-dof"].held_out
+    cases = held_out.held_out_cases(truth, spec, t_end=3.0)
+    assert np.abs(cases["static-decay"].q0).max() == pytest.approx(spec.shape_peak)
+    K = chain_matrix(5, 1.0)
+    np.testing.assert_allclose(K @ cases["static-decay"].q0, np.full(5, (K @ cases["static-decay"].q0)[0]))
+    rough = cases["rough-decay"].q0
+    assert np.abs(np.diff(np.sign(np.diff(rough)))).sum() > 0  # not monotone: high-mode content
+    case = cases["out-of-band"]
+    assert np.abs([case.force(t)[4] for t in case.t]).max() > spec.amplitude
+    assert np.all([case.force(t)[:4] == 0 for t in case.t[:5]])
+    q, _ = reach.cvodes(truth, case)  # the force traced by CasADi
+    ode = truth.ode
+    ref = solve_ivp(lambda t, x: np.array(ode(x, case.force(t))).ravel(), (0, case.t[-1]), np.zeros(10),
+                    t_eval=case.t, method="DOP853", rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(q, ref.y[:5].T, atol=1e-8)
+
+
+def test_bad_arguments_are_one_line_errors(capsys):
+    assert reach.main(["--m", "nope=3"]) == 2
+    assert "unknown system 'nope'" in capsys.readouterr().err
+    assert reach.main(["--models", "llnn,sindy"]) == 2
+    assert "--models" in capsys.readouterr().err
