@@ -1,28 +1,30 @@
-"""A training run folder and its files, every write atomic (temporary file + ``os.replace``).
+"""A training run folder and its files, every checkpoint written as a whole folder at once.
 
 RUN_DIR/
   config.toml        the fully resolved :class:`training.config.RunConfig`
   model.safetensors  the weights of :func:`training.model.weight_arrays` (float64, numpy-readable)
   metrics.json       summary of the run (best epoch, losses, alpha, beta, stop reason, timing)
   history.csv        one row per epoch
-  resume.pt          torch.save of model, optimizer, scheduler, RNG state, epoch and history
+  resume.pt          model, optimizer, scheduler, RNG states, epoch and history: tensors,
+                     numbers, strings, lists and dicts only, read with ``weights_only=True``
 
-A reader never sees a half-written file: an interrupted run keeps its previous
-complete versions.
+:func:`write_checkpoint` writes all five files into a temporary sibling folder that then
+replaces RUN_DIR (``llnn_sym.folders.replacing_folder``): a reader, a kill or a failure at
+any point leaves the previous complete checkpoint, and config.toml is only ever the
+config of the checkpoint beside it. Loading a run folder runs no code it carries.
 """
 from __future__ import annotations
 
 import csv
 import io
 import json
-import os
 import tomllib
-import uuid
 from pathlib import Path
 
 import numpy as np
 
 from llnn_sym.errors import ModelFolderError
+from llnn_sym.folders import replacing_folder
 from llnn_sym.specs import resolve_run_dir
 
 from .config import RunConfig, config_from_dict
@@ -30,64 +32,115 @@ from .config import RunConfig, config_from_dict
 CONFIG, WEIGHTS, METRICS, HISTORY, RESUME = (
     "config.toml", "model.safetensors", "metrics.json", "history.csv", "resume.pt"
 )
+#: marks a resume.pt as written by :func:`write_checkpoint`
+RESUME_FORMAT = {"format": "llnn-sym resume", "format_version": 1}
+_RESUME_KEYS = ("config", "data_fingerprint", "model", "optimizer", "scheduler", "shuffle_rng",
+                "torch_rng", "numpy_rng", "epoch", "history", "best_weights")
 
 
-def atomic_write(path: Path, write) -> None:
-    """Call ``write(file_object)`` on a temporary binary file next to ``path``, then rename it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    try:
-        with open(tmp, "xb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+def safetensors_bytes(arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> bytes:
+    """model.safetensors bytes of float64 arrays, the same bytes for the same arrays and metadata.
 
-
-def write_config(run_dir: Path, cfg: RunConfig) -> None:
-    atomic_write(run_dir / CONFIG, lambda fh: fh.write(cfg.to_toml().encode()))
-
-
-def write_weights(run_dir: Path, arrays: dict[str, np.ndarray], metadata: dict[str, str]) -> None:
-    """model.safetensors from plain float64 arrays (no torch needed to read it)."""
+    The safetensors writer orders the metadata as its hash map does (differently from
+    run to run); here the JSON header is rewritten with sorted keys, padded with spaces
+    to a multiple of 8 bytes as the format allows. The data section is unchanged.
+    """
     from safetensors.numpy import save
 
     blob = save({k: np.array(v, dtype=np.float64, order="C") for k, v in arrays.items()}, metadata)
-    atomic_write(run_dir / WEIGHTS, lambda fh: fh.write(blob))
+    size = int.from_bytes(blob[:8], "little")
+    header = json.dumps(json.loads(blob[8:8 + size]), sort_keys=True, separators=(",", ":")).encode()
+    header += b" " * (-len(header) % 8)
+    return len(header).to_bytes(8, "little") + header + blob[8 + size:]
 
 
-def write_metrics(run_dir: Path, metrics: dict) -> None:
-    text = json.dumps(metrics, indent=2, sort_keys=True) + "\n"
-    atomic_write(run_dir / METRICS, lambda fh: fh.write(text.encode()))
-
-
-def write_history(run_dir: Path, rows: list[dict]) -> None:
+def _history_csv(rows: list[dict]) -> bytes:
     buf = io.StringIO()
     if rows:
         writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
-    atomic_write(run_dir / HISTORY, lambda fh: fh.write(buf.getvalue().encode()))
+    return buf.getvalue().encode()
 
 
-def write_resume(run_dir: Path, state: dict) -> None:
+def _safe_resume(state: dict) -> dict:
+    """``state`` with its numpy parts as tensors and plain numbers (``weights_only``-loadable)."""
     import torch
 
-    atomic_write(run_dir / RESUME, lambda fh: torch.save(state, fh))
+    kind, key, pos, has_gauss, gauss = state["numpy_rng"]
+    return {
+        **state,
+        **RESUME_FORMAT,
+        "numpy_rng": dict(kind=kind, key=torch.from_numpy(key.astype(np.int64)), pos=int(pos),
+                          has_gauss=int(has_gauss), cached_gaussian=float(gauss)),
+        "best_weights": None if state["best_weights"] is None
+        else {k: torch.from_numpy(np.array(v, dtype=np.float64)) for k, v in state["best_weights"].items()},
+        "history": [{k: v.item() if isinstance(v, np.generic) else v for k, v in row.items()}
+                    for row in state["history"]],
+    }
+
+
+def write_checkpoint(run_dir: Path, cfg: RunConfig, weights: dict[str, np.ndarray], weights_metadata: dict,
+                     history: list[dict], metrics: dict, resume: dict) -> None:
+    """Replace ``run_dir`` by a complete checkpoint: config, weights, history, metrics, resume state.
+
+    ``resume["numpy_rng"]`` is ``numpy.random.get_state()``; ``resume["best_weights"]``
+    a dict of arrays or None.
+    """
+    import torch
+
+    files = {
+        CONFIG: cfg.to_toml().encode(),
+        WEIGHTS: safetensors_bytes(weights, weights_metadata),
+        HISTORY: _history_csv(history),
+        METRICS: (json.dumps(metrics, indent=2, sort_keys=True) + "\n").encode(),
+    }
+    with replacing_folder(run_dir, owned=lambda name: name in (CONFIG, WEIGHTS, METRICS, HISTORY, RESUME),
+                          what="run folder") as tmp:
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        torch.save(_safe_resume(resume), tmp / RESUME)
 
 
 def read_resume(run_dir: Path) -> dict:
+    """The resume state of :func:`write_checkpoint`, loaded with ``weights_only=True``.
+
+    Returns the state as it was given, ``numpy_rng`` as a ``numpy.random.set_state``
+    tuple and ``best_weights`` as float64 arrays.
+
+    Raises
+    ------
+    ModelFolderError
+        If the file is missing, unreadable, holds anything but tensors and plain data
+        (e.g. pickled objects of another program), or is not an llnn-sym checkpoint.
+    """
     import torch
 
     path = Path(run_dir) / RESUME
     if not path.is_file():
         raise ModelFolderError(f"cannot resume: {path} does not exist (no checkpoint written yet)")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a corrupt or foreign file: torch raises many kinds
-        raise ModelFolderError(f"cannot resume: {path} is not a readable checkpoint ({exc})") from None
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelFolderError(
+            f"cannot resume: {path} is not a checkpoint llnn-sym can read safely (it holds more than "
+            f"tensors and plain data, or is damaged: {first}); train again without --resume") from None
+    missing = [k for k in _RESUME_KEYS if k not in state] if isinstance(state, dict) else list(_RESUME_KEYS)
+    if not isinstance(state, dict) or state.get("format") != RESUME_FORMAT["format"] or missing:
+        raise ModelFolderError(f"cannot resume: {path} is not an llnn-sym checkpoint (format "
+                               f"{state.get('format') if isinstance(state, dict) else type(state).__name__!r}"
+                               f"{', lacks ' + ', '.join(missing) if missing else ''})")
+    if state["format_version"] > RESUME_FORMAT["format_version"]:
+        raise ModelFolderError(f"cannot resume: {path} has checkpoint format version "
+                               f"{state['format_version']}, newer than this llnn-sym reads "
+                               f"({RESUME_FORMAT['format_version']}); upgrade llnn-sym")
+    rng = state["numpy_rng"]
+    state["numpy_rng"] = (rng["kind"], rng["key"].numpy().astype(np.uint32), rng["pos"], rng["has_gauss"],
+                          rng["cached_gaussian"])
+    if state["best_weights"] is not None:
+        state["best_weights"] = {k: v.numpy() for k, v in state["best_weights"].items()}
+    return state
 
 
 def read_config(run_dir) -> RunConfig:

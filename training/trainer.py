@@ -11,7 +11,9 @@ model validated and saved is the moving average of the weights. Every
 ``train.checkpoint_every`` epochs it writes the resume file, the best weights so
 far, history.csv and metrics.json, so an interrupted run resumes
 (``resume=True``) losing at most one checkpoint interval; the continuation is the
-same as without the interruption. A non-finite loss stops the run with
+same as without the interruption. Each checkpoint replaces the run folder as a whole
+(config.toml with it): a run that fails or is killed before its first checkpoint leaves
+an existing folder as it was. A non-finite loss stops the run with
 :class:`TrainingDiverged` and leaves the last good checkpoint in place.
 """
 from __future__ import annotations
@@ -29,6 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from llnn_sym.errors import ConfigError, UserError
+from llnn_sym.folders import check_writable_folder
 
 from . import run_folder as rf
 from .config import RunConfig
@@ -141,8 +144,8 @@ def train(
     ----------
     cfg : RunConfig
     run_dir : path
-        Created if needed. With ``resume=False`` an existing checkpoint there is
-        overwritten.
+        Created, or with ``resume=False`` replaced as a whole, at the first checkpoint
+        (files the run does not own are kept); an existing file is an error.
     data : Dataset, optional
         Default: ``training.datasets.generate`` with the ``[data]`` table.
     resume : bool
@@ -163,7 +166,7 @@ def train(
     TrainingDiverged
         A non-finite loss.
     """
-    run_dir = Path(run_dir)
+    run_dir = check_writable_folder(run_dir, "run folder")
     tc = cfg.train
     dtype = _DTYPES[tc.dtype]
     if tc.threads:
@@ -219,23 +222,22 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
         np.random.set_state(ckpt["numpy_rng"])
         state.update({k: ckpt[k] for k in state})
-    run_dir.mkdir(parents=True, exist_ok=True)
-    rf.write_config(run_dir, cfg)
+    saved = {"epoch": state["epoch"] if resume else None}  # of the checkpoint now in run_dir
 
     judged = model if ema is None else ema.model  # what is validated, selected and saved
 
     def checkpoint(stop_reason=None):
         best = state["best_weights"] or weight_arrays(judged)
-        rf.write_weights(run_dir, best, {"format": "llnn-sym weights", "epoch": str(state["best_epoch"])})
-        rf.write_history(run_dir, state["history"])
-        rf.write_metrics(run_dir, _metrics(cfg, state, len(train_t[0]), stop_reason))
-        rf.write_resume(run_dir, dict(
-            model=model.state_dict(), ema=None if ema is None else ema.model.state_dict(),
-            optimizer=optimizer.state_dict(),
-            scheduler=scheduler.state_dict(), shuffle_rng=shuffle.get_state(),
-            torch_rng=torch.get_rng_state(), numpy_rng=np.random.get_state(),
-            config=cfg.to_dict(), data_fingerprint=data_id, **state,
-        ))
+        rf.write_checkpoint(
+            run_dir, cfg, best, {"format": "llnn-sym weights", "epoch": str(state["best_epoch"])},
+            state["history"], _metrics(cfg, state, len(train_t[0]), stop_reason), dict(
+                model=model.state_dict(), ema=None if ema is None else ema.model.state_dict(),
+                optimizer=optimizer.state_dict(),
+                scheduler=scheduler.state_dict(), shuffle_rng=shuffle.get_state(),
+                torch_rng=torch.get_rng_state(), numpy_rng=np.random.get_state(),
+                config=cfg.to_dict(), data_fingerprint=data_id, **state,
+            ))
+        saved["epoch"] = state["epoch"]
 
     N = train_t[0].shape[0]
     stop_reason = "epochs"
@@ -262,8 +264,7 @@ def train(
                 if not torch.isfinite(terms.total):
                     raise TrainingDiverged(
                         f"the training loss became {terms.total.item()} in epoch {epoch}; "
-                        f"the last good checkpoint (epoch {_last_checkpoint(state, tc)}) is kept "
-                        f"in {run_dir}; try a smaller train.lr or train.dtype = 'float64'"
+                        f"{_kept(saved['epoch'], run_dir)}; try a smaller train.lr or train.dtype = 'float64'"
                     )
                 optimizer.zero_grad(set_to_none=True)
                 terms.total.backward()
@@ -275,8 +276,7 @@ def train(
             val = _evaluate(judged, val_t, cfg, scales)
             if not math.isfinite(val[0]):
                 raise TrainingDiverged(
-                    f"the validation loss became {val[0]} in epoch {epoch}; the last good "
-                    f"checkpoint (epoch {_last_checkpoint(state, tc)}) is kept in {run_dir}"
+                    f"the validation loss became {val[0]} in epoch {epoch}; {_kept(saved['epoch'], run_dir)}"
                 )
             if tc.scheduler == "plateau":
                 scheduler.step(val[0])
@@ -334,8 +334,11 @@ def cosine_rate(lr: float, min_lr: float, epoch: int, epochs: int) -> float:
     return min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * min(x, 1.0)))
 
 
-def _last_checkpoint(state, tc) -> int:
-    return (state["epoch"] // tc.checkpoint_every) * tc.checkpoint_every
+def _kept(epoch: int | None, run_dir: Path) -> str:
+    """What a failed run leaves: the last checkpoint it wrote or resumed from, or nothing."""
+    if epoch is None:
+        return f"no checkpoint was written, {run_dir} is as it was"
+    return f"the last good checkpoint (epoch {epoch}) is kept in {run_dir}"
 
 
 def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason) -> dict:
