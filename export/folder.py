@@ -1,15 +1,20 @@
 """``export_rom``: a run folder -> a verified ROM folder (the contract of DESIGN.md).
 
-    ROM_DIR/NAME.casadi   one per contract function (``llnn_sym.rom.CONTRACT``)
-    ROM_DIR/rom.json      n, m, alpha, beta, kinetic and damping variants, names, versions,
-                          sha256 of the weights and of every file, verification
-    ROM_DIR/c/            rom.c, rom.h and librom.so
+    ROM_DIR/NAME.casadi        one per contract function (``llnn_sym.rom.CONTRACT``)
+    ROM_DIR/model.safetensors  the run's weights, from which ``load_rom`` rebuilds the ROM
+    ROM_DIR/rom.json           format version, n, m, alpha, beta, kinetic and damping variants,
+                               the [model] table, names, versions, sha256 of every file and
+                               of its own content, verification (``llnn_sym.rom_folder``)
+    ROM_DIR/c/                 rom.c, rom.h and librom.so
 
-Nothing is written unless every function agrees with the torch model.
+Nothing is written unless every function agrees with the torch model, and the folder
+is written as a whole (``llnn_sym.folders.replacing_folder``): a failure at any stage
+(verification, compiler, disk) leaves an existing ROM_DIR as it was.
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import platform
 import time
@@ -20,16 +25,19 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import llnn_sym
+from llnn_sym.errors import UserError
+from llnn_sym.folders import check_writable_folder, replacing_folder
 from llnn_sym.rom import (
     CONTRACT,
     ROM_FILE,
+    WEIGHTS_FILE,
     file_sha256,
     read_model_config,
     read_weights,
     rom_from_arrays,
     rom_functions,
-    weights_sha256,
 )
+from llnn_sym.rom_folder import sealed
 from llnn_sym.specs import resolve_run_dir
 
 from .codegen import CBuild, generate_c, load_library
@@ -79,7 +87,8 @@ def export_rom(
     run : str or Path
         A run folder or ``pretrained:NAME``.
     out : str or Path
-        The ROM folder to write (created; existing contract files are replaced).
+        The ROM folder to write (created, or replaced as a whole; files that are not
+        part of a ROM folder are kept).
     dataset : training.datasets.Dataset, optional
         Samples for the verification; default: the normalization's range.
     c : bool
@@ -90,16 +99,21 @@ def export_rom(
     Raises
     ------
     VerificationError
-        If a function differs from torch by more than ``torch_rtol`` (nothing is
-        written) or the compiled library from CasADi by more than ``library_rtol``.
+        If a function differs from torch by more than ``torch_rtol`` or the compiled
+        library from CasADi by more than ``library_rtol`` (nothing is written).
+    UserError
+        If ``out`` is an existing file or the run folder itself.
     """
     from .reference import TorchReference, torch_model
 
     seconds = {}
     stages = tqdm(total=5 if c else 3, desc="export", unit="stage", disable=not progress)
     tic = time.perf_counter()
-    run_dir = resolve_run_dir(run)
-    config, arrays = read_model_config(run_dir), read_weights(run_dir)
+    run_dir, rom_dir = resolve_run_dir(run), check_writable_folder(out, "ROM folder")
+    if rom_dir.exists() and rom_dir.resolve() == run_dir.resolve():
+        raise UserError(f"--out {rom_dir} is the run folder itself; export into another folder")
+    weights = (run_dir / WEIGHTS_FILE).read_bytes()  # read once: what is verified is what is copied
+    config, arrays = read_model_config(run_dir), read_weights(run_dir, weights)
     system = rom_from_arrays(config, arrays, "MX", name=run_dir.name)
     functions = rom_functions(system)
     seconds["rebuild"] = _lap(stages, tic)
@@ -111,29 +125,34 @@ def export_rom(
     torch_difference = compare(functions, flat, batch, torch_rtol, "CasADi rebuild vs torch")
     seconds["verify"] = _lap(stages, tic)
 
-    tic = time.perf_counter()
-    rom_dir = Path(out)
-    rom_dir.mkdir(parents=True, exist_ok=True)
-    for name, f in functions.items():
-        f.save(str(rom_dir / f"{name}.casadi"))
-    seconds["save"] = _lap(stages, tic)
-
-    build, library_difference = None, {}
-    if c:
+    owned = {ROM_FILE, WEIGHTS_FILE, "c", *(f"{name}.casadi" for name in functions)}
+    with replacing_folder(rom_dir, owned.__contains__, "ROM folder") as tmp:
         tic = time.perf_counter()
-        build = generate_c(functions, rom_dir / "c")
-        seconds["codegen_compile"] = _lap(stages, tic)
-        tic = time.perf_counter()
-        if build.library is not None:
-            loaded = load_library(build.library, functions)
-            symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
-            library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
-        seconds["library_check"] = _lap(stages, tic)
-    stages.close()
+        for name, f in functions.items():
+            f.save(str(tmp / f"{name}.casadi"))
+        (tmp / WEIGHTS_FILE).write_bytes(weights)
+        seconds["save"] = _lap(stages, tic)
 
-    meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
-    meta["files"] = {p.relative_to(rom_dir).as_posix(): file_sha256(p) for p in _written(rom_dir, build)}
-    (rom_dir / ROM_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        build, library_difference = None, {}
+        if c:
+            tic = time.perf_counter()
+            build = generate_c(functions, tmp / "c")
+            seconds["codegen_compile"] = _lap(stages, tic)
+            tic = time.perf_counter()
+            if build.library is not None:
+                loaded = load_library(build.library, functions)
+                symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
+                library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
+            seconds["library_check"] = _lap(stages, tic)
+        stages.close()
+
+        meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
+        meta["weights_sha256"] = hashlib.sha256(weights).hexdigest()
+        meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build)}
+        (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
+    if build is not None:  # the paths of the folder's final place
+        build = dataclasses.replace(build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library")
+                                               if (p := getattr(build, k)) is not None})
     return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
 
 
@@ -143,7 +162,7 @@ def _lap(bar, tic: float) -> float:
 
 
 def _written(rom_dir: Path, build: CBuild | None) -> list[Path]:
-    files = [rom_dir / f"{name}.casadi" for name in CONTRACT]
+    files = [rom_dir / WEIGHTS_FILE, *(rom_dir / f"{name}.casadi" for name in CONTRACT)]
     if build is not None:
         files += [p for p in (build.source, build.header, build.library) if p is not None]
     return files
@@ -172,7 +191,6 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
         "functions": {k: {"inputs": list(i), "outputs": list(o)} for k, (i, o) in CONTRACT.items()},
         "state": "x = [z; zdot] (2m); u = physical force (n), mapped by J_dec^T",
         "source_run": str(run_dir.resolve()),
-        "weights_sha256": weights_sha256(run_dir),
         "versions": {
             "llnn_sym": llnn_sym.__version__,
             "casadi": ca.__version__,

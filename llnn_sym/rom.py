@@ -16,7 +16,8 @@ physical units:
 Every derived quantity (mass, stiffness, forces, ode, lift, output) then comes
 from :class:`MechanicalSystem`. :func:`rom_functions` names them as the exported
 folder's contract (``encode(q) -> z``, ``ode(x, u) -> xdot``, ...), and
-:func:`load_rom` rebuilds a system from an exported folder's ``.casadi`` files.
+:func:`load_rom` rebuilds a system from a run or exported folder's data (never from
+its ``.casadi`` files, see :mod:`llnn_sym.rom_folder`).
 The system's ``params`` hold the metadata: ``alpha``, ``beta``, ``kinetic``
 (variant), ``activation``, ``mass_epsilon``, ``damping`` (variant; ``damping_matrix``
 (m, m) for ``reference``) and the training normalization
@@ -27,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -35,7 +35,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .architecture import DAMPING_VARIANTS, ModelConfig
+from .architecture import ModelConfig
 from .errors import ConfigError, ModelFolderError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
@@ -59,8 +59,6 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 
 ROM_FILE = "rom.json"
-#: scalar metadata a ROM folder's rom.json carries into ``MechanicalSystem.params``
-_PARAMS = ("alpha", "beta", "kinetic", "activation", "mass_epsilon", "damping", "energy_scale")
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.toml"
 
@@ -202,22 +200,21 @@ def read_model_config(run_dir: Path) -> ModelConfig:
     return ModelConfig.from_dict(table["model"], source=f"{path} [model]")
 
 
-def read_weights(run_dir: Path) -> dict[str, np.ndarray]:
-    """The float64 arrays of ``run_dir/model.safetensors``."""
-    from safetensors.numpy import load_file
+def read_weights(run_dir: Path, data: bytes | None = None) -> dict[str, np.ndarray]:
+    """The float64 arrays of ``run_dir/model.safetensors`` (or of its bytes ``data``, read before)."""
+    from safetensors.numpy import load
 
     path = Path(run_dir) / WEIGHTS_FILE
-    if not path.is_file():
+    if data is None and not path.is_file():
         raise ModelFolderError(f"{path} is missing")
     try:
-        return {k: np.asarray(v, dtype=float) for k, v in load_file(str(path)).items()}
+        return {k: np.asarray(v, dtype=float) for k, v in load(path.read_bytes() if data is None else data).items()}
     except Exception as exc:  # safetensors raises its own error types for damaged files
         raise ModelFolderError(f"{path} is corrupted: {exc}") from None
 
 
-def weights_sha256(run_dir: Path) -> str:
-    """sha256 of ``run_dir/model.safetensors``."""
-    return hashlib.sha256((Path(run_dir) / WEIGHTS_FILE).read_bytes()).hexdigest()
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def write_random_run(
@@ -308,134 +305,32 @@ def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:
     return {name: _renamed(f, name) for name, f in source.items()}
 
 
-# --------------------------------------------------------------------------- ROM folders
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def read_rom_json(rom_dir: Path) -> dict:
-    """``rom_dir/rom.json``, checked to name n, m, alpha, beta, kinetic and the files."""
-    path = Path(rom_dir) / ROM_FILE
-    if not path.is_file():
-        raise ModelFolderError(f"{path} is missing")
-    try:
-        meta = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelFolderError(f"{path} is corrupted (not JSON): {exc}") from None
-    missing = [k for k in ("n", "m", "alpha", "beta", "kinetic", "files") if k not in meta]
-    if missing:
-        raise ModelFolderError(f"{path} lacks the field(s) {', '.join(missing)}")
-    return meta
-
-
-def check_files(rom_dir: Path, meta: dict) -> None:
-    """Every contract function's file and every file listed in rom.json exists and is intact.
-
-    Raises
-    ------
-    ModelFolderError
-        Naming the first file that is missing or whose sha256 differs from rom.json.
-    """
-    rom_dir = Path(rom_dir)
-    listed = dict(meta["files"])
-    for name in CONTRACT:
-        listed.setdefault(f"{name}.casadi", None)
-    for relative, expected in listed.items():
-        path = rom_dir / relative
-        if not path.is_file():
-            raise ModelFolderError(f"{path} is missing")
-        if expected is not None and file_sha256(path) != expected:
-            raise ModelFolderError(f"{path} is corrupted: its sha256 differs from the one in {ROM_FILE}")
-
-
-def load_function(rom_dir: Path, name: str) -> ca.Function:
-    """``rom_dir/NAME.casadi``, checked to be loadable and to follow the contract."""
-    path = Path(rom_dir) / f"{name}.casadi"
-    if not path.is_file():
-        raise ModelFolderError(f"{path} is missing")
-    try:
-        f = ca.Function.load(str(path))
-    except RuntimeError as exc:
-        raise ModelFolderError(f"{path} is corrupted: {str(exc).splitlines()[-1]}") from None
-    ins, outs = CONTRACT[name]
-    if tuple(f.name_in()) != ins or tuple(f.name_out()) != outs:
-        raise ModelFolderError(
-            f"{path}: function has inputs {f.name_in()} and outputs {f.name_out()},"
-            f" expected {list(ins)} and {list(outs)}"
-        )
-    return f
-
-
+# --------------------------------------------------------------------------- loading
 def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
     """The ROM of an exported folder, a run folder or ``pretrained:NAME``, without torch.
 
-    From an exported folder, the system calls the saved base functions ``encode``,
-    ``decode``, ``potential`` and ``mass`` (structured T) or ``kinetic`` (mlp T);
-    every derived function follows from them again. A run folder is rebuilt from
-    its weights.
+    Either way the system is rebuilt from data by :func:`rom_from_arrays`: a run's
+    config.toml and weights, or an exported folder's rom.json and weights
+    (:func:`llnn_sym.rom_folder.load_rom_folder`, which checks the folder and never
+    deserializes its ``.casadi`` files). Nothing a folder carries is executed.
 
     Raises
     ------
     ModelFolderError
-        Naming the file that is missing or corrupted.
+        Naming the file or field that is missing, corrupted or inconsistent.
     """
     path = Path(str(spec))
-    is_run = not (path / ROM_FILE).is_file() and (path / WEIGHTS_FILE).is_file()
-    if str(spec).startswith("pretrained:") or is_run:
+    if str(spec).startswith("pretrained:") or (
+            not (path / ROM_FILE).is_file() and any((path / f).exists() for f in (WEIGHTS_FILE, CONFIG_FILE))):
         return rom_from_run(spec, sym)
     if not path.is_dir():
         raise ModelFolderError(
             f"{path} does not exist; expected a ROM folder (from `llnn export`), a run folder"
             " (from `llnn train`), pretrained:NAME or truth:NAME"
         )
-    meta = read_rom_json(path)
-    check_files(path, meta)
-    n, m = int(meta["n"]), int(meta["m"])
-    f = {k: load_function(path, k) for k in ("encode", "decode", "potential")}
-    kinetic = mass = None
-    if meta["kinetic"] == "structured":
-        mass_fn = load_function(path, "mass")
-        zero = ca.DM.zeros(m)
+    if not (path / ROM_FILE).is_file():
+        raise ModelFolderError(f"{path} is neither a ROM folder (no {ROM_FILE}) nor a run folder "
+                               f"(no {CONFIG_FILE}, {WEIGHTS_FILE})")
+    from .rom_folder import load_rom_folder
 
-        def mass(z):
-            return mass_fn(z, zero)
-
-    else:
-        kinetic_fn = load_function(path, "kinetic")
-
-        def kinetic(z, zdot):
-            return kinetic_fn(z, zdot)
-
-    params = {k: meta[k] for k in _PARAMS if k in meta}
-    params.update({k: np.asarray(meta[k], float) for k in ("q_shift", "q_scale", "damping_matrix") if k in meta})
-    return MechanicalSystem(
-        name=meta.get("name", path.name),
-        m=m,
-        n=n,
-        potential=lambda z: f["potential"](z),
-        kinetic=kinetic,
-        mass=mass,
-        damping=_damping_law(meta, path, m),
-        encoder=lambda q: f["encode"](q),
-        decoder=lambda z: f["decode"](z),
-        sym=sym,
-        coordinate_names=tuple(meta.get("coordinate_names", [f"z{i + 1}" for i in range(m)])),
-        physical_names=tuple(meta.get("physical_names", [f"q{i + 1}" for i in range(n)])),
-        params=params,
-    )
-
-
-def _damping_law(meta: dict, rom_dir: Path, m: int):
-    """The damping law rom.json describes: Rayleigh (alpha, beta), or with ``"damping":
-    "reference"`` the constant ``damping_matrix`` (m, m)."""
-    variant = meta.get("damping", "hessian")
-    if variant not in DAMPING_VARIANTS:
-        raise ModelFolderError(f"{Path(rom_dir) / ROM_FILE}: damping = {variant!r}; expected one of "
-                               f"{', '.join(DAMPING_VARIANTS)}")
-    if variant == "hessian":
-        return RayleighDamping(float(meta["alpha"]), float(meta["beta"]))
-    C = np.asarray(meta.get("damping_matrix", []), dtype=float)
-    if C.shape != (m, m):
-        raise ModelFolderError(f"{Path(rom_dir) / ROM_FILE}: damping_matrix has shape {C.shape}, "
-                               f"expected ({m}, {m}) for damping = 'reference'")
-    return ConstantDamping(C)
+    return load_rom_folder(path, sym)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 
 from .errors import ModelFolderError, UserError
 
@@ -56,19 +55,15 @@ def load_model(spec: str | Path, sym: str = "MX"):
 
     ``truth:NAME`` gives the true benchmark system (in SX, whatever ``sym``);
     a run folder, ``pretrained:NAME`` or an exported ROM folder gives the ROM
-    (``llnn_sym.rom.load_rom``, in ``sym``). The training normalization
-    (``normalization.q_shift``, ``normalization.q_scale`` of a run's weights, or
-    ``q_shift``, ``q_scale`` of a ROM folder's rom.json, if there) is added to
-    the ROM's ``params`` as ``q_shift`` and ``q_scale`` unless it is already
-    there: it sets the default search box of :func:`llnn_sym.equilibria.equilibria`.
+    (``llnn_sym.rom.load_rom``, in ``sym``), whose ``params`` hold the training
+    normalization ``q_shift`` and ``q_scale``: it sets the default search box of
+    :func:`llnn_sym.equilibria.equilibria`.
 
     Raises
     ------
     UserError
         For an unknown true system or a folder that is neither a run nor a ROM.
     """
-    import dataclasses
-
     spec = str(spec)
     if spec.startswith("truth:"):
         from .systems import get_system
@@ -79,15 +74,4 @@ def load_model(spec: str | Path, sym: str = "MX"):
             raise UserError(f"{spec}: {exc}") from None
     from . import rom  # the neural-network rebuild; imported only when a ROM is asked for
 
-    system = rom.load_rom(spec, sym)
-    if "q_shift" in system.params and "q_scale" in system.params:
-        return system
-    path = Path(spec)
-    if (path / rom.ROM_FILE).is_file():
-        meta = rom.read_rom_json(path)
-        norm = {k: np.asarray(meta[k], float) for k in ("q_shift", "q_scale") if k in meta}
-    else:
-        weights = rom.read_weights(resolve_run_dir(spec))
-        norm = {k: weights[f"normalization.{k}"] for k in ("q_shift", "q_scale")
-                if f"normalization.{k}" in weights}
-    return dataclasses.replace(system, params={**system.params, **norm})
+    return rom.load_rom(spec, sym)

@@ -19,6 +19,7 @@ from llnn_sym import ModelFolderError, load_rom, rom_from_run, rom_functions, si
 from llnn_sym.architecture import ModelConfig  # noqa: E402
 from llnn_sym.cli import main as llnn  # noqa: E402
 from llnn_sym.rom import CONTRACT  # noqa: E402
+from llnn_sym.rom_folder import sealed  # noqa: E402
 from training.model import LLNN, weight_arrays  # noqa: E402
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "c"
@@ -95,14 +96,10 @@ def test_reference_damping_is_carried_by_rom_json(exported, tmp_path):
     assert "damping_matrix" not in json.loads((exported["mlp"][1].rom_dir / "rom.json").read_text())
     broken = tmp_path / "rom"
     shutil.copytree(result.rom_dir, broken)
-    meta["damping_matrix"] = [[1.0, 0.0]]
-    (broken / "rom.json").write_text(json.dumps(meta))
-    with pytest.raises(ModelFolderError, match=r"damping_matrix has shape \(1, 2\), expected \(2, 2\)"):
-        load_rom(broken)
-    meta["damping"] = "modal"
-    (broken / "rom.json").write_text(json.dumps(meta))
-    with pytest.raises(ModelFolderError, match=r"damping = 'modal'; expected one of hessian, reference"):
-        load_rom(broken)
+    for key, value in (("damping_matrix", [[1.0, 0.0]]), ("damping", "modal")):
+        (broken / "rom.json").write_text(json.dumps(sealed({**meta, key: value})))  # edited and resealed
+        with pytest.raises(ModelFolderError, match=rf"{key} = .* does not match the model its weights"):
+            load_rom(broken)
 
 
 @needs_cc
@@ -135,16 +132,16 @@ def test_missing_and_corrupted_files_are_named(exported, tmp_path):
         load_rom(rom)
 
 
-def test_truncated_function_file_without_hash_is_named(exported, tmp_path):
+def test_a_file_removed_from_the_list_is_an_error(exported, tmp_path):
     _, result = exported["mlp"]
     rom = tmp_path / "rom"
     shutil.copytree(result.rom_dir, rom)
     meta = json.loads((rom / "rom.json").read_text())
-    del meta["files"]["decode.casadi"]
-    (rom / "rom.json").write_text(json.dumps(meta))
-    (rom / "decode.casadi").write_bytes((rom / "decode.casadi").read_bytes()[:100])
-    with pytest.raises(ModelFolderError, match=r"decode\.casadi is corrupted"):
-        load_rom(rom)
+    for name in ("decode.casadi", "model.safetensors"):
+        files = {k: v for k, v in meta["files"].items() if k != name}
+        (rom / "rom.json").write_text(json.dumps(sealed({**meta, "files": files})))
+        with pytest.raises(ModelFolderError, match=rf"does not list {name} in its files"):
+            load_rom(rom)
 
 
 def test_verification_refuses_to_write(tmp_path):

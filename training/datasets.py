@@ -453,6 +453,11 @@ def load_dataset(path, n: int | None = None) -> Dataset:
     if path.is_dir():
         raise DatasetError(f"dataset file {path} is a directory, not an .npz file")
     try:
+        with open(path, "rb") as fh:  # np.load calls anything unknown "pickled data"
+            magic = fh.read(6)
+        if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06", b"\x93NUMPY")):
+            raise DatasetError(f"{path} is not an .npz file: it is not a zip archive of arrays "
+                               f"(it starts with {magic!r}); write datasets with `llnn data` or numpy.savez")
         npz = np.load(path, allow_pickle=False)
         if not isinstance(npz, np.lib.npyio.NpzFile):
             raise DatasetError(f"{path} is a .npy array, not an .npz archive of named arrays")

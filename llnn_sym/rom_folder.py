@@ -1,0 +1,240 @@
+"""Exported ROM folders (``llnn export``): their format, integrity and loading, without torch.
+
+    ROM_DIR/rom.json           metadata, the [model] table, sha256 of every file and of itself
+    ROM_DIR/model.safetensors  the weights (a copy of the run's)
+    ROM_DIR/NAME.casadi        the contract functions, for other tools (``casadi.Function.load``)
+    ROM_DIR/c/                 rom.c, rom.h and librom.so
+
+:func:`load_rom_folder` rebuilds the system from data only: the weights and the
+``model`` table of rom.json through :func:`llnn_sym.rom.rom_from_arrays`, the code
+that wrote the ``.casadi`` files. It never deserializes a ``.casadi`` file (a
+serialized CasADi function can carry JIT options that run shell commands, or name
+libraries to load, when ``casadi.Function.load`` reads it) and never loads the library.
+Before that it checks the folder: rom.json's ``format`` and ``format_version``; its
+content against ``content_sha256`` (so alpha, beta, n, m, ... are covered); every file
+the folder must hold (the weights, each contract function, the C sources) listed in
+``files`` with a matching sha256; and n, m, alpha, beta, the variants and the
+normalization of rom.json against the rebuilt model. The hashes sit in the folder
+they describe: they catch damage and edits, not a forger, which is why nothing the
+folder carries is executed.
+
+The compiled library is checked only by what uses it, :func:`load_compiled`: by its
+sha256, or, for a library rebuilt from ``c/rom.c`` (another machine, other flags), by
+comparing every function with the rebuilt CasADi functions on sample states.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .architecture import ModelConfig
+from .errors import ModelFolderError
+from .mechanics import MechanicalSystem
+from .rom import CONTRACT, ROM_FILE, WEIGHTS_FILE, file_sha256, read_weights, rom_from_arrays, rom_functions
+
+#: rom.json's ``format`` and the ``format_version`` this code writes and reads
+FORMAT, FORMAT_VERSION = "llnn-sym rom", 2
+#: a rebuilt library must agree with the CasADi functions to this relative difference
+REBUILT_LIBRARY_RTOL = 1e-10
+_REQUIRED = ("n", "m", "alpha", "beta", "kinetic", "model", "files")
+
+
+def content_sha256(meta: dict) -> str:
+    """sha256 of rom.json's content without its ``content_sha256`` (canonical JSON)."""
+    body = {k: v for k, v in meta.items() if k != "content_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def sealed(meta: dict) -> dict:
+    """``meta`` with ``format``, ``format_version`` and ``content_sha256`` set, ready to write."""
+    meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **meta}
+    return {**meta, "content_sha256": content_sha256(meta)}
+
+
+def read_rom_json(rom_dir: Path) -> dict:
+    """``rom_dir/rom.json``, checked for format, version, its own sha256 and the required fields.
+
+    Raises
+    ------
+    ModelFolderError
+        Missing, not JSON, another format, an unknown version, edited content, a missing field.
+    """
+    path = Path(rom_dir) / ROM_FILE
+    if not path.is_file():
+        raise ModelFolderError(f"{path} is missing")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelFolderError(f"{path} is corrupted (not JSON): {exc}") from None
+    if not isinstance(meta, dict):
+        raise ModelFolderError(f"{path} is corrupted: expected a JSON object, got {type(meta).__name__}")
+    version = meta.get("format_version")
+    if "format" not in meta and "format_version" not in meta:
+        raise ModelFolderError(
+            f"{path} has no format version: an export of an older llnn-sym, which this version "
+            "does not load (it kept no weights); export the run again with `llnn export`")
+    if meta.get("format") != FORMAT or not isinstance(version, int) or isinstance(version, bool):
+        raise ModelFolderError(f"{path}: format {meta.get('format')!r} version {version!r}; expected "
+                               f"{FORMAT!r} version {FORMAT_VERSION}")
+    if version != FORMAT_VERSION:
+        newer = "a newer llnn-sym; upgrade llnn-sym" if version > FORMAT_VERSION else "an older llnn-sym"
+        raise ModelFolderError(f"{path} has format version {version}, from {newer} (this one reads "
+                               f"version {FORMAT_VERSION}); export the run again with `llnn export`")
+    if meta.get("content_sha256") != content_sha256(meta):
+        raise ModelFolderError(f"{path} was changed after export: its content differs from its "
+                               "content_sha256; export the run again rather than edit rom.json")
+    missing = [k for k in _REQUIRED if k not in meta]
+    if missing:
+        raise ModelFolderError(f"{path} lacks the field(s) {', '.join(missing)}")
+    if not isinstance(meta["files"], dict):
+        raise ModelFolderError(f"{path}: files must map file names to sha256, got {meta['files']!r}")
+    return meta
+
+
+def library_path(meta: dict) -> str | None:
+    """The compiled library's path relative to the folder (``c/librom.so``), or None."""
+    c = meta.get("c") or {}
+    return f"c/{c['library']}" if c.get("library") else None
+
+
+def required_files(meta: dict) -> list[str]:
+    """The files a folder of this rom.json must hold: weights, contract functions, C sources."""
+    c = meta.get("c") or {}
+    sources = [f"c/{c[k]}" for k in ("source", "header") if c.get(k)]
+    return [WEIGHTS_FILE, *(f"{name}.casadi" for name in CONTRACT), *sources]
+
+
+def check_files(rom_dir: Path, meta: dict) -> None:
+    """Every required file is listed in rom.json's ``files``; every listed file exists and
+    matches its sha256, except the compiled library (checked by :func:`load_compiled`).
+
+    Raises
+    ------
+    ModelFolderError
+        Naming the first file that is unlisted, missing or changed.
+    """
+    rom_dir, listed = Path(rom_dir), meta["files"]
+    for relative in required_files(meta):
+        if relative not in listed:
+            raise ModelFolderError(f"{rom_dir / ROM_FILE} does not list {relative} in its files, so "
+                                   "its integrity cannot be checked; export the run again")
+    for relative, expected in listed.items():
+        path = rom_dir / relative
+        if relative == library_path(meta):
+            continue
+        if not path.is_file():
+            raise ModelFolderError(f"{path} is missing")
+        if file_sha256(path) != expected:
+            raise ModelFolderError(f"{path} is corrupted: its sha256 differs from the one in {ROM_FILE}")
+
+
+def _check_against(meta: dict, system: MechanicalSystem, path: Path) -> None:
+    """rom.json's n, m, variants, alpha, beta and normalization agree with the rebuilt model."""
+    actual = {"n": system.n, "m": system.m, **{k: system.params[k] for k in (
+        "kinetic", "activation", "mass_epsilon", "damping", "alpha", "beta", "energy_scale",
+        "q_shift", "q_scale", "damping_matrix") if k in system.params}}
+    for key, value in actual.items():
+        if key not in meta:
+            continue
+        if isinstance(value, str):
+            agrees = meta[key] == value
+        else:
+            try:
+                given = np.asarray(meta[key], dtype=float)
+            except (TypeError, ValueError):
+                raise ModelFolderError(f"{path}: {key} = {meta[key]!r} is not a number") from None
+            agrees = given.shape == np.shape(value) and np.allclose(given, value, rtol=1e-12, atol=0)
+        if not agrees:
+            raise ModelFolderError(f"{path}: {key} = {meta[key]!r} does not match the model its "
+                                   f"weights and [model] table describe ({key} = {np.asarray(value).tolist()!r})")
+    for key, size in (("coordinate_names", system.m), ("physical_names", system.n)):
+        names = meta.get(key)
+        if names is not None and (not isinstance(names, list) or len(names) != size):
+            raise ModelFolderError(f"{path}: {key} must be a list of {size} names, got {names!r}")
+
+
+def load_rom_folder(rom_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
+    """The ROM of an exported folder, rebuilt from its weights and rom.json (nothing executed).
+
+    Raises
+    ------
+    ModelFolderError
+        Naming the file or field that is missing, changed or inconsistent.
+    """
+    rom_dir = Path(rom_dir)
+    meta = read_rom_json(rom_dir)
+    check_files(rom_dir, meta)
+    if not isinstance(meta["model"], dict):
+        raise ModelFolderError(f"{rom_dir / ROM_FILE}: model must be the run's [model] table")
+    config = ModelConfig.from_dict(meta["model"], source=f"{rom_dir / ROM_FILE} model")
+    system = rom_from_arrays(config, read_weights(rom_dir), sym, name=str(meta.get("name", rom_dir.name)))
+    _check_against(meta, system, rom_dir / ROM_FILE)
+    names = {k: tuple(meta[k]) for k in ("coordinate_names", "physical_names") if k in meta}
+    return dataclasses.replace(system, **names)
+
+
+def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
+                  samples: int = 16) -> dict[str, ca.Function]:
+    """The contract functions of ``ROM_DIR/c/librom.so`` (``casadi.external``), checked.
+
+    A library with the sha256 of rom.json is the one export verified; any other (rebuilt
+    by the user from ``c/rom.c``) is accepted if every function agrees with the rebuilt
+    CasADi functions within ``rtol`` (relative to the largest reference entry) on
+    ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts).
+    Loading a library runs its code: load only libraries you built or trust.
+
+    Raises
+    ------
+    ModelFolderError
+        No library, or one that disagrees with the CasADi functions.
+    """
+    rom_dir = Path(rom_dir)
+    system = load_rom_folder(rom_dir)
+    meta = read_rom_json(rom_dir)
+    relative = library_path(meta)
+    if relative is None or not (rom_dir / relative).is_file():
+        raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom.c "
+                               "(see the README) or export with a C compiler")
+    path = (rom_dir / relative).resolve()
+    try:
+        compiled = {name: ca.external(name, str(path)) for name in CONTRACT}
+    except RuntimeError as exc:
+        raise ModelFolderError(f"{path} is not a loadable library of the ROM's functions: "
+                               f"{str(exc).strip().splitlines()[-1]}") from None
+    if file_sha256(path) == meta["files"].get(relative):
+        return compiled
+    reference = rom_functions(system)
+    for name, args in _sample_arguments(system, samples).items():
+        want = np.array(reference[name].map(samples)(*args))
+        got = np.array(compiled[name].map(samples)(*args))
+        worst = float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-300))
+        if not worst <= rtol:
+            raise ModelFolderError(
+                f"{path} is not the export's library (sha256 differs) and its function {name} differs "
+                f"from the CasADi rebuild by {worst:.1e} relative (more than {rtol:g}); rebuild it from "
+                f"{rom_dir / 'c'}/rom.c")
+    return compiled
+
+
+def _sample_arguments(system: MechanicalSystem, count: int, seed: int = 0) -> dict[str, list[np.ndarray]]:
+    """Inputs of every contract function, each (size, count): physical states of the
+    training range and their images under the ROM's own lift and ode."""
+    rng = np.random.default_rng(seed)
+    shift = np.asarray(system.params["q_shift"], float)[:, None]
+    scale = np.asarray(system.params["q_scale"], float)[:, None]
+    n = system.n
+    q = shift + 2 * scale * rng.uniform(-1, 1, size=(n, count))
+    qdot, qddot = (scale * rng.normal(size=(n, count)) for _ in range(2))
+    u = system.params["energy_scale"] / scale * rng.normal(size=(n, count))
+    x = np.array(system.lift.map(count)(q, qdot))
+    xdot = np.array(system.ode.map(count)(x, u))
+    m = system.m
+    by_name = dict(q=q, qdot=qdot, qddot=qddot, u=u, x=x, xdot=xdot,
+                   z=x[:m], zdot=x[m:], zddot=xdot[m:])
+    return {name: [by_name[i] for i in ins] for name, (ins, _) in CONTRACT.items()}
+
