@@ -259,18 +259,22 @@ def test_rom_run_folder_equilibria_and_exact_linearization(tmp_path, capsys):
 def test_rom_folder_spec_loads_and_analyses_like_its_run(tmp_path):
     rom_module = pytest.importorskip("llnn_sym.rom")
     import json
+    import shutil
 
+    from llnn_sym.rom_folder import sealed
     from llnn_sym.specs import load_model
 
     run = _tiny_run_folder(tmp_path / "run")
     from_run = load_model(run)
-    folder = tmp_path / "rom"
+    folder = tmp_path / "rom"  # the layout of `llnn export`, written without torch
     folder.mkdir()
+    shutil.copy(run / "model.safetensors", folder)
     for name, f in rom_module.rom_functions(from_run).items():
         f.save(str(folder / f"{name}.casadi"))
-    meta = dict(n=2, m=2, alpha=0.1, beta=0.05, kinetic="structured", files={},
-                q_shift=[-0.4, -0.3], q_scale=[0.5, 0.6])
-    (folder / "rom.json").write_text(json.dumps(meta))
+    files = {p.name: rom_module.file_sha256(p) for p in folder.iterdir()}
+    meta = dict(n=2, m=2, alpha=0.1, beta=0.05, kinetic="structured", files=files,
+                model=rom_module.read_model_config(run).to_dict(), q_shift=[-0.4, -0.3], q_scale=[0.5, 0.6])
+    (folder / "rom.json").write_text(json.dumps(sealed(meta)))
     from_folder = load_model(folder)
     np.testing.assert_allclose(from_folder.params["q_scale"], [0.5, 0.6])
     for a, b in zip(default_region(from_folder), default_region(from_run)):

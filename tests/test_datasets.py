@@ -308,8 +308,9 @@ def test_missing_file_directory_and_non_npz(tmp_path):
         load_dataset(tmp_path)
     text = tmp_path / "notes.npz"
     text.write_text("t,q\n0,1\n")
-    with pytest.raises(DatasetError, match=r"notes\.npz is not a readable \.npz file"):
+    with pytest.raises(DatasetError, match=r"notes\.npz is not an \.npz file: it is not a zip archive") as info:
         load_dataset(text)
+    assert "pickle" not in str(info.value)  # numpy's guess for anything it does not know
     npy = tmp_path / "array.npy"
     np.save(npy, np.zeros(3))
     with pytest.raises(DatasetError, match=r"array\.npy is a \.npy array, not an \.npz archive"):

@@ -12,7 +12,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -28,7 +27,7 @@ from llnn_sym.rom import file_sha256, write_random_run  # noqa: E402
 from llnn_sym.rom_folder import FORMAT_VERSION, content_sha256, load_compiled, sealed  # noqa: E402
 from training import run_folder as rf  # noqa: E402
 from training.config import RunConfig, TrainConfig  # noqa: E402
-from training.datasets import DatasetError, generate, load_dataset  # noqa: E402
+from training.datasets import generate, load_dataset  # noqa: E402
 from training.trainer import TrainingDiverged, train  # noqa: E402
 
 needs_cc = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
@@ -363,10 +362,3 @@ def test_weights_bytes_are_deterministic(trained, data_file, tmp_path):
     train(tiny_config(), tmp_path / "again", load_dataset(data_file), progress=False)
     assert (tmp_path / "again" / "model.safetensors").read_bytes() == (trained[0] / "model.safetensors").read_bytes()
 
-
-def test_a_text_file_named_npz_is_not_called_pickled(tmp_path):
-    path = tmp_path / "data.npz"
-    path.write_text("t,q\n0,1\n")
-    with pytest.raises(DatasetError, match="not an .npz file: it is not a zip archive") as info:
-        load_dataset(path)
-    assert "pickle" not in str(info.value)
