@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -40,7 +41,7 @@ from llnn_sym.rom import (
 from llnn_sym.rom_folder import sealed
 from llnn_sym.specs import resolve_run_dir
 
-from .codegen import CBuild, generate_c, load_library
+from .codegen import CBuild, CompileError, generate_c, load_library
 from .verify import LIBRARY_RTOL, TORCH_RTOL, compare, evaluate_casadi, latent_samples, physical_samples
 
 
@@ -104,56 +105,59 @@ def export_rom(
     UserError
         If ``out`` is an existing file or the run folder itself.
     """
-    from .reference import TorchReference, torch_model
-
-    seconds = {}
-    stages = tqdm(total=5 if c else 3, desc="export", unit="stage", disable=not progress)
-    tic = time.perf_counter()
     run_dir, rom_dir = resolve_run_dir(run), check_writable_folder(out, "ROM folder")
     if rom_dir.exists() and rom_dir.resolve() == run_dir.resolve():
         raise UserError(f"--out {rom_dir} is the run folder itself; export into another folder")
-    weights = (run_dir / WEIGHTS_FILE).read_bytes()  # read once: what is verified is what is copied
-    config, arrays = read_model_config(run_dir), read_weights(run_dir, weights)
-    system = rom_from_arrays(config, arrays, "MX", name=run_dir.name)
-    functions = rom_functions(system)
-    seconds["rebuild"] = _lap(stages, tic)
+    from .reference import TorchReference, torch_model
 
-    tic = time.perf_counter()
-    reference = TorchReference(torch_model(config, arrays))
-    batch = latent_samples(reference.evaluate, *physical_samples(arrays, samples, seed, dataset))
-    flat = lambda name, args: reference.evaluate(name, *args).reshape(args[0].shape[0], -1)  # noqa: E731
-    torch_difference = compare(functions, flat, batch, torch_rtol, "CasADi rebuild vs torch")
-    seconds["verify"] = _lap(stages, tic)
-
-    owned = {ROM_FILE, WEIGHTS_FILE, "c", *(f"{name}.casadi" for name in functions)}
-    with replacing_folder(rom_dir, owned.__contains__, "ROM folder") as tmp:
+    seconds = {}
+    with tqdm(total=5 if c else 3, desc="export", unit="stage", disable=not progress) as stages:
         tic = time.perf_counter()
-        for name, f in functions.items():
-            f.save(str(tmp / f"{name}.casadi"))
-        (tmp / WEIGHTS_FILE).write_bytes(weights)
-        seconds["save"] = _lap(stages, tic)
+        weights = (run_dir / WEIGHTS_FILE).read_bytes()  # read once: what is verified is what is copied
+        config, arrays = read_model_config(run_dir), read_weights(run_dir, weights)
+        system = rom_from_arrays(config, arrays, "MX", name=run_dir.name)
+        functions = rom_functions(system)
+        seconds["rebuild"] = _lap(stages, tic)
 
-        build, library_difference = None, {}
-        if c:
-            tic = time.perf_counter()
-            build = generate_c(functions, tmp / "c")
-            seconds["codegen_compile"] = _lap(stages, tic)
-            tic = time.perf_counter()
-            if build.library is not None:
-                loaded = load_library(build.library, functions)
-                symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
-                library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
-            seconds["library_check"] = _lap(stages, tic)
-        stages.close()
+        tic = time.perf_counter()
+        reference = TorchReference(torch_model(config, arrays))
+        batch = latent_samples(reference.evaluate, *physical_samples(arrays, samples, seed, dataset))
+        flat = lambda name, args: reference.evaluate(name, *args).reshape(args[0].shape[0], -1)  # noqa: E731
+        torch_difference = compare(functions, flat, batch, torch_rtol, "CasADi rebuild vs torch")
+        seconds["verify"] = _lap(stages, tic)
 
-        meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
-        meta["weights_sha256"] = hashlib.sha256(weights).hexdigest()
-        meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build)}
-        (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
-    if build is not None:  # the paths of the folder's final place
-        build = dataclasses.replace(build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library")
-                                               if (p := getattr(build, k)) is not None})
-    return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
+        owned = {ROM_FILE, WEIGHTS_FILE, "c", *(f"{name}.casadi" for name in functions)}
+        with replacing_folder(rom_dir, owned.__contains__, "ROM folder") as tmp:
+            tic = time.perf_counter()
+            for name, f in functions.items():
+                f.save(str(tmp / f"{name}.casadi"))
+            (tmp / WEIGHTS_FILE).write_bytes(weights)
+            seconds["save"] = _lap(stages, tic)
+
+            build, library_difference = None, {}
+            if c:
+                tic = time.perf_counter()
+                try:
+                    build = generate_c(functions, tmp / "c")
+                except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
+                    raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "
+                                       + str(exc).replace(f"{tmp}{os.sep}", "")) from None
+                seconds["codegen_compile"] = _lap(stages, tic)
+                tic = time.perf_counter()
+                if build.library is not None:
+                    loaded = load_library(build.library, functions)
+                    symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
+                    library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
+                seconds["library_check"] = _lap(stages, tic)
+
+            meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
+            meta["weights_sha256"] = hashlib.sha256(weights).hexdigest()
+            meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build)}
+            (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
+        if build is not None:  # the paths of the folder's final place
+            build = dataclasses.replace(build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library")
+                                                   if (p := getattr(build, k)) is not None})
+        return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
 
 
 def _lap(bar, tic: float) -> float:

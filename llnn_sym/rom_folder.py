@@ -172,7 +172,11 @@ def load_rom_folder(rom_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
     if not isinstance(meta["model"], dict):
         raise ModelFolderError(f"{rom_dir / ROM_FILE}: model must be the run's [model] table")
     config = ModelConfig.from_dict(meta["model"], source=f"{rom_dir / ROM_FILE} model")
-    system = rom_from_arrays(config, read_weights(rom_dir), sym, name=str(meta.get("name", rom_dir.name)))
+    try:
+        system = rom_from_arrays(config, read_weights(rom_dir), sym, name=str(meta.get("name", rom_dir.name)))
+    except ModelFolderError as exc:
+        raise ModelFolderError(f"{rom_dir}: {WEIGHTS_FILE} and the model table of {ROM_FILE} disagree "
+                               f"({exc})") from None
     _check_against(meta, system, rom_dir / ROM_FILE)
     names = {k: tuple(meta[k]) for k in ("coordinate_names", "physical_names") if k in meta}
     return dataclasses.replace(system, **names)

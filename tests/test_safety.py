@@ -239,8 +239,9 @@ def test_failed_export_over_a_good_rom_folder_leaves_it_loadable(exported, rom, 
     (rom / "notes.txt").write_text("mine")
     before = _snapshot(rom)
     monkeypatch.setenv("CC", "/bin/false")
-    with pytest.raises(CompileError):
+    with pytest.raises(CompileError, match=r"the folder is unchanged: compiling c/rom\.c failed") as info:
         export_rom(run, rom, samples=4, progress=False)
+    assert ".llnn-" not in str(info.value)  # names no temporary folder
     assert _snapshot(rom) == before
     load_rom(rom)
     monkeypatch.delenv("CC")
@@ -310,6 +311,13 @@ def test_rom_json_format_version_and_content_are_checked(rom):
 def test_rom_json_fields_are_checked_against_the_weights(rom, field, value, words):
     _rewrite(rom, **{field: value})  # resealed: only the comparison with the weights can tell
     with pytest.raises(ModelFolderError, match=words):
+        load_rom(rom)
+
+
+def test_model_table_is_checked_against_the_weights(rom):
+    model = json.loads((rom / "rom.json").read_text())["model"]
+    _rewrite(rom, model={**model, "encoder_width": 7})
+    with pytest.raises(ModelFolderError, match=r"model\.safetensors and the model table of rom\.json disagree"):
         load_rom(rom)
 
 
