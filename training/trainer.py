@@ -394,10 +394,10 @@ def train(
     finally:
         bar.close()
     checkpoint(stop_reason)
-    saved = state["best_weights"] or weight_arrays(judged)
-    metrics = _metrics(cfg, state, N, stop_reason, saved)
+    weights = state["best_weights"] or weight_arrays(judged)
+    metrics = _metrics(cfg, state, N, stop_reason, weights)
     best = LLNN(cfg.model).to(dtype)
-    load_weight_arrays(best, saved)
+    load_weight_arrays(best, weights)
     return TrainResult(best, metrics, state["history"], run_dir)
 
 
