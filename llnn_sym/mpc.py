@@ -23,10 +23,15 @@ Two methods solve it:
                     solution shifted by one period (primal and dual).
 ``method="rti"``    the real-time iteration (Diehl et al. 2005, acados' SQP_RTI):
                     ONE Gauss-Newton SQP step per period from the shifted plan, a
-                    convex QP (CasADi's qrqp) on the model linearized along it, full
-                    step. A cold start (the first period, or after a failure)
-                    iterates to convergence. The plan converges over the periods
-                    while the closed loop runs, for a fraction of IPOPT's cost.
+                    convex QP (CasADi's dual active-set ``daqp``) on the model
+                    linearized along it, full step. A cold start (the first period,
+                    or after a failure) iterates to convergence. The plan converges
+                    over the periods while the closed loop runs, for a fraction of
+                    IPOPT's cost. Every QP step is checked against the QP's own
+                    bounds and linearized constraints (:data:`QP_PRIMAL_TOL`): a
+                    violated or infeasible QP is a failed solve, whatever the QP
+                    solver reported (CasADi's ``qrqp`` reports success on these
+                    QPs while violating state bounds by 0.1, casadi issue 3141).
 
 ``codegen="c"`` generates C for the functions the method evaluates (IPOPT's NLP
 functions, or the RTI's QP data), compiles it with gcc and loads the shared
@@ -57,6 +62,14 @@ CODEGEN = ("none", "c")
 WARM_STARTS = ("primal-dual", "primal", "none")
 #: the functions IPOPT calls (besides the oracle ``nlp``), generated as C by ``codegen="c"``
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
+#: the RTI's QP solver (a casadi ``conic`` plugin shipped in the casadi wheel)
+QP_SOLVER = "daqp"
+#: DAQP's exit flags that are not a solution (daqp/include/constants.h)
+QP_FAILURES = {"-1": "infeasible", "-2": "cycling", "-3": "unbounded", "-4": "iteration limit",
+               "-5": "nonconvex", "-6": "overdetermined initial active set", "0": "no solution"}
+#: largest violation of a QP step's bounds or linearized constraints, relative to
+#: max(1, |bound|), that still counts as feasible
+QP_PRIMAL_TOL = 1e-8
 
 
 def actuation_matrix(system: MechanicalSystem, input_matrix=None) -> np.ndarray:
@@ -176,6 +189,9 @@ class MPCSettings:
             raise UserError(f"MPC period must be > 0 s, got {self.period!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise UserError(f"MPC max_iter must be a positive integer, got {self.max_iter!r}")
+        if not (np.isfinite(self.period) and 0 < self.tol < 1):
+            raise UserError(f"MPC period must be finite and tol in (0, 1), got period = {self.period!r}, "
+                            f"tol = {self.tol!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,12 +228,17 @@ class MPCSolution:
 
 
 def _vector(value, size: int, name: str) -> np.ndarray:
-    """A number broadcast to (size,), or an array of that shape; a UserError otherwise."""
-    arr = np.asarray(value, dtype=float)
+    """A number broadcast to (size,), or an array of that shape (no NaN; +-inf allowed); a UserError otherwise."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise UserError(f"MPC {name} = {value!r}; expected a number or ({size},) numbers") from None
     if arr.ndim == 0:
-        return np.full(size, float(arr))
+        arr = np.full(size, float(arr))
     if arr.shape != (size,):
         raise UserError(f"MPC {name} has shape {arr.shape}; expected a number or ({size},)")
+    if np.any(np.isnan(arr)):
+        raise UserError(f"MPC {name} contains NaN: {arr.tolist()}")
     return arr.copy()
 
 
@@ -261,8 +282,8 @@ class MPC:
         self._cost_dim = 2 * n if s.cost == "physical" else 2 * m
         self._Q = _vector(s.Q, self._cost_dim, "Q")
         self._R = _vector(s.R, nu, "R")
-        if np.any(self._Q < 0) or np.any(self._R <= 0):
-            raise UserError("MPC weights: Q must be >= 0 and R > 0")
+        if np.any(self._Q < 0) or np.any(self._R <= 0) or not np.all(np.isfinite(np.r_[self._Q, self._R])):
+            raise UserError("MPC weights: Q must be finite and >= 0, R finite and > 0")
         self._u_lo, self._u_hi = _vector(s.u_min, nu, "u_min"), _vector(s.u_max, nu, "u_max")
         if np.any(self._u_lo > self._u_hi):
             raise UserError(f"MPC input bounds: u_min {self._u_lo} exceeds u_max {self._u_hi}")
@@ -346,7 +367,7 @@ class MPC:
 
         ``qp_data(w, p) -> (H, grad, g, A)``: the Gauss-Newton QP at the iterate w,
         H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A;
-        ``qp``: CasADi's sparse active-set ``qrqp`` on those sparsities, for the step dw;
+        ``qp``: the :data:`QP_SOLVER` on those sparsities, for the step dw;
         ``residual(w, p) -> r``, the cost is |r|^2.
         """
         H, grad = _gauss_newton(r, w)
@@ -356,8 +377,11 @@ class MPC:
             data = data.expand()
         if self.settings.codegen == "c":
             data = ca.external(data.name(), self._compile({data.name(): data}))
-        qp = ca.conic("rti_qp", "qrqp", {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
-                      {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False})
+        # H is positive definite when every cost coordinate is weighted; with a zero weight
+        # it is only semidefinite, which DAQP solves by proximal-point iterations
+        prox = 0.0 if np.all(self._Q > 0) else 1e-6
+        qp = ca.conic("rti_qp", QP_SOLVER, {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
+                      {"error_on_fail": False, "daqp": {"eps_prox": prox}})
         return data, qp, ca.Function("residual", [w, p], [r])
 
     def _compile(self, functions: dict) -> str:
@@ -448,7 +472,9 @@ class MPC:
         With ``method="rti"`` a warm solve is one SQP step (status ``"rti step"``);
         a cold one iterates until converged (``"converged"``) and fails after
         ``max_iter`` steps (``"not converged in max_iter = K steps"``); a QP that
-        fails gives ``"QP failed: <qrqp status>"``.
+        fails gives ``"QP failed: <solver status>"``, and a step that violates the
+        QP's bounds or linearized constraints (an infeasible QP) gives
+        ``"QP failed: infeasible (violation V)"``.
         """
         x0 = _vector(x0, 2 * self.model.m, "x0")
         guess = self._guess if self._guess is not None else self._cold_guess(x0)
@@ -493,10 +519,15 @@ class MPC:
                 break
             dw = np.array(sol["x"], float).ravel()
             if not qp.stats()["success"]:
-                status = f"QP failed: {qp.stats()['return_status']}"
+                code = str(qp.stats()["return_status"])
+                status = f"QP failed: {QP_FAILURES.get(code, code)}"
                 break
             if not np.all(np.isfinite(dw)):
                 status = "QP failed: non-finite step"
+                break
+            violation = _primal_violation(w + dw, g + np.array(ca.mtimes(A, dw), float).ravel(), args)
+            if violation > QP_PRIMAL_TOL:
+                status = f"QP failed: infeasible (violation {violation:.3g})"
                 break
             w = w + dw
             if not warm and np.max(np.abs(dw)) <= s.tol:
@@ -521,6 +552,27 @@ class MPC:
             guess["lam_x0"] = np.array(out["lam_x"], float).ravel()
             guess["lam_g0"] = np.array(out["lam_g"], float).ravel()
         return guess
+
+
+def _primal_violation(w: np.ndarray, g_lin: np.ndarray, bounds: dict) -> float:
+    """Largest violation of lbx <= w <= ubx and lbg <= g_lin <= ubg, relative to max(1, |bound|).
+
+    Parameters
+    ----------
+    w : (nw,) ndarray
+        The new iterate (variables).
+    g_lin : (ng,) ndarray
+        The constraints linearized at the old iterate, evaluated at the new one.
+    bounds : dict
+        ``lbx, ubx`` (nw,) and ``lbg, ubg`` (ng,), possibly infinite.
+    """
+    worst = 0.0
+    for value, lo, hi in ((w, bounds["lbx"], bounds["ubx"]), (g_lin, bounds["lbg"], bounds["ubg"])):
+        for excess, bound in ((lo - value, lo), (value - hi, hi)):
+            finite = np.isfinite(bound)
+            scaled = excess[finite] / np.maximum(1.0, np.abs(bound[finite]))
+            worst = max(worst, float(scaled.max(initial=0.0)))
+    return worst
 
 
 def _gauss_newton_hessian(w: ca.MX, p: ca.MX, r: ca.MX, ng: int) -> ca.Function:

@@ -169,6 +169,55 @@ def test_rti_cold_start_that_does_not_converge_is_a_failed_solve_with_fallback()
         np.testing.assert_array_equal(result.u[k], result.u[k - 1])
 
 
+BOUNDED = dict(horizon=10, period=0.3, substeps=4, Q=(10.0, 10.0, 1.0, 1.0), R=0.1, u_min=-2.0, u_max=2.0,
+               y_min=(-0.5, -0.5, -10.0, -10.0), tol=1e-10)
+
+
+def test_rti_keeps_state_bounds_at_ipopts_constrained_optimum():
+    """Issue 15 item 3: q >= -0.5 on the way to (-1, -1). The bound is active, so the
+    unconstrained optimum (q1 down to -0.62) differs; the RTI must land on IPOPT's."""
+    plant, x0 = two_dof(), np.zeros(4)
+    ref = MPC(plant, MPCSettings(**BOUNDED), [-1.0, -1.0]).solve(x0)
+    assert ref.success and ref.X[:, :2].min() == pytest.approx(-0.5, abs=1e-7)
+    mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
+    cold = mpc.solve(x0)
+    assert cold.status == "converged", cold.status
+    np.testing.assert_allclose(cold.X, ref.X, atol=1e-6)
+    np.testing.assert_allclose(cold.U, ref.U, atol=1e-6)
+    assert cold.X[:, :2].min() >= -0.5 - 1e-9
+    result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=20)
+    assert result.success.all()
+    assert result.q.min() >= -0.5 - 1e-6  # cvodes vs the 4-substep rk4 prediction: ~4e-9
+    np.testing.assert_allclose(result.q[-1], [-0.5, -0.5], atol=1e-4)
+
+
+def test_infeasible_or_violated_qp_is_a_failed_rti_solve():
+    plant, x0 = two_dof(), np.zeros(4)
+    infeasible = {**BOUNDED, "y_min": (0.5, 0.5, -10.0, -10.0), "u_min": -0.1, "u_max": 0.1}
+    assert MPC(plant, MPCSettings(**infeasible), [-1.0, -1.0]).solve(x0).status == "Infeasible_Problem_Detected"
+    mpc = MPC(plant, MPCSettings(**infeasible, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
+    sol = mpc.solve(x0)
+    assert not sol.success and sol.status == "QP failed: infeasible"
+    result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=3)
+    assert not result.success.any()
+    np.testing.assert_array_equal(result.u, 0.0)  # "hold" from rest
+    # a QP solver that claims success for a step violating the bounds (as qrqp did)
+    mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
+    data, qp, residual = mpc._solver
+
+    class Overshooting:
+        def __call__(self, **kw):
+            sol = qp(**kw)
+            return {**sol, "x": sol["x"] + 0.1}
+
+        def stats(self):
+            return qp.stats()
+
+    mpc._solver = (data, Overshooting(), residual)
+    sol = mpc.solve(x0)
+    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation 0.1"), sol.status
+
+
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
     result, summary = run_scenario(five_dof(), "vibration-suppression", steps=150)
     assert summary["failed_solves"] == 0
@@ -227,6 +276,12 @@ def test_bad_settings_and_shapes_are_user_errors():
         MPCSettings(method="rti")  # the default Hessian is exact
     with pytest.raises(UserError, match="Q has shape"):
         MPC(two_dof(), MPCSettings(Q=(1, 2, 3)), [0, 0])
+    with pytest.raises(UserError, match="y_min contains NaN"):
+        MPC(two_dof(), MPCSettings(y_min=(np.nan, 0, 0, 0)), [0, 0])
+    with pytest.raises(UserError, match="u_max contains NaN"):
+        MPC(two_dof(), MPCSettings(u_max=np.nan), [0, 0])
+    with pytest.raises(UserError, match="finite"):
+        MPC(two_dof(), MPCSettings(Q=np.inf), [0, 0])
     with pytest.raises(UserError, match="unknown scenario"):
         run_scenario(two_dof(), "hover")
     with pytest.raises(UserError, match="n = 5"):
