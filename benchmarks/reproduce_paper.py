@@ -223,7 +223,8 @@ def _trained(exp: Experiment, seed: int, run_dir: Path, quick: bool):
 
 def _evaluate(model, system: str, plot_path: Path, quick: bool) -> dict:
     """Algorithm 2 on the paper case at every dt of DTS; plots the first."""
-    from training.validate import SimulationFailed, paper_case, plot, validate
+    from llnn_sym.errors import SimulationError
+    from training.validate import paper_case, plot, validate
 
     base = paper_case(system)
     if quick:
@@ -232,7 +233,7 @@ def _evaluate(model, system: str, plot_path: Path, quick: bool) -> dict:
     for dt in DTS:
         try:
             res = validate(model, system, dataclasses.replace(base, dt=dt))
-        except SimulationFailed as exc:
+        except SimulationError as exc:
             errors[f"{dt:g}"] = dict(e_q=None, e_qdot=None, failed=str(exc))
             continue
         errors[f"{dt:g}"] = dict(e_q=res.e_q.tolist(), e_qdot=res.e_v.tolist())

@@ -17,8 +17,12 @@ def main(args: argparse.Namespace) -> int:
     from llnn_sym.rom import read_model_config
     from llnn_sym.specs import resolve_run_dir
 
+    from llnn_sym.errors import UserError
+
     from .folder import export_rom
 
+    if args.samples < 1:
+        raise UserError(f"--samples must be >= 1, got {args.samples}")
     dataset = None
     if args.data:
         from training.datasets import load_dataset

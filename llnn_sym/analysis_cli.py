@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .limits import finite, output_file
 
 
 # --------------------------------------------------------------------------- shared arguments
@@ -32,7 +33,7 @@ def _add_search(parser: argparse.ArgumentParser) -> None:
 def _force(system, values) -> np.ndarray:
     if len(values) not in (1, system.n):
         raise UserError(f"--force: give 1 or n = {system.n} values, got {len(values)}")
-    return np.broadcast_to(np.asarray(values, float), (system.n,)).copy()
+    return np.broadcast_to(finite(values, "--force"), (system.n,)).copy()
 
 
 def _equilibria(system, args):
@@ -137,11 +138,13 @@ def _case_from_file(path: Path, n: int):
         data = np.load(path)
     except (OSError, ValueError) as exc:
         raise UserError(f"--case {path}: not a readable .npz file ({exc})") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise UserError(f"--case {path}: a single array, not an .npz file of named arrays t, f, q0")
     for key in ("t", "f", "q0"):
         if key not in data:
             raise UserError(f"--case {path}: array {key} is missing (need t, f, q0; qdot0 optional)")
-    t, f, q0 = (np.asarray(data[k], float) for k in ("t", "f", "q0"))
-    qd0 = np.asarray(data["qdot0"], float) if "qdot0" in data else np.zeros(n)
+    t, f, q0 = (finite(data[k], f"--case {path}: array {k}") for k in ("t", "f", "q0"))
+    qd0 = finite(data["qdot0"], f"--case {path}: array qdot0") if "qdot0" in data else np.zeros(n)
     if t.ndim != 1 or f.shape != (t.size, n) or q0.shape != (n,) or qd0.shape != (n,):
         raise UserError(f"--case {path}: expected t (N,), f (N, {n}), q0 ({n},), qdot0 ({n},); got "
                         f"t {t.shape}, f {f.shape}, q0 {q0.shape}, qdot0 {qd0.shape}")
@@ -152,6 +155,8 @@ def main_simulate(args) -> int:
     from .compare import paper_case, relative_errors
     from .integrate import simulate
 
+    if args.plot:
+        output_file(args.plot, "--plot")
     system = _load(args.spec)
     case = paper_case(system.n, args.dt) if args.case == "paper" else _case_from_file(Path(args.case), system.n)
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method)  # noqa: E731

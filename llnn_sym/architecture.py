@@ -12,6 +12,9 @@ from .errors import ConfigError
 ACTIVATION_NAMES = ("gelu", "elu", "softplus", "tanh")
 KINETIC_VARIANTS = ("structured", "mlp")
 DAMPING_VARIANTS = ("hessian", "reference")
+#: most weights and biases of one L-LNN (4 bytes each in float32: 400 MB, before the
+#: autograd graphs of its Hessians; the paper's models have 3e4 to 2e5)
+MAX_PARAMETERS = 100_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,10 +66,19 @@ class ModelConfig:
             )
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if f.type == "int" and (not isinstance(v, int) or v < (0 if "depth" in f.name else 1)):
-                raise ConfigError(f"model.{f.name} must be a positive integer, got {v!r}")
-        if not self.mass_epsilon >= 0:
-            raise ConfigError(f"model.mass_epsilon must be >= 0, got {self.mass_epsilon!r}")
+            low = 0 if "depth" in f.name else 1
+            if f.type == "int" and (not isinstance(v, int) or isinstance(v, bool) or v < low):
+                raise ConfigError(f"model.{f.name} must be an integer >= {low}, got {v!r}")
+        eps = self.mass_epsilon
+        if not (isinstance(eps, (int, float)) and not isinstance(eps, bool) and 0 <= eps < float("inf")):
+            raise ConfigError(f"model.mass_epsilon must be a finite number >= 0, got {eps!r}")
+        if self.m > self.n:
+            raise ConfigError(f"model.m = {self.m} exceeds model.n = {self.n}: the latent space of a "
+                              "reduced-order model is at most as large as the physical one (E(D(z)) = z)")
+        count = self.parameter_count()
+        if count > MAX_PARAMETERS:
+            raise ConfigError(f"model: the widths and depths give {count:.3g} weights; at most "
+                              f"{MAX_PARAMETERS:.0e} (the paper's models have ~1e5)")
 
     @classmethod
     def from_dict(cls, table: dict, source: str = "[model]") -> "ModelConfig":
@@ -84,6 +96,14 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    def parameter_count(self) -> int:
+        """Weights and biases of the four networks (plus alpha and beta)."""
+        total = 2
+        for net in ("encoder", "decoder", "potential", "kinetic"):
+            sizes = self.layer_sizes(net)
+            total += sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+        return total
 
     def layer_sizes(self, net: str) -> list[int]:
         """Layer widths of one network: ``encoder``, ``decoder``, ``potential`` or ``kinetic``."""

@@ -22,6 +22,7 @@ import numpy as np
 
 from .equilibria import Equilibrium, default_region, equilibria
 from .errors import UserError
+from .limits import time_grid
 from .integrate import Trajectory
 from .linearize import Modes, linearize, modes
 from .mechanics import MechanicalSystem
@@ -57,9 +58,10 @@ def paper_case(n: int, dt: float = 0.01, duration: float = 10.0) -> Case:
 
     two-dof: F1 = 0.5 (sin 2t + sin 4t), F2 = sin 2t + sin 4t, q0 = (0.3, 0.4);
     five-dof: F5 = sum_{k=1..4} sin(2kt) on DOF 5, q0 = (0.1, ..., 0.5); zero
-    velocities, 10 s sampled every dt.
+    velocities, 10 s sampled every dt (a UserError unless 0 < dt <= duration and the
+    grid fits :data:`llnn_sym.limits.MAX_SAMPLES`).
     """
-    t = np.linspace(0.0, duration, int(round(duration / dt)) + 1)
+    t = time_grid(duration, dt, "--case paper --dt")
     if n == 2:
         return Case("paper two-dof", t, _two_dof_force, np.array([0.3, 0.4]), np.zeros(2),
                     "paper section 4.1: F = (0.5, 1)(sin 2t + sin 4t), q0 = (0.3, 0.4)")
@@ -253,6 +255,10 @@ def _on_grid(f: ca.Function, points_q, points_qd):
     return np.array(T, float).ravel(), np.array(V, float).ravel()
 
 
+#: most energy grid points per axis (MAX_RESOLUTION^2 evaluations per slice)
+MAX_RESOLUTION = 2001
+
+
 def energy_grids(
     rom: MechanicalSystem,
     truth: MechanicalSystem,
@@ -271,7 +277,12 @@ def energy_grids(
         known, else the truth's equilibrium search box.
     slices : list of (i, j), optional
         Default: (0, 1) for n = 2, consecutive pairs otherwise.
+    resolution : int
+        Grid points per axis, 2 to :data:`MAX_RESOLUTION`.
     """
+    if not (isinstance(resolution, int) and 2 <= resolution <= MAX_RESOLUTION):
+        raise UserError(f"resolution (energy grid points per axis) must be an integer in 2..{MAX_RESOLUTION}, "
+                        f"got {resolution!r}")
     n = truth.n
     if box is None:
         if "q_shift" in rom.params and "q_scale" in rom.params:

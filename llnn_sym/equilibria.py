@@ -22,6 +22,7 @@ import numpy as np
 from scipy.stats import qmc
 
 from .errors import UserError
+from .limits import finite
 from .linearize import jacobian_function
 from .mechanics import MechanicalSystem
 
@@ -104,7 +105,7 @@ def default_region(system: MechanicalSystem) -> tuple[np.ndarray, np.ndarray]:
 def _region(system, region) -> tuple[np.ndarray, np.ndarray]:
     if region is None:
         return default_region(system)
-    lo, hi = (np.broadcast_to(np.asarray(b, float), (system.m,)).copy() for b in region)
+    lo, hi = (np.broadcast_to(finite(b, "region"), (system.m,)).copy() for b in region)
     if not np.all(hi > lo):
         raise UserError(f"region: expected lower < upper in each of the {system.m} coordinates")
     return lo, hi
@@ -117,7 +118,7 @@ def _starts(starts, lo, hi, m) -> np.ndarray:
             raise UserError(f"starts: need at least one start, got {count}")
         unit = qmc.Halton(m, seed=0).random(count)
         return np.vstack([(lo + hi) / 2, lo + (hi - lo) * unit])
-    pts = np.atleast_2d(np.asarray(starts, float))
+    pts = np.atleast_2d(finite(starts, "starts"))
     if pts.shape[1] != m:
         raise UserError(f"starts: expected points of {m} coordinates, got shape {pts.shape}")
     return pts
@@ -132,6 +133,22 @@ def _balance_functions(system: MechanicalSystem) -> tuple[ca.Function, ca.Functi
     r = system.force_function(z, zero, zero) - ca.mtimes(system.input_map_function(z), u)
     return (ca.Function("balance", [z, u], [r, ca.jacobian(r, z)], ["z", "u"], ["r", "K_s"]),
             ca.Function("residual", [z, u], [r], ["z", "u"], ["r"]))
+
+
+def _check_finite_balance(residual: ca.Function, points: np.ndarray, u: np.ndarray, name: str) -> None:
+    """A UserError unless the static residual and its squared norm are finite at some start.
+
+    Otherwise no Newton step could be taken and "0 equilibria" would be a silent wrong
+    answer: the model computes NaN/inf (e.g. NaN weights), or the force is so large
+    that |f - B u|^2 overflows.
+    """
+    r = np.array(residual.map(points.shape[0])(points.T, u), float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok = np.isfinite(np.sum(r * r, axis=0))
+    if not ok.any():
+        raise UserError(f"{name}: the static balance f(z) - B(z) u is not finite at any of the "
+                        f"{points.shape[0]} start points: the model computes NaN/inf, or the force "
+                        f"(max |u| = {np.max(np.abs(u)):.3g}) is too large")
 
 
 def _classify(stiffness_eigs, eigs, tol) -> str:
@@ -220,13 +237,15 @@ def equilibria(
         Stable first, then saddles, then unstable; within a class by V (to 1e-10),
         then by z.
     """
-    u = np.broadcast_to(np.asarray(u, float), (system.n,)).copy()
+    u = np.broadcast_to(finite(u, "the force u"), (system.n,)).copy()
     lo, hi = _region(system, region)
     balance, residual_only = _balance_functions(system)
     jac = jacobian_function(system)
     width = np.max(hi - lo)
+    points = _starts(starts, lo, hi, system.m)
+    _check_finite_balance(residual_only, points, u, system.name)
     found: list[Equilibrium] = []
-    for start in _starts(starts, lo, hi, system.m):
+    for start in points:
         z = _newton(balance, residual_only, start, u, lo, hi, newton_tol, max_iter)
         if z is None:
             continue

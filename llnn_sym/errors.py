@@ -15,3 +15,8 @@ class ConfigError(UserError):
 
 class ModelFolderError(UserError):
     """A run or ROM folder with a missing or corrupted file."""
+
+
+class SimulationError(UserError):
+    """An integration that could not finish: a non-finite state (a model that blows up),
+    an integrator failure, or a step, time or size budget spent."""

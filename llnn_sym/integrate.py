@@ -17,7 +17,8 @@ from collections.abc import Callable
 import casadi as ca
 import numpy as np
 
-from .errors import UserError
+from .errors import SimulationError, UserError
+from .limits import MAX_SAMPLES, finite
 from .mechanics import MechanicalSystem
 
 #: casadi integrator plugins ``simulate`` accepts
@@ -70,12 +71,16 @@ def initial_state(system: MechanicalSystem, x0=None, y0=None) -> np.ndarray:
     if (x0 is None) == (y0 is None):
         raise UserError("give exactly one of x0 (generalized state) and y0 (physical q0, qdot0)")
     if y0 is not None:
-        q0, qd0 = (np.asarray(v, float).ravel() for v in y0)
+        q0, qd0 = (finite(v, f"y0: {label}").ravel() for v, label in zip(y0, ("q0", "qdot0")))
         for label, v in (("q0", q0), ("qdot0", qd0)):
             if v.size != system.n:
                 raise UserError(f"y0: {label} has {v.size} entries, expected n = {system.n}")
-        return np.array(system.lift(q0, qd0), float).ravel()
-    x0 = np.asarray(x0, float).ravel()
+        x0 = np.array(system.lift(q0, qd0), float).ravel()
+        if not np.all(np.isfinite(x0)):
+            raise SimulationError(f"{system.name}: lifting y0 = ({q0.tolist()}, {qd0.tolist()}) gives a "
+                                  f"non-finite state {x0.tolist()}")
+        return x0
+    x0 = finite(x0, "x0").ravel()
     if x0.size != 2 * system.m:
         raise UserError(f"x0 has {x0.size} entries, expected 2m = {2 * system.m}")
     return x0
@@ -121,6 +126,13 @@ def simulate(
     Returns
     -------
     Trajectory
+
+    Raises
+    ------
+    SimulationError
+        If the integrator fails (cvodes/idas: at most their ``max_num_steps``
+        steps, default 10000, per output interval) or the state is not finite
+        (a model that blows up): never a NaN trajectory.
     """
     if method not in METHODS:
         raise UserError(f"method {method!r}: expected one of {', '.join(METHODS)}")
@@ -129,29 +141,42 @@ def simulate(
     opts = dict(options or {})
     if method in ("cvodes", "idas"):
         opts = {"reltol": rtol, "abstol": atol, **opts}
-    if callable(u):
-        x = _simulate_timed(system, x_init, grid, u, method, opts)
-        u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
-    else:
-        u_grid = _force_samples(system, u, grid.size)
-        x = _simulate_held(system, x_init, grid, u_grid, method, opts)
+    try:
+        if callable(u):
+            x = _simulate_timed(system, x_init, grid, u, method, opts)
+            u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
+        else:
+            u_grid = _force_samples(system, u, grid.size)
+            x = _simulate_held(system, x_init, grid, u_grid, method, opts)
+    except RuntimeError as exc:  # the casadi integrator's failure, e.g. CV_TOO_MUCH_WORK
+        lines = [line for line in str(exc).strip().splitlines() if line.strip()] or [repr(exc)]
+        reason = lines[-1].rsplit(".cpp:", 1)[-1].split(":", 1)[-1].replace("Consult CVODES documentation.", "")
+        raise SimulationError(f"simulating {system.name} ({method}) failed: {reason.strip()} (a model that "
+                              "blows up, or a force too large for the step budget)") from None
     y = np.array(system.output.map(grid.size)(x.T), float).T
+    bad = ~np.all(np.isfinite(y), axis=1)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise SimulationError(f"simulating {system.name} ({method}): the state is not finite at t = {grid[k]:g} "
+                              f"(sample {k} of {grid.size}): the model blows up")
     return Trajectory(t=grid, x=x, y=y, u=u_grid)
 
 
 def _grid(t) -> np.ndarray:
     if t is None:
         raise UserError("t: give the output grid (N,) of times")
-    grid = np.asarray(t, float).ravel()
+    grid = finite(t, "t: the output times").ravel()
     if grid.size < 2 or not np.all(np.diff(grid) > 0):
         raise UserError("t: expected at least two strictly increasing times")
+    if grid.size > MAX_SAMPLES:
+        raise UserError(f"t: {grid.size} output times; at most {MAX_SAMPLES:.0e}")
     return grid
 
 
 def _force_samples(system: MechanicalSystem, u, N: int) -> np.ndarray:
     if u is None:
         return np.zeros((N, system.n))
-    arr = np.asarray(u, float)
+    arr = finite(u, "u: the force")
     if arr.shape == (system.n,):
         return np.tile(arr, (N, 1))
     if arr.shape == (N, system.n):

@@ -12,6 +12,7 @@ import sys
 
 from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
 from .errors import UserError
+from .limits import output_file
 from .mpc import CODEGEN, HESSIANS, METHODS
 
 
@@ -56,6 +57,8 @@ def main(args) -> int:
 
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
+    if args.plot:
+        output_file(args.plot, "--plot")
     model = load_model(args.spec)
     result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,
                                    progress=sys.stderr.isatty() and not args.no_progress, **_overrides(args))

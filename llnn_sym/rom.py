@@ -35,7 +35,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from .architecture import DAMPING_VARIANTS, ModelConfig
+from .architecture import DAMPING_VARIANTS, KINETIC_VARIANTS, ModelConfig
 from .errors import ConfigError, ModelFolderError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
@@ -322,10 +322,40 @@ def read_rom_json(rom_dir: Path) -> dict:
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelFolderError(f"{path} is corrupted (not JSON): {exc}") from None
+    if not isinstance(meta, dict):
+        raise ModelFolderError(f"{path} is corrupted: a JSON object was expected, got {type(meta).__name__}")
     missing = [k for k in ("n", "m", "alpha", "beta", "kinetic", "files") if k not in meta]
     if missing:
         raise ModelFolderError(f"{path} lacks the field(s) {', '.join(missing)}")
+    _check_meta_values(meta, path)
     return meta
+
+
+def _check_meta_values(meta: dict, path: Path) -> None:
+    """The types and sizes of rom.json's values (n, m, alpha, beta, kinetic, files, q_shift, q_scale)."""
+    def bad(key, expected):
+        raise ModelFolderError(f"{path}: {key} = {meta[key]!r}; expected {expected}")
+
+    for key in ("n", "m"):
+        if not (isinstance(meta[key], int) and not isinstance(meta[key], bool) and meta[key] >= 1):
+            bad(key, "a positive integer")
+    if meta["m"] > meta["n"]:
+        bad("m", f"at most n = {meta['n']}")
+    for key in ("alpha", "beta"):
+        value = meta[key]
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value < float("inf")):
+            bad(key, "a finite number >= 0 (a Rayleigh damping coefficient)")
+    if meta["kinetic"] not in KINETIC_VARIANTS:
+        bad("kinetic", f"one of {', '.join(KINETIC_VARIANTS)}")
+    if not (isinstance(meta["files"], dict) and all(isinstance(v, str) for v in meta["files"].values())):
+        bad("files", "an object of file name -> sha256")
+    for key in ("q_shift", "q_scale"):
+        if key in meta:
+            value = meta[key]
+            ok = (isinstance(value, list) and len(value) == meta["n"]
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value))
+            if not ok or not np.all(np.isfinite(value)) or (key == "q_scale" and 0 in value):
+                bad(key, f"a list of n = {meta['n']} finite numbers" + (", none zero" if key == "q_scale" else ""))
 
 
 def check_files(rom_dir: Path, meta: dict) -> None:
@@ -392,6 +422,9 @@ def load_rom(spec: str | Path, sym: str = "MX") -> MechanicalSystem:
     check_files(path, meta)
     n, m = int(meta["n"]), int(meta["m"])
     f = {k: load_function(path, k) for k in ("encode", "decode", "potential")}
+    if (f["encode"].size1_in(0), f["encode"].size1_out(0)) != (n, m):
+        raise ModelFolderError(f"{path / ROM_FILE}: n = {n}, m = {m}, but encode.casadi maps "
+                               f"{f['encode'].size1_in(0)} to {f['encode'].size1_out(0)} coordinates")
     kinetic = mass = None
     if meta["kinetic"] == "structured":
         mass_fn = load_function(path, "mass")

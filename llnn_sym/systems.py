@@ -13,6 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from .limits import MAX_CHAIN_DOFS
 from .mechanics import ConstantDamping, MechanicalSystem
 
 
@@ -88,7 +89,10 @@ def get_system(name: str, **params) -> MechanicalSystem:
     if name in SYSTEMS:
         return SYSTEMS[name](**params)
     if name.startswith("duffing-") and name[8:].isdigit():
-        return duffing_chain(int(name[8:]), **params)
+        n = int(name[8:])
+        if not 1 <= n <= MAX_CHAIN_DOFS:
+            raise ValueError(f"{name}: a Duffing chain needs 1 to {MAX_CHAIN_DOFS} masses, got {n}")
+        return duffing_chain(n, **params)
     raise ValueError(
         f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)} or duffing-N"
     )

@@ -183,6 +183,10 @@ def config_from_dict(doc: dict, source: str = "config") -> RunConfig:
         raise ConfigError(f"{source}: unknown table(s) {', '.join(unknown)}; expected model, data, train")
     if "model" not in doc:
         raise ConfigError(f"{source}: missing the [model] table (n, m and the network sizes)")
+    for table in doc:
+        if not isinstance(doc[table], dict):
+            raise ConfigError(f"{source}: {table} = {doc[table]!r} must be a table ([{table}] with "
+                              "key = value lines), not a value")
     model = ModelConfig.from_dict(dict(doc["model"]), source=f"{source} [model]")
     parts = {}
     for table, cls in _TABLES.items():
@@ -210,7 +214,10 @@ def load_config(path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from None
     for item in overrides:
         table, key, value = parse_override(item)
-        doc.setdefault(table, {})[key] = value
+        target = doc.setdefault(table, {})
+        if not isinstance(target, dict):
+            raise ConfigError(f"--set {item!r}: {path} has {table} = {target!r}, not a [{table}] table")
+        target[key] = value
     return config_from_dict(doc, source=str(path))
 
 
@@ -219,7 +226,7 @@ def parse_override(item: str) -> tuple[str, str, object]:
     if "=" not in item or "." not in item.split("=", 1)[0]:
         raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. train.lr=1e-3")
     lhs, raw = item.split("=", 1)
-    table, key = lhs.strip().split(".", 1)
+    table, key = (part.strip() for part in lhs.strip().split(".", 1))
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:

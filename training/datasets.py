@@ -246,8 +246,8 @@ def generate(
     S = rec.series if series is None else int(series)
     if S < 1:
         raise UserError(f"--series must be at least 1, got {series}")
-    if noise < 0:
-        raise UserError(f"--noise must be >= 0, got {noise}")
+    if not 0 <= noise < np.inf:
+        raise UserError(f"--noise must be a finite number >= 0, got {noise}")
     if int(seed) != seed or seed < 0:
         raise UserError(f"--seed must be a non-negative integer, got {seed}")
     if not (dt > 0 and duration > 0):
@@ -370,8 +370,8 @@ def add_noise(ds: Dataset, level: float, seed: int) -> Dataset:
     is separate from the forcing draw of :func:`generate` (``[seed, 0]``).
     ``meta["noise"]`` is the level, ``meta["noise_details"]`` the recipe and stds.
     """
-    if level < 0:
-        raise UserError(f"noise level must be >= 0, got {level}")
+    if not 0 <= level < np.inf:
+        raise UserError(f"noise level must be a finite number >= 0, got {level}")
     if ds.meta.get("noise", 0.0):
         raise UserError(f"the dataset already has noise (level {ds.meta['noise']})")
     rng = np.random.default_rng([seed, 1])
@@ -501,6 +501,9 @@ def _checked(arrays: dict, source: str) -> dict:
     """Validate shapes, finiteness and time; return float64 copies of the arrays."""
     out = {}
     for name, value in arrays.items():
+        if np.iscomplexobj(value):
+            raise DatasetError(f"{source}: array {name} is complex (dtype {np.asarray(value).dtype}); "
+                               "a dataset holds real numbers")
         try:
             out[name] = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
@@ -508,8 +511,9 @@ def _checked(arrays: dict, source: str) -> dict:
                 f"{source}: array {name} is not numeric (dtype {np.asarray(value).dtype})"
             ) from None
     t, q = out["t"], out["q"]
-    if t.ndim != 2 or t.shape[1] < 1 or t.shape[0] < 1:
-        raise DatasetError(f"{source}: array t has shape {t.shape}, expected (S, N) with S, N >= 1")
+    if t.ndim != 2 or t.shape[1] < 2 or t.shape[0] < 1:
+        raise DatasetError(f"{source}: array t has shape {t.shape}, expected (S, N) with S >= 1 series "
+                           "of N >= 2 samples")
     S, N = t.shape
     if q.ndim != 3 or q.shape[2] < 1:
         raise DatasetError(f"{source}: array q has shape {q.shape}, expected (S, N, n) = "

@@ -159,6 +159,12 @@ def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
             raise ConfigError(
                 f"weight {key} has shape {np.shape(arrays[key])}, the config implies {ref.shape}"
             )
+        if not np.all(np.isfinite(arrays[key])):
+            raise ConfigError(f"weight {key} has non-finite values (NaN or inf)")
+    for key in ("damping.alpha", "damping.beta"):  # softplus outputs: inverted below
+        if not float(arrays[key]) > 0:
+            raise ConfigError(f"weight {key} = {float(arrays[key]):g}: an L-LNN's Rayleigh damping "
+                              "coefficients are positive")
     with torch.no_grad():
         for name in ("encoder", "decoder", "potential", "kinetic"):
             for i, lin in enumerate(linear_layers(getattr(model, name))):

@@ -20,6 +20,7 @@ import copy
 import dataclasses
 import hashlib
 import math
+import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -166,8 +167,9 @@ def train(
     run_dir = Path(run_dir)
     tc = cfg.train
     dtype = _DTYPES[tc.dtype]
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
+    if tc.threads:  # capped at the cores this process may use: more threads only contend
+        torch.set_num_threads(min(tc.threads, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                                  else os.cpu_count() or 1))
     data = dataset_for(cfg, data, progress)
     train_ds, val_ds = data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
     train_t, val_t = _flat(train_ds, dtype), _flat(val_ds, dtype)
@@ -215,6 +217,7 @@ def train(
             ema.model.load_state_dict(ckpt["ema"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
+        _apply_changed_rates(optimizer, scheduler, saved["train"], tc)
         shuffle.set_state(ckpt["shuffle_rng"])
         torch.set_rng_state(ckpt["torch_rng"])
         np.random.set_state(ckpt["numpy_rng"])
@@ -323,6 +326,21 @@ class _Average:
     def update(self, model: LLNN) -> None:
         for avg, p in zip(self.model.parameters(), model.parameters()):
             avg.lerp_(p, 1.0 - self.decay)
+
+
+def _apply_changed_rates(optimizer, scheduler, saved: dict, tc) -> None:
+    """On --resume, the [train] rates and plateau settings of this config, not the checkpoint's.
+
+    Loading the optimizer and scheduler state restores the old learning rates and the old
+    ReduceLROnPlateau factor, patience and min_lr; a changed ``lr`` or ``damping_lr``
+    restarts the groups at the new rates (an unchanged one keeps its decayed rate).
+    """
+    for group, key, rate in zip(optimizer.param_groups, ("lr", "damping_lr"), (tc.lr, tc.damping_lr or tc.lr)):
+        old = saved.get(key) if key == "lr" else (saved.get("damping_lr") or saved.get("lr"))
+        if old != rate:
+            group["lr"] = rate
+    scheduler.factor, scheduler.patience = tc.scheduler_factor, tc.scheduler_patience
+    scheduler.min_lrs = [tc.min_lr] * len(optimizer.param_groups)
 
 
 def cosine_rate(lr: float, min_lr: float, epoch: int, epochs: int) -> float:

@@ -28,12 +28,17 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from llnn_sym.compare import paper_case as symbolic_paper_case
-from llnn_sym.errors import UserError
+from llnn_sym.errors import SimulationError, UserError
+from llnn_sym.limits import finite, time_grid
 from llnn_sym.systems import get_system
 
 #: Integrator settings (documented in the module docstring and the README).
 MODEL_TOLERANCES = dict(method="DOP853", rtol=1e-8, atol=1e-10)
 TRUTH_TOLERANCES = dict(method="DOP853", rtol=1e-11, atol=1e-12)
+#: Step budget of one integration: right-hand-side evaluations per output sample (DOP853
+#: takes 12 per step; the paper cases need < 20 per sample), and at least MIN_EVALUATIONS
+EVALUATIONS_PER_SAMPLE = 2000
+MIN_EVALUATIONS = 200_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,7 +70,7 @@ class Case:
     @property
     def t(self) -> np.ndarray:
         """Sample times (N,)."""
-        return np.linspace(0.0, self.t_end, int(round(self.t_end / self.dt)) + 1)
+        return time_grid(self.t_end, self.dt, "--t-end / --dt")
 
 
 def paper_case(system: str) -> Case:
@@ -87,6 +92,8 @@ def paper_case(system: str) -> Case:
 _NAMES = {name: getattr(np, name) for name in (
     "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "sinh", "cosh", "arctan",
     "sign", "heaviside", "minimum", "maximum", "where", "clip", "pi", "e")}
+_FUNCTIONS = {name for name, value in _NAMES.items() if callable(value)}
+MAX_FORCE_CHARACTERS = 10_000
 _NODES = (ast.Expression, ast.Tuple, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
           ast.Constant, ast.Compare, ast.operator, ast.unaryop, ast.cmpop)
 
@@ -96,12 +103,18 @@ def parse_force(text: str, n: int) -> Callable[[float], np.ndarray]:
 
     Only numbers, ``t``, arithmetic, comparisons and the numpy functions and
     constants of ``_NAMES`` (sin, cos, exp, where, pi, ...) are allowed, e.g.
-    ``"0.5*(sin(2*t)+sin(4*t)), sin(2*t)+sin(4*t)"``.
+    ``"0.5*(sin(2*t)+sin(4*t)), sin(2*t)+sin(4*t)"``. Every number is a float
+    (so ``9**9**9`` overflows at once instead of computing a huge integer); a
+    value that cannot be computed or is not finite, at parse time (t = 0) or
+    during a simulation, is a UserError naming the expression and t.
     """
+    if len(text) > MAX_FORCE_CHARACTERS:
+        raise UserError(f"--force: {len(text)} characters; at most {MAX_FORCE_CHARACTERS}")
     try:
         tree = ast.parse(text.strip(), mode="eval")
-    except SyntaxError as exc:
-        raise UserError(f"--force {text!r} is not a valid expression list: {exc.msg}") from None
+    except (SyntaxError, ValueError, RecursionError, MemoryError) as exc:
+        raise UserError(f"--force {text!r} is not a valid expression list: "
+                        f"{getattr(exc, 'msg', None) or type(exc).__name__}") from None
     for node in ast.walk(tree):
         if not isinstance(node, _NODES):
             raise UserError(f"--force {text!r}: {type(node).__name__} is not allowed "
@@ -109,16 +122,29 @@ def parse_force(text: str, n: int) -> Callable[[float], np.ndarray]:
         if isinstance(node, ast.Name) and node.id != "t" and node.id not in _NAMES:
             raise UserError(f"--force {text!r}: unknown name {node.id!r}; allowed: t, "
                             + ", ".join(sorted(_NAMES)))
-        if isinstance(node, ast.Call) and not isinstance(node.func, ast.Name):
-            raise UserError(f"--force {text!r}: only calls of plain function names are allowed")
+        if isinstance(node, ast.Call) and not (isinstance(node.func, ast.Name) and node.func.id in _FUNCTIONS):
+            raise UserError(f"--force {text!r}: only calls of the numpy functions "
+                            f"{', '.join(sorted(_FUNCTIONS))} are allowed")
+        if isinstance(node, ast.Constant):
+            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
+                raise UserError(f"--force {text!r}: {node.value!r} is not a real number")
+            node.value = float(node.value)
     parts = tree.body.elts if isinstance(tree.body, ast.Tuple) else [tree.body]
     if len(parts) != n:
         raise UserError(f"--force {text!r} has {len(parts)} component(s); the system has n = {n}")
     code = compile(tree, "<force>", "eval")
 
     def force(t: float) -> np.ndarray:
-        value = eval(code, {"__builtins__": {}}, {**_NAMES, "t": t})  # names checked above
-        return np.array(np.broadcast_to(np.asarray(value, dtype=float), (n,)))
+        try:
+            with np.errstate(all="raise"):
+                value = eval(code, {"__builtins__": {}}, {**_NAMES, "t": float(t)})  # names checked above
+                out = np.array(np.broadcast_to(np.asarray(value, dtype=float), (n,)))
+        except (ArithmeticError, TypeError, ValueError) as exc:
+            reason = "the value overflows" if isinstance(exc, OverflowError) else str(exc)
+            raise UserError(f"--force {text!r} cannot be evaluated at t = {t:g}: {reason}") from None
+        if not np.all(np.isfinite(out)):
+            raise UserError(f"--force {text!r} is not finite at t = {t:g}: {out.tolist()}")
+        return out
 
     force(0.0)
     return force
@@ -130,6 +156,7 @@ def parse_vector(text: str, n: int, name: str) -> np.ndarray:
         v = np.array([float(x) for x in text.split(",")])
     except ValueError:
         raise UserError(f"{name} {text!r}: expected {n} comma-separated numbers") from None
+    finite(v, name)
     if v.size != n:
         raise UserError(f"{name} {text!r} has {v.size} value(s); the system has n = {n}")
     return v
@@ -151,10 +178,6 @@ class ValidationResult:
 
     def to_json(self) -> dict:
         return {"e_q": self.e_q.tolist(), "e_v": self.e_v.tolist()}
-
-
-class SimulationFailed(UserError):
-    """The integrator did not reach t_end (e.g. a learned model that blows up)."""
 
 
 def simulate_latent(model, case: Case) -> tuple[np.ndarray, np.ndarray]:
@@ -215,7 +238,10 @@ def _float64(model):
 
 def simulate_truth(system: str, case: Case) -> tuple[np.ndarray, np.ndarray]:
     """The true system's response: q, qdot (N, n)."""
-    sysm = get_system(system)
+    try:
+        sysm = get_system(system)
+    except ValueError as exc:
+        raise UserError(f"--system: {exc}") from None
     if sysm.n != case.n:
         raise UserError(f"the case has n = {case.n}, the system {system} has n = {sysm.n}")
     ode = sysm.ode
@@ -225,10 +251,28 @@ def simulate_truth(system: str, case: Case) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _solve(rhs, x0, case: Case, tolerances: dict, what: str) -> np.ndarray:
+    """solve_ivp on the case's grid within a step budget; a non-finite derivative stops it at once."""
     t = case.t
-    sol = solve_ivp(rhs, (0.0, t[-1]), x0, t_eval=t, **tolerances)
+    budget = max(MIN_EVALUATIONS, EVALUATIONS_PER_SAMPLE * t.size)
+    calls = 0
+
+    def checked(tk, x):
+        nonlocal calls
+        calls += 1
+        if calls > budget:
+            raise SimulationError(f"simulating {what}: {budget} right-hand-side evaluations spent by "
+                                  f"t = {tk:.6g} of {t[-1]:g} (a stiff or exploding response)")
+        xdot = rhs(tk, x)
+        if not np.all(np.isfinite(xdot)):
+            raise SimulationError(f"simulating {what}: the state derivative is not finite at t = {tk:.6g} "
+                                  "(the model or the force gives NaN/inf)")
+        return xdot
+
+    if not np.all(np.isfinite(x0)):
+        raise SimulationError(f"simulating {what}: the initial state {np.asarray(x0).tolist()} is not finite")
+    sol = solve_ivp(checked, (0.0, t[-1]), x0, t_eval=t, **tolerances)
     if sol.status != 0 or sol.y.shape[1] != t.size or not np.all(np.isfinite(sol.y)):
-        raise SimulationFailed(f"simulating {what} failed before t = {t[-1]}: {sol.message}")
+        raise SimulationError(f"simulating {what} failed before t = {t[-1]}: {sol.message}")
     return sol.y.T
 
 

@@ -28,9 +28,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from llnn_sym.limits import output_file
+
     from .run_folder import load_model
     from .validate import Case, paper_case, parse_force, parse_vector, plot, validate
 
+    if args.plot:
+        output_file(args.plot, "--plot")
     model, cfg = load_model(args.run_dir)
     system = args.system or cfg.data.system
     n = cfg.model.n
@@ -47,6 +51,7 @@ def main(args: argparse.Namespace) -> int:
         vec = lambda text, name: np.zeros(n) if text is None else parse_vector(text, n, name)
         case = Case(parse_force(args.force, n), vec(args.q0, "--q0"), vec(args.qdot0, "--qdot0"),
                     args.t_end, args.dt, f"F = ({args.force}), q0 = ({args.q0 or 0})")
+        case.t  # noqa: B018 -- the grid's size budget, checked before any simulation
     result = validate(model, system, case)
     for i in range(n):
         print(f"DOF {i + 1}: e_q = {result.e_q[i]:.4g}  e_qdot = {result.e_v[i]:.4g}")
