@@ -327,7 +327,7 @@ def test_bad_meta_and_non_numeric_arrays(small, tmp_path):
     (dict(system="three-dof"), "unknown system 'three-dof'"),
     (dict(recipe="wild"), "unknown recipe 'wild' for five-dof; expected one of paper, noisy"),
     (dict(series=0), "--series must be at least 1"),
-    (dict(noise=-0.1), "--noise must be >= 0"),
+    (dict(noise=-0.1), "--noise must be a finite number >= 0"),
     (dict(seed=-1), "--seed must be a non-negative integer"),
     (dict(duration=1.005), "not a whole number of steps"),
 ])

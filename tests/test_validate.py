@@ -24,7 +24,7 @@ def test_parse_force_evaluates_numpy_expressions_and_rejects_the_rest():
     np.testing.assert_allclose(f(t), [0.5 * (np.sin(2 * t) + np.sin(4 * t)), np.exp(-t) + np.pi])
     np.testing.assert_allclose(parse_force("0, 0, 0, 0, sin(2*t)", 5)(0.25), [0, 0, 0, 0, np.sin(0.5)])
     bad = {"__import__('os')": "unknown name", "t.real, t": "Attribute", "sin(t)": "1 component",
-           "(lambda: 1)(), t": "plain function names", "lambda: 1, t": "Lambda", "sin(t),": "1 component", "sin(t,, 2": "not a valid"}
+           "(lambda: 1)(), t": "Lambda", "pi(1), t": "only calls", "lambda: 1, t": "Lambda", "sin(t),": "1 component", "sin(t,, 2": "not a valid"}
     for text, message in bad.items():
         with pytest.raises(UserError, match=message):
             parse_force(text, 2)

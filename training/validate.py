@@ -122,6 +122,7 @@ def parse_force(text: str, n: int) -> Callable[[float], np.ndarray]:
         if isinstance(node, ast.Name) and node.id != "t" and node.id not in _NAMES:
             raise UserError(f"--force {text!r}: unknown name {node.id!r}; allowed: t, "
                             + ", ".join(sorted(_NAMES)))
+    for node in ast.walk(tree):
         if isinstance(node, ast.Call) and not (isinstance(node.func, ast.Name) and node.func.id in _FUNCTIONS):
             raise UserError(f"--force {text!r}: only calls of the numpy functions "
                             f"{', '.join(sorted(_FUNCTIONS))} are allowed")
