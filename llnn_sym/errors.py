@@ -17,6 +17,6 @@ class ModelFolderError(UserError):
     """A run or ROM folder with a missing or corrupted file."""
 
 
-class IntegrationError(UserError):
-    """A time integration that did not converge or left the finite numbers (reduce the step,
-    the load or the initial amplitude)."""
+class SimulationError(UserError):
+    """An integration that could not finish: a non-finite state (a model that blows up),
+    an integrator failure, or a step, time or size budget spent."""

@@ -38,7 +38,7 @@ import scipy.linalg
 import scipy.sparse as sp
 from tqdm.auto import tqdm
 
-from .errors import IntegrationError
+from .errors import SimulationError
 from .mechanics import MechanicalSystem
 from .structural import ConstantMassForm
 
@@ -142,7 +142,7 @@ def integrate_implicit(
 
     Raises
     ------
-    IntegrationError
+    SimulationError
         If Newton does not converge in ``max_iterations`` or a state becomes non-finite
         (the message gives the time, the series and the last correction).
     ValueError
@@ -202,7 +202,7 @@ def integrate_implicit(
                 step = np.abs(dq).max(axis=1)
                 finite = np.isfinite(step) & np.isfinite(q1).all(axis=1)
                 if not finite.all():
-                    raise IntegrationError(
+                    raise SimulationError(
                         f"{form.system.name}: non-finite state at t = {time:.6g} in series "
                         f"{int(np.flatnonzero(~finite)[0])} (Newton iteration {it + 1}); reduce the "
                         "step (substeps), the load or the initial amplitude")
@@ -211,7 +211,7 @@ def integrate_implicit(
                 q1 = q1 + dq
             else:
                 worst = int(np.argmax(step / (atol + rtol * np.abs(q1).max(axis=1) + 1e-300)))
-                raise IntegrationError(
+                raise SimulationError(
                     f"{form.system.name}: Newton did not converge in {max_iterations} iterations "
                     f"at t = {time:.6g} (series {worst}: last correction {step[worst]:.3g} against "
                     f"atol {atol:g} + rtol {rtol:g} x max|q|); reduce the step (substeps), the load "

@@ -4,7 +4,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from llnn_sym import get_system
-from llnn_sym.errors import IntegrationError
+from llnn_sym.errors import SimulationError
 from llnn_sym.implicit import integrate_implicit
 from llnn_sym.structural import ConstantMassForm
 from llnn_sym.systems import Beam
@@ -87,7 +87,7 @@ def test_energy_balance_with_damping_and_forcing():
 def test_failures_are_clear_errors():
     system = get_system("five-dof")
     t = np.linspace(0, 1, 11)
-    with pytest.raises(IntegrationError, match="did not converge"):
+    with pytest.raises(SimulationError, match="did not converge"):
         integrate_implicit(system, lambda tt: np.full((1, 5), 1e9), t, np.zeros((1, 5)),
                            np.zeros((1, 5)), max_iterations=2)
     with pytest.raises(ValueError, match=r"\(S, 5\)"):

@@ -1,6 +1,7 @@
 """Every built-in system by name."""
 from __future__ import annotations
 
+from ..limits import MAX_CHAIN_DOFS
 from ..mechanics import MechanicalSystem
 from .beam import SUPPORTS, Beam
 from .benchmarks import SYSTEMS, duffing_chain
@@ -30,6 +31,8 @@ def get_system(name: str, **params) -> MechanicalSystem:
         return SYSTEMS[name](**params)
     prefix, _, size = name.rpartition("-")
     if prefix in SIZED and size.isdigit():
+        if not 1 <= int(size) <= MAX_CHAIN_DOFS:
+            raise ValueError(f"{name}: the size must be 1 to {MAX_CHAIN_DOFS}, got {size}")
         return SIZED[prefix](int(size), **params)
     raise ValueError(
         f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)}, "
