@@ -50,7 +50,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 from baselines import fit_opinf, linearized_system, timed  # noqa: E402
 from held_out import HeldOut, held_out_cases  # noqa: E402
 
-from llnn_sym.errors import UserError  # noqa: E402
+from llnn_sym.errors import SimulationError, UserError  # noqa: E402
 from llnn_sym.galerkin import galerkin_rom  # noqa: E402
 from llnn_sym.integrate import simulate  # noqa: E402
 from llnn_sym.mechanics import MechanicalSystem  # noqa: E402
@@ -60,7 +60,7 @@ from llnn_sym.systems import get_system  # noqa: E402
 from training.config import load_config  # noqa: E402
 from training.datasets import generate, smooth  # noqa: E402
 from training.run_folder import read_config  # noqa: E402
-from training.validate import Case, SimulationFailed, paper_case, relative_errors, simulate_truth  # noqa: E402
+from training.validate import Case, paper_case, relative_errors, simulate_truth  # noqa: E402
 
 MODELS = ("llnn", "pod-galerkin", "opinf", "linear")
 CONFIGS = ROOT / "training" / "configs"
@@ -166,7 +166,7 @@ def _guarded(simulate_case):
     def run(case: Case):
         try:
             return simulate_case(case)
-        except (RuntimeError, SimulationFailed):
+        except (RuntimeError, SimulationError):
             return np.full((case.t.size, case.n), np.inf), np.full((case.t.size, case.n), np.inf)
     return run
 

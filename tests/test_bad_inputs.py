@@ -15,6 +15,7 @@ torch = pytest.importorskip("torch")
 from safetensors.numpy import load_file, save_file  # noqa: E402
 
 from llnn_sym.cli import main as llnn  # noqa: E402
+from llnn_sym.rom_folder import content_sha256  # noqa: E402
 from training.datasets import generate  # noqa: E402
 
 TINY = """[model]
@@ -41,10 +42,12 @@ def _edit_weights(src, dst, edit):
 
 
 def _edit_rom_json(src, dst, **changes):
+    """A rom.json edited and sealed again (its content hash recomputed), as a forger would."""
     shutil.copytree(src, dst)
     meta = json.loads((src / "rom.json").read_text())
     meta.update(changes)
-    (dst / "rom.json").write_text(json.dumps(meta))
+    meta.pop("content_sha256")
+    (dst / "rom.json").write_text(json.dumps({**meta, "content_sha256": content_sha256(meta)}))
 
 
 @pytest.fixture(scope="module")
@@ -99,8 +102,8 @@ ROWS = [
     ("width 1e8", ["train", "{wide.toml}", "--data", "{data.npz}", "--out", "{out}", "--quiet"], ["weights", "at most"]),
     ("--noise nan", ["data", "two-dof", "--series", "1", "--noise", "nan", "--out", "{out}.npz"], ["--noise", "nan"]),
     ("truth:duffing-0", ["equilibria", "truth:duffing-0"], ["duffing-0", "1 to"]),
-    ("truth:duffing-100000", ["equilibria", "truth:duffing-100000"], ["duffing-100000", "masses"]),
-    ("data duffing-100000", ["data", "duffing-100000", "--out", "{out}.npz"], ["duffing-100000", "masses"]),
+    ("truth:duffing-100000", ["equilibria", "truth:duffing-100000"], ["duffing-100000", "1 to 2000"]),
+    ("data duffing-100000", ["data", "duffing-100000", "--out", "{out}.npz"], ["duffing-100000", "1 to 2000"]),
     ("NaN weights: equilibria", ["equilibria", "{nanrun}"], ["not finite", "start points"]),
     ("NaN force: equilibria", ["equilibria", "truth:two-dof", "--force", "nan"], ["--force", "finite"]),
     ("1e300 force: equilibria", ["equilibria", "truth:two-dof", "--force", "1e300"], ["not finite", "too large"]),
@@ -114,7 +117,7 @@ ROWS = [
     ("export --samples -3", ["export", "{run}", "--out", "{out}", "--no-c", "--samples", "-3"], ["--samples"]),
     ("rom.json alpha abc", ["equilibria", "{rom_alpha}"], ["alpha", "'abc'"]),
     ("rom.json n = 3", ["equilibria", "{rom_n3}"], ["rom.json", "n = 3"]),
-    ("rom.json 3 q_scale", ["equilibria", "{rom_qs}"], ["q_scale", "n = 2"]),
+    ("rom.json 3 q_scale", ["equilibria", "{rom_qs}"], ["q_scale", "does not match"]),
     ("--force 9**9**9", V + ["--force", "9**9**9, t"], ["overflows"]),
     ("--force t(1)", V + ["--force", "t(1), t"], ["only calls"]),
     ("--force sin()", V + ["--force", "sin(), t"], ["sin()", "t = 0"]),

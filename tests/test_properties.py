@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from llnn_sym.errors import UserError  # noqa: E402
-from llnn_sym.rom import read_rom_json  # noqa: E402
+from llnn_sym.rom_folder import read_rom_json  # noqa: E402
 from training.config import config_from_dict  # noqa: E402
 from training.datasets import load_dataset  # noqa: E402
 from training.validate import parse_force  # noqa: E402

@@ -158,7 +158,7 @@ def test_resume_pt_with_pickled_os_system_runs_nothing(trained, data_file, tmp_p
     code, err = _llnn(["train", config, "--data", data_file, "--out", evil, "--resume", "--quiet",
                        "--set", "train.epochs=3"], capsys)
     assert code == 2 and "not a checkpoint llnn-sym can read safely" in err and "resume.pt" in err
-    for args in (["validate", evil, "--case", "paper", "--json"], ["equilibria", evil, "--starts", 4],
+    for args in (["validate", evil, "--force", "sin(t), 0", "--t-end", 1, "--json"], ["equilibria", evil, "--starts", 4],
                  ["export", evil, "--out", tmp_path / "rom", "--no-c", "--samples", 4]):
         code, err = _llnn(args, capsys)
         assert code == 0, (args[0], err)

@@ -82,7 +82,7 @@ def test_rollout_scores_active_and_global_errors(chain_data):
 def test_pod_config_needs_a_linear_autoencoder_and_m_at_most_n():
     with pytest.raises(ConfigError, match="encoder_depth = 0"):
         RunConfig(ModelConfig(**{**MODEL, "encoder_depth": 1}), train=TrainConfig(pod=True))
-    with pytest.raises(ConfigError, match="must not exceed"):
+    with pytest.raises(ConfigError, match="exceeds model.n"):
         RunConfig(ModelConfig(**{**MODEL, "m": N + 1}))
     with pytest.raises(ConfigError, match="train.selection"):
         TrainConfig(selection="mean")

@@ -91,9 +91,10 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
         "paper": Recipe(70, (-1,), (-1.0, 1.0), (0.0, 5.0), "section 3.2: force on the last DOF"),
         "noisy": Recipe(100, (1, -1), (-1.0, 1.0), (0.0, 12.0),
                         "section 4.2: forces on DOF 2 and the last DOF"),
-        "global": ModalRecipe(40, 4, "modal", (0.05, 0.5), (0.0, 1.0), (0.5, 1.5), 8, 4.0, 50,
+        "global": ModalRecipe(40, 4, "modal", (0.01, 0.1), (0.0, 0.2), (0.5, 1.5), 8, 4.0, 50,
                               2, "ours: loads on the first 4 chain modes and initial "
-                                 "displacements in their span"),
+                                 "displacements in their span, moderately nonlinear (the "
+                                 "8-mode POD-Galerkin ROM is 3 % off on its validation series)"),
     },
     "beam-N": {
         "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 2,

@@ -4,7 +4,9 @@ The loss of eq. 17 scores one sample at a time; what the paper reports is the er
 simulated response. :func:`rollout_error` simulates the learned latent ODE of Algorithm 2,
     H_T zddot = J_dec^T f_q(t) - f_z(z, zdot, 0),
 from the first sample of every given series, all series at once, by classical RK4 on the
-series' own time grid (the force at half steps linearly interpolated between samples),
+series' own time grid, with as many substeps per sample interval as keep the model's
+fastest linear mode at z0 = encode(0) resolved (omega dt <= 0.5 per substep; one on the
+paper's grids), the force linearly interpolated between samples,
 decodes q and qdot, and scores the first ``seconds`` of the series by one of
 (:mod:`llnn_sym.metrics`):
 
@@ -18,6 +20,7 @@ It runs in float64 on a copy of the model.
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import torch
@@ -25,7 +28,8 @@ import torch
 from llnn_sym.metrics import active_dofs, global_error
 
 from .datasets import Dataset
-from .loss import decode_state, latent_force, latent_input, latent_kinematics, latent_mass
+from .loss import (_activation_derivatives, _mlp_grad_hvp, decode_state, latent_force, latent_input,
+                   latent_kinematics, latent_mass, reference_damping)
 
 
 def rollout_error(model, series: Dataset, seconds: float, metric: str = "active") -> float:
@@ -59,15 +63,18 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
         q0, qd0 = as_t(series.q[:, 0]), as_t(series.qdot[:, 0])
         z, zd, _, _ = latent_kinematics(model, q0, qd0, torch.zeros_like(q0))
         zs, zds = [z], [zd]
+        sub = substeps(model, dt)
+        h = dt / sub
         for k in range(steps):
-            f0, f1 = f[:, k], f[:, k + 1]
-            fh = 0.5 * (f0 + f1)
-            k1 = rhs(z, zd, f0)
-            k2 = rhs(z + 0.5 * dt * k1[0], zd + 0.5 * dt * k1[1], fh)
-            k3 = rhs(z + 0.5 * dt * k2[0], zd + 0.5 * dt * k2[1], fh)
-            k4 = rhs(z + dt * k3[0], zd + dt * k3[1], f1)
-            z = z + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-            zd = zd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            for j in range(sub):  # the force at fractions a of the sample interval, linear in a
+                fa = lambda a: f[:, k] + ((j + a) / sub) * (f[:, k + 1] - f[:, k])  # noqa: E731
+                f0, fh, f1 = fa(0.0), fa(0.5), fa(1.0)
+                k1 = rhs(z, zd, f0)
+                k2 = rhs(z + 0.5 * h * k1[0], zd + 0.5 * h * k1[1], fh)
+                k3 = rhs(z + 0.5 * h * k2[0], zd + 0.5 * h * k2[1], fh)
+                k4 = rhs(z + h * k3[0], zd + h * k3[1], f1)
+                z = z + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+                zd = zd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
             zs.append(z)
             zds.append(zd)
         z_all, zd_all = torch.stack(zs, 1).reshape(-1, m), torch.stack(zds, 1).reshape(-1, m)
@@ -79,6 +86,28 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
         else:
             value = float(np.mean([_relative(true, pred)[:, active_dofs(true)].mean() for true, pred in pairs]))
     return value if np.isfinite(value) else float("inf")
+
+
+def substeps(model, dt: float, limit: int = 64) -> int:
+    """RK4 substeps per sample interval dt so that omega_max dt / substeps <= 0.5, omega_max
+    the largest of the model's linear frequencies and damping rates at z0 = encode(0)
+    (eigenvalues of W^-1 H_V and W^-1 C), at most ``limit``; 1 if they are not finite."""
+    m = model.cfg.m
+    with torch.no_grad():
+        z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
+        eye = torch.eye(m, dtype=z0.dtype)
+        _, HV = _mlp_grad_hvp(model.potential, _activation_derivatives(model.cfg.activation), z0.expand(m, m), eye)
+        W = latent_mass(model, z0, torch.zeros_like(z0))[0]
+        K = (model.energy_scale * 0.5 * (HV + HV.T)).double().numpy()
+        C = (reference_damping(model) if model.cfg.damping == "reference" else model.alpha * W).double().numpy()
+        W = W.double().numpy()
+    try:
+        stiff = np.linalg.eigvals(np.linalg.solve(W, K))
+        damp = np.linalg.eigvals(np.linalg.solve(W, C))
+    except np.linalg.LinAlgError:
+        return 1
+    rate = max(np.sqrt(np.abs(stiff)).max(), np.abs(damp).max())
+    return int(min(limit, max(1, math.ceil(rate * dt / 0.5)))) if np.isfinite(rate) else 1
 
 
 def _relative(true: np.ndarray, pred: np.ndarray) -> np.ndarray:

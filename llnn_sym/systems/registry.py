@@ -31,7 +31,7 @@ def get_system(name: str, **params) -> MechanicalSystem:
         return SYSTEMS[name](**params)
     prefix, _, size = name.rpartition("-")
     if prefix in SIZED and size.isdigit():
-        if not 1 <= int(size) <= MAX_CHAIN_DOFS:
+        if int(size) > MAX_CHAIN_DOFS or (prefix == "duffing" and int(size) < 1):
             raise ValueError(f"{name}: the size must be 1 to {MAX_CHAIN_DOFS}, got {size}")
         return SIZED[prefix](int(size), **params)
     raise ValueError(
