@@ -91,17 +91,22 @@ def replacing_folder(path: str | Path, owned: Callable[[str], bool], what: str =
     Raises
     ------
     UserError
-        If ``path`` is an existing file.
+        If ``path`` is an existing file, or writing failed (disk full, permissions, ...):
+        then the old folder is unchanged.
     """
     path = check_writable_folder(path, what).absolute()
     path.parent.mkdir(parents=True, exist_ok=True)
     _remove_leftovers(path)
     stem = path.parent / f".{path.name}.llnn-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     new, old = Path(f"{stem}.new"), Path(f"{stem}.old")
-    new.mkdir()
     try:
-        yield new
-        _fsync_tree(new)
+        new.mkdir()
+        try:
+            yield new
+            _fsync_tree(new)
+        except OSError as exc:
+            raise UserError(f"cannot write the {what} {path}: {exc.strerror or exc}; "
+                            f"the {what} there is unchanged") from None
         if not path.exists():
             os.rename(new, path)
             return

@@ -370,3 +370,37 @@ def test_weights_bytes_are_deterministic(trained, data_file, tmp_path):
     train(tiny_config(), tmp_path / "again", load_dataset(data_file), progress=False)
     assert (tmp_path / "again" / "model.safetensors").read_bytes() == (trained[0] / "model.safetensors").read_bytes()
 
+
+
+def test_a_full_disk_keeps_the_last_checkpoint_and_says_so(tmp_path, monkeypatch):
+    """ENOSPC at the second checkpoint: one UserError, the first checkpoint intact and resumable."""
+    import errno
+    import pathlib
+
+    from training.config import RunConfig, TrainConfig
+    from training.datasets import generate
+    from training.trainer import train
+    from llnn_sym.architecture import ModelConfig
+    from llnn_sym.errors import UserError
+
+    data = generate("two-dof", series=4, seed=1, duration=1.0, progress=False)
+    cfg = RunConfig(ModelConfig(n=2, m=2, encoder_width=8, decoder_width=8, potential_depth=1,
+                                potential_width=16, kinetic_width=8),
+                    train=TrainConfig(epochs=3, checkpoint_every=1, dtype="float64"))
+    run = tmp_path / "run"
+    real_write, calls = pathlib.Path.write_bytes, []
+
+    def write_bytes(self, payload):
+        calls.append(self.name)
+        if self.name == "resume.pt" and calls.count("resume.pt") == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(self, payload)
+
+    monkeypatch.setattr(pathlib.Path, "write_bytes", write_bytes)
+    with pytest.raises(UserError, match="No space left on device; the run folder there is unchanged"):
+        train(cfg, run, data, progress=False)
+    monkeypatch.setattr(pathlib.Path, "write_bytes", real_write)
+    assert json.loads((run / "metrics.json").read_text())["epochs"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["run"]  # no temporary folder left behind
+    resumed = train(cfg, run, data, resume=True, progress=False)
+    assert resumed.metrics["epochs"] == 3

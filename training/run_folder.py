@@ -99,7 +99,9 @@ def write_checkpoint(run_dir: Path, cfg: RunConfig, weights: dict[str, np.ndarra
                           what="run folder") as tmp:
         for name, data in files.items():
             (tmp / name).write_bytes(data)
-        torch.save(_safe_resume(resume), tmp / RESUME)
+        buffer = io.BytesIO()  # serialized in memory, so a full disk is an OSError of the write
+        torch.save(_safe_resume(resume), buffer)
+        (tmp / RESUME).write_bytes(buffer.getvalue())
 
 
 def read_resume(run_dir: Path) -> dict:
