@@ -28,6 +28,11 @@ class ModelConfig:
     constant matrix (H_T taken at zdot = 0 for the mlp kinetic energy; for systems
     whose viscous damping does not stiffen with the springs, such as C = c K_linear;
     it dissipates when H_V(z0) is positive semidefinite, e.g. q = 0 a stable equilibrium).
+
+    ``potential_degree`` D > 0 adds a polynomial part to the potential network,
+    V(z) = energy_scale (P(z) + sum_{d<=D} T_d[z, ..., z] / d!) with symmetric tensors T_d
+    (:mod:`llnn_sym.polynomial`): exact for the quartic potentials of Duffing chains and
+    von Karman structures, and what ``train.init = "fit"`` solves for by least squares.
     """
 
     n: int
@@ -44,6 +49,7 @@ class ModelConfig:
     kinetic_width: int = 128
     mass_epsilon: float = 1e-3
     damping: str = "hessian"
+    potential_degree: int = 0
 
     def __post_init__(self):
         if self.activation == "relu":
@@ -66,9 +72,12 @@ class ModelConfig:
             )
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            low = 0 if "depth" in f.name else 1
+            low = 0 if "depth" in f.name or "degree" in f.name else 1
             if f.type == "int" and (not isinstance(v, int) or isinstance(v, bool) or v < low):
                 raise ConfigError(f"model.{f.name} must be an integer >= {low}, got {v!r}")
+        if self.potential_degree not in (0, 2, 3, 4):
+            raise ConfigError(f"model.potential_degree must be 0 (no polynomial part) or 2 to 4, "
+                              f"got {self.potential_degree!r}")
         eps = self.mass_epsilon
         if not (isinstance(eps, (int, float)) and not isinstance(eps, bool) and 0 <= eps < float("inf")):
             raise ConfigError(f"model.mass_epsilon must be a finite number >= 0, got {eps!r}")
@@ -99,7 +108,7 @@ class ModelConfig:
 
     def parameter_count(self) -> int:
         """Weights and biases of the four networks (plus alpha and beta)."""
-        total = 2
+        total = 2 + sum(self.m**d for d in range(1, self.potential_degree + 1))
         for net in ("encoder", "decoder", "potential", "kinetic"):
             sizes = self.layer_sizes(net)
             total += sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))

@@ -39,6 +39,7 @@ from .architecture import ModelConfig
 from .errors import ConfigError, ModelFolderError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
+from .polynomial import array_name, polynomial_expr
 from .specs import resolve_run_dir
 
 #: name -> (input names, output names) of every function in an exported ROM folder
@@ -73,13 +74,17 @@ def _scalar(arrays: Mapping[str, np.ndarray], key: str) -> float:
     return float(value.reshape(()))
 
 
-def _vector(arrays: Mapping[str, np.ndarray], key: str, size: int) -> np.ndarray:
+def _array(arrays: Mapping[str, np.ndarray], key: str, shape: tuple[int, ...]) -> np.ndarray:
     if key not in arrays:
         raise ModelFolderError(f"weights: array {key} is missing")
     value = np.asarray(arrays[key], dtype=float)
-    if value.shape != (size,):
-        raise ModelFolderError(f"weights: array {key} has shape {value.shape}, expected ({size},)")
+    if value.shape != shape:
+        raise ModelFolderError(f"weights: array {key} has shape {value.shape}, expected {shape}")
     return value
+
+
+def _vector(arrays: Mapping[str, np.ndarray], key: str, size: int) -> np.ndarray:
+    return _array(arrays, key, (size,))
 
 
 def _cholesky_factor(out, m: int):
@@ -136,8 +141,10 @@ def rom_from_arrays(
     def decoder(z):
         return ca.DM(shift) + ca.DM(scale) * dec(z)
 
+    tensors = [_array(arrays, array_name(d), (m,) * d) for d in range(1, config.potential_degree + 1)]
+
     def potential(z):
-        return energy_scale * pot(z)
+        return energy_scale * (pot(z) + polynomial_expr(tensors, z))
 
     kinetic_energy = mass = None
     if config.kinetic == "structured":

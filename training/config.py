@@ -23,7 +23,7 @@ SCHEDULERS = ("plateau", "cosine")
 SCALES = ("per-dof", "global")
 PROJECTIONS = ("paper", "consistent")
 SELECTIONS = ("active", "global")
-MASS_INITS = ("default", "fit")
+INITS = ("default", "fit")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,11 +121,11 @@ class TrainConfig:
         i.e. the latent force against the generalized force J_dec^T f that simulation
         uses (the target is not differentiated). With ``pod`` both give the same
         gradients (J_enc^T J_dec^T = Phi Phi^T, and f - Phi Phi^T f is constant).
-    mass_init : {"default", "fit"}
-        ``fit`` starts the structured latent mass at that of a linear least-squares fit
-        of the latent equations of motion to the training data
-        (:func:`training.trainer.init_mass_from_fit`); for slow (quasi-static) data,
-        where the mass is orders of magnitude above the force-based energy scale.
+    init : {"default", "fit"}
+        ``fit`` starts training at the least-squares Lagrangian of the latent training
+        data (constant mass, damping, the polynomial part of V;
+        :func:`training.trainer.init_from_fit`); needs ``model.kinetic = "structured"``
+        and ``model.potential_degree`` >= 2.
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
@@ -160,7 +160,7 @@ class TrainConfig:
     pod: bool = False
     projection: str = "paper"
     selection: str = "active"
-    mass_init: str = "default"
+    init: str = "default"
     threads: int = 1
 
     def __post_init__(self):
@@ -181,7 +181,7 @@ class TrainConfig:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
         for key, allowed in (("scheduler", SCHEDULERS), ("scale", SCALES),
                              ("projection", PROJECTIONS), ("selection", SELECTIONS),
-                             ("mass_init", MASS_INITS)):
+                             ("init", INITS)):
             if getattr(self, key) not in allowed:
                 raise ConfigError(
                     f"train.{key} = {getattr(self, key)!r}; expected one of {', '.join(allowed)}"
@@ -206,9 +206,10 @@ class RunConfig:
                 f"model.encoder_depth = 0 and model.decoder_depth = 0 (got {self.model.encoder_depth} "
                 f"and {self.model.decoder_depth})"
             )
-        if self.train.mass_init == "fit" and self.model.kinetic != "structured":
-            raise ConfigError("train.mass_init = 'fit' sets the structured mass W(z); it needs "
-                              f"model.kinetic = 'structured' (got {self.model.kinetic!r})")
+        if self.train.init == "fit" and (self.model.kinetic != "structured" or self.model.potential_degree < 2):
+            raise ConfigError("train.init = 'fit' starts a constant structured mass and the polynomial "
+                              "part of V: it needs model.kinetic = 'structured' and model.potential_degree "
+                              f">= 2 (got {self.model.kinetic!r} and {self.model.potential_degree})")
         if self.model.m > self.model.n:
             raise ConfigError(f"model.m = {self.model.m} latent coordinates must not exceed "
                               f"model.n = {self.model.n} DOFs")

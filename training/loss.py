@@ -120,6 +120,16 @@ def _mlp_grad_hvp(net, act, x, v):
     return g, dg
 
 
+def potential_grad_hvp(model: LLNN, act, z, v):
+    """grad V / energy_scale and its Hessian times v, (B, m) each: the network P and the
+    polynomial part (``model.potential_degree``) together."""
+    g, hv = _mlp_grad_hvp(model.potential, act, z, v)
+    if model.cfg.potential_degree:
+        pg, phv = model.polynomial_grad_hvp(z, v)
+        g, hv = g + pg, hv + phv
+    return g, hv
+
+
 # --------------------------------------------------------------------------- fast path
 def latent_kinematics(model: LLNN, q, qdot, qddot):
     """z, zdot = J qdot and zddot = J qddot + qdot^T (d2z/dq2) qdot (eqs. 3-7).
@@ -144,7 +154,7 @@ def latent_force(model: LLNN, z, zdot, zddot):
     """The latent force f_z of paper eq. 13, (B, m) each -> (B, m)."""
     act = _activation_derivatives(model.cfg.activation)
     es = model.energy_scale
-    dV, HV_zdot = _mlp_grad_hvp(model.potential, act, z, zdot)
+    dV, HV_zdot = potential_grad_hvp(model, act, z, zdot)
     if model.cfg.kinetic == "structured":
         inertial_mixed, HT_zdot, dT_dz = _structured_kinetic_terms(model, act, z, zdot, zddot)
     else:
@@ -162,7 +172,7 @@ def reference_damping(model: LLNN):
     act = _activation_derivatives(model.cfg.activation)
     m = model.cfg.m
     z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
-    _, HV = _mlp_grad_hvp(model.potential, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype, device=z0.device))
+    _, HV = potential_grad_hvp(model, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype, device=z0.device))
     HT = latent_mass(model, z0, torch.zeros_like(z0))[0]
     return model.alpha * HT + model.beta * model.energy_scale * 0.5 * (HV + HV.T)
 

@@ -5,7 +5,8 @@ This module fixes the model's mathematics, which the symbolic rebuild
 
     encode(q)  = E((q - q_shift) / q_scale)                       z (m,)
     decode(z)  = q_shift + q_scale * D(z)                         q (n,)
-    V(z)       = energy_scale * P(z)
+    V(z)       = energy_scale * (P(z) + V_poly(z)),  V_poly = sum_{d<=D} T_d[z, ..., z] / d!
+                 (D = potential_degree; none for D = 0; T_d symmetric, llnn_sym.polynomial)
     structured T:  W(z) = energy_scale * (L(z) L(z)^T + eps I),   T = 1/2 zdot^T W(z) zdot
                    L lower triangular, filled from the m(m+1)/2 outputs of the MLP K(z)
                    in ``numpy.tril_indices(m)`` order, its diagonal through softplus
@@ -18,11 +19,13 @@ layer, none after the last). Saved arrays (see :func:`weight_arrays`):
 
     {encoder,decoder,potential,kinetic}.layers.{i}.weight   (out, in)
     {encoder,decoder,potential,kinetic}.layers.{i}.bias     (out,)
+    potential.polynomial.{d} (m,)*d                         T_d, d = 1..D, symmetric
     normalization.q_shift (n,), normalization.q_scale (n,), normalization.energy_scale ()
     damping.alpha (), damping.beta ()                       effective values
 """
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -75,6 +78,9 @@ class LLNN(nn.Module):
         # alpha = softplus(raw) >= 0 and beta likewise: Rayleigh damping dissipates where H_V >= 0.
         self.alpha_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
         self.beta_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
+        # the polynomial part of V, raw tensors (used symmetrized), zero at initialization
+        self.polynomial = nn.ParameterList(
+            [nn.Parameter(torch.zeros((m,) * d)) for d in range(1, cfg.potential_degree + 1)])
         rows, cols = np.tril_indices(m)
         self.register_buffer("_tril_rows", torch.as_tensor(rows), persistent=False)
         self.register_buffer("_tril_cols", torch.as_tensor(cols), persistent=False)
@@ -104,7 +110,36 @@ class LLNN(nn.Module):
 
     def V(self, z: torch.Tensor) -> torch.Tensor:
         """Potential energy, (..., m) -> (...)."""
-        return self.energy_scale * self.potential(z)[..., 0]
+        return self.energy_scale * (self.potential(z)[..., 0] + self.polynomial_value(z))
+
+    def polynomial_tensors(self) -> list[torch.Tensor]:
+        """The symmetric tensors T_1..T_D of the polynomial part of V (in energy_scale units)."""
+        return [symmetrize(T) for T in self.polynomial]
+
+    def polynomial_value(self, z: torch.Tensor) -> torch.Tensor:
+        """V_poly(z) / energy_scale, (..., m) -> (...); 0 without a polynomial part."""
+        out = z.new_zeros(z.shape[:-1])
+        letters = "ijkl"
+        for d, T in enumerate(self.polynomial_tensors(), start=1):
+            spec = ",".join(f"...{c}" for c in letters[:d]) + f",{letters[:d]}->..."
+            out = out + torch.einsum(spec, *([z] * d), T) / math.factorial(d)
+        return out
+
+    def polynomial_grad_hvp(self, z: torch.Tensor, v: torch.Tensor):
+        """Gradient of V_poly / energy_scale and its Hessian times v, (B, m) each -> (B, m) each."""
+        g, hv = torch.zeros_like(z), torch.zeros_like(z)
+        for d, T in enumerate(self.polynomial_tensors(), start=1):
+            if d == 1:
+                g = g + T
+            elif d == 2:
+                g, hv = g + z @ T, hv + v @ T
+            elif d == 3:
+                g = g + 0.5 * torch.einsum("bi,bj,ijk->bk", z, z, T)
+                hv = hv + torch.einsum("bi,bj,ijk->bk", z, v, T)
+            else:
+                g = g + torch.einsum("bi,bj,bk,ijkl->bl", z, z, z, T) / 6
+                hv = hv + 0.5 * torch.einsum("bi,bj,bk,ijkl->bl", z, z, v, T)
+        return g, hv
 
     def cholesky(self, z: torch.Tensor) -> torch.Tensor:
         """Lower-triangular factor L(z), (..., m) -> (..., m, m); structured T only."""
@@ -136,12 +171,20 @@ def weight_arrays(model: LLNN) -> dict[str, np.ndarray]:
         for i, lin in enumerate(linear_layers(getattr(model, name))):
             out[f"{name}.layers.{i}.weight"] = lin.weight.detach().double().numpy().copy()
             out[f"{name}.layers.{i}.bias"] = lin.bias.detach().double().numpy().copy()
+    for d, T in enumerate(model.polynomial_tensors(), start=1):
+        out[f"potential.polynomial.{d}"] = T.detach().double().numpy().copy()
     out["normalization.q_shift"] = model.q_shift.double().numpy().copy()
     out["normalization.q_scale"] = model.q_scale.double().numpy().copy()
     out["normalization.energy_scale"] = model.energy_scale.double().numpy().copy()
     out["damping.alpha"] = model.alpha.detach().double().numpy().copy()
     out["damping.beta"] = model.beta.detach().double().numpy().copy()
     return out
+
+
+def symmetrize(T: torch.Tensor) -> torch.Tensor:
+    """The mean of T over all permutations of its axes."""
+    perms = list(itertools.permutations(range(T.dim())))
+    return sum(T.permute(p) for p in perms) / len(perms)
 
 
 def _inv_softplus(y: float) -> float:
@@ -170,6 +213,8 @@ def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
             for i, lin in enumerate(linear_layers(getattr(model, name))):
                 lin.weight.copy_(torch.as_tensor(arrays[f"{name}.layers.{i}.weight"]))
                 lin.bias.copy_(torch.as_tensor(arrays[f"{name}.layers.{i}.bias"]))
+        for d, T in enumerate(model.polynomial, start=1):
+            T.copy_(torch.as_tensor(arrays[f"potential.polynomial.{d}"]))
         model.set_normalization(
             arrays["normalization.q_shift"],
             arrays["normalization.q_scale"],

@@ -28,8 +28,8 @@ import torch
 from llnn_sym.metrics import active_dofs, global_error
 
 from .datasets import Dataset
-from .loss import (_activation_derivatives, _mlp_grad_hvp, decode_state, latent_force, latent_input,
-                   latent_kinematics, latent_mass, reference_damping)
+from .loss import (_activation_derivatives, decode_state, latent_force, latent_input, latent_kinematics,
+                   latent_mass, potential_grad_hvp, reference_damping)
 
 
 def rollout_error(model, series: Dataset, seconds: float, metric: str = "active") -> float:
@@ -96,7 +96,7 @@ def substeps(model, dt: float, limit: int = 64) -> int:
     with torch.no_grad():
         z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
         eye = torch.eye(m, dtype=z0.dtype)
-        _, HV = _mlp_grad_hvp(model.potential, _activation_derivatives(model.cfg.activation), z0.expand(m, m), eye)
+        _, HV = potential_grad_hvp(model, _activation_derivatives(model.cfg.activation), z0.expand(m, m), eye)
         W = latent_mass(model, z0, torch.zeros_like(z0))[0]
         K = (model.energy_scale * 0.5 * (HV + HV.T)).double().numpy()
         C = (reference_damping(model) if model.cfg.damping == "reference" else model.alpha * W).double().numpy()

@@ -38,7 +38,7 @@ from . import run_folder as rf
 from .config import RunConfig
 from .datasets import Dataset, generate, smooth
 from .loss import LossScales, loss_terms
-from .model import LLNN, linear_layers, load_weight_arrays, weight_arrays
+from .model import LLNN, _inv_softplus, linear_layers, load_weight_arrays, weight_arrays
 from .rollout import rollout_error
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -161,43 +161,69 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
     return dict(captured=basis.captured(), energy_scale=energy_scale)
 
 
-def init_mass_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
-                       f: torch.Tensor) -> np.ndarray:
-    """Start the structured mass W(z) at the mass of a linear least-squares fit of the
-    latent equations of motion, J_dec^T f = M zddot + D zdot + K (z - z0) + b.
+def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
+                  f: torch.Tensor) -> float:
+    """Start the model at the least-squares Lagrangian of its latent data.
 
-    The networks start at O(1) times ``energy_scale``, which sizes the potential from
-    the force, while the latent mass may be orders of magnitude larger (slow,
-    quasi-static data: the inertia is a small part of the force); starting it there
-    spares the optimizer that climb. The diagonal of L(z) is set through the last
-    layer's bias, L_ii = sqrt(M_ii / energy_scale), where the fit's M_ii is positive.
+    :func:`llnn_sym.polynomial.fit_lagrangian` fits W zddot + D zdot + grad V_poly(z) =
+    J_dec^T f on the encoded samples; then the structured mass W(z) starts constant at
+    that M (the Cholesky network's last layer: zero weights, the factor in its bias),
+    the polynomial part of V at the fitted tensors, the potential network P at zero
+    (its last layer zeroed: it learns what the polynomial misses), and alpha, beta at
+    the least-squares fit of D = alpha M + beta H_V(z0). Training then goes on from a
+    model that already balances the forces; a network started at random must first
+    find the latent mass and stiffness, which in resonant data (inertia and stiffness
+    forces many times the applied force) it did not within hundreds of epochs.
 
     Parameters
     ----------
     q, qdot, qddot, f : (N, n) tensors
-        Training samples (a subsample is enough).
+        Training samples.
 
     Returns
     -------
-    (m,) ndarray: the fitted diagonal M_ii / energy_scale.
+    float: the fit's relative residual.
     """
+    from llnn_sym.polynomial import fit_lagrangian
+
     from .loss import latent_input, latent_kinematics
 
-    m = model.cfg.m
+    cfg = model.cfg
     with torch.no_grad():
         z, zd, zdd, _ = latent_kinematics(model, q, qdot, qddot)
         target = latent_input(model, z, f)
-        z0 = model.encode(q.new_zeros(1, q.shape[1]))
-        A = torch.cat([zdd, zd, z - z0, torch.ones_like(z[:, :1])], 1).double().numpy()
-        coef = np.linalg.lstsq(A, target.double().numpy(), rcond=None)[0]
-        ratio = np.diag(coef[:m]) / float(model.energy_scale)
+        as_np = lambda t: t.double().numpy()  # noqa: E731
+        fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree)
+        es = float(model.energy_scale)
+        W = fit["M"] / es - cfg.mass_epsilon * np.eye(cfg.m)
+        w, v = np.linalg.eigh(0.5 * (W + W.T))
+        L = np.linalg.cholesky((v * np.maximum(w, 1e-6 * max(w.max(), 1e-12))) @ v.T)
+        rows, cols = model._tril_rows.numpy(), model._tril_cols.numpy()
+        entries = L[rows, cols]
+        diag = rows == cols
+        entries[diag] = np.log(np.expm1(entries[diag]))  # softplus^-1
         last = linear_layers(model.kinetic)[-1]
-        rows, cols = model._tril_rows, model._tril_cols
-        for k in np.flatnonzero((rows == cols).numpy()):
-            i = int(rows[k])
-            if ratio[i] > 0:
-                last.bias[k] = math.log(math.expm1(math.sqrt(ratio[i])))
-    return ratio
+        last.weight.zero_()
+        last.bias.copy_(torch.as_tensor(entries))
+        for T, fitted in zip(model.polynomial, fit["tensors"]):
+            T.copy_(torch.as_tensor(fitted / es))
+        last = linear_layers(model.potential)[-1]
+        last.weight.zero_()
+        last.bias.zero_()
+        z0 = model.encode(q.new_zeros(1, cfg.n)).double().numpy()[0]
+        K0 = sum(_hessian_term(T, z0, d) for d, T in enumerate(fit["tensors"], start=1) if d >= 2)
+        A = np.stack([fit["M"].ravel(), K0.ravel()], 1)
+        alpha, beta = np.maximum(np.linalg.lstsq(A, fit["D"].ravel(), rcond=None)[0], 1e-6)
+        model.alpha_raw.fill_(_inv_softplus(float(alpha)))
+        model.beta_raw.fill_(_inv_softplus(float(beta)))
+    return fit["residual"]
+
+
+def _hessian_term(T: np.ndarray, z: np.ndarray, d: int) -> np.ndarray:
+    """The Hessian of T[z, ..., z] / d! at z, (m, m), for a symmetric T of order d >= 2."""
+    for _ in range(d - 2):
+        T = T @ z
+    return T / math.factorial(d - 2)
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -273,8 +299,8 @@ def train(
         scales = LossScales.unit(n, dtype)
     if tc.pod:
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
-    if tc.mass_init == "fit":
-        init_mass_from_fit(model, *(x[:: max(1, x.shape[0] // 20000)] for x in train_t))
+    if tc.init == "fit":
+        init_from_fit(model, *train_t)
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None

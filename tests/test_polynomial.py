@@ -1,0 +1,72 @@
+"""The polynomial part of the potential (model.potential_degree) and the least-squares Lagrangian
+that train.init = "fit" starts from: exact recovery, torch = literal = CasADi, a fitted start."""
+import casadi as ca
+import numpy as np
+import pytest
+import torch
+
+from llnn_sym.architecture import ModelConfig
+from llnn_sym.errors import ConfigError
+from llnn_sym.polynomial import fit_lagrangian, polynomial_expr, symmetrize
+from llnn_sym.rom import rom_from_arrays
+from training.config import RunConfig, TrainConfig
+from training.datasets import generate
+from training.loss import physical_force, physical_force_literal
+from training.model import LLNN, weight_arrays
+from training.trainer import train
+
+
+def random_lagrangian(m, rng):
+    T = [rng.normal(size=(m,) * d) for d in range(1, 5)]
+    return [T[0]] + [symmetrize(t) for t in T[1:]], np.eye(m) + 0.1 * np.ones((m, m)), 0.05 * np.eye(m)
+
+
+def test_fit_recovers_an_exact_quartic_lagrangian():
+    rng = np.random.default_rng(0)
+    tensors, M, D = random_lagrangian(3, rng)
+    z = ca.SX.sym("z", 3)
+    grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
+    Z, Zd, Zdd = (rng.normal(size=(300, 3)) for _ in range(3))
+    F = Zdd @ M + Zd @ D + np.array(grad.map(300)(Z.T)).T
+    fit = fit_lagrangian(Z, Zd, Zdd, F, 4)
+    assert fit["residual"] < 1e-12
+    np.testing.assert_allclose(fit["M"], M, atol=1e-12)
+    np.testing.assert_allclose(fit["D"], D, atol=1e-12)
+    for got, want in zip(fit["tensors"], tensors):
+        np.testing.assert_allclose(got, want, atol=1e-11)
+
+
+def test_polynomial_potential_fast_path_literal_path_and_casadi_agree():
+    torch.manual_seed(0)
+    cfg = ModelConfig(n=5, m=3, potential_degree=4, damping="reference", potential_depth=1,
+                      potential_width=8, kinetic_width=8, encoder_width=8, decoder_width=8)
+    model = LLNN(cfg).double()
+    with torch.no_grad():
+        for T in model.polynomial:
+            T.normal_()
+    q, qd, qdd = (torch.randn(6, 5, dtype=torch.float64) for _ in range(3))
+    fast, literal = physical_force(model, q, qd, qdd)[1], physical_force_literal(model, q, qd, qdd)[1]
+    assert torch.allclose(fast, literal, rtol=1e-11, atol=1e-12)
+    system = rom_from_arrays(cfg, weight_arrays(model), sym="SX")
+    z = model.encode(q).detach()
+    V = np.array(system.potential_function.map(6)(z.numpy().T)).ravel()
+    np.testing.assert_allclose(V, model.V(z).detach().numpy(), rtol=1e-12)
+    K = system.stiffness_function(z[0].numpy())
+    K_torch = torch.autograd.functional.hessian(lambda x: model.V(x), z[0])
+    np.testing.assert_allclose(np.array(K), K_torch.numpy(), rtol=1e-10, atol=1e-12)
+
+
+def test_a_fitted_start_already_balances_the_forces_of_a_duffing_chain(tmp_path):
+    data = generate("duffing-6", recipe="global", series=6, seed=1, progress=False)
+    data.meta["system"] = "two-dof"  # the config's default data.system
+    model = ModelConfig(n=6, m=4, potential_degree=4, damping="reference", encoder_depth=0,
+                        decoder_depth=0, potential_depth=1, potential_width=16, kinetic_width=8)
+    cfg = RunConfig(model, train=TrainConfig(epochs=1, pod=True, scale="global", init="fit", lr=1e-6,
+                                             dtype="float64", rollout_seconds=20.0, selection="global"))
+    result = train(cfg, tmp_path, data, progress=False)
+    assert result.history[0]["val_force"] < 0.01  # relative: the fit holds on held-out series
+    assert result.metrics["best_val_rollout"] < 0.05
+    with pytest.raises(ConfigError, match="potential_degree"):
+        RunConfig(ModelConfig(n=6, m=4), train=TrainConfig(init="fit"))
+    with pytest.raises(ConfigError, match="potential_degree must be"):
+        ModelConfig(n=6, m=4, potential_degree=5)
