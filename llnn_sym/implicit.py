@@ -1,27 +1,46 @@
-"""Implicit, energy-conserving time integration of stiff constant-mass structures.
+"""Implicit time integration of stiff constant-mass structures (generalized-alpha).
 
 Solves M q'' + C q' + f_int(q) = f(t), f_int = dV/dq, for S series at once with the
-average-vector-field (AVF) midpoint rule, the energy-conserving member of the
-implicit midpoint family (Gonzalez 2000, "Exact energy and momentum conserving
-algorithms for general models in nonlinear elasticity", CMAME 190; Simo & Tarnow 1992):
+generalized-alpha method of Chung & Hulbert (1993, "A time integration algorithm for
+structural dynamics with improved numerical dissipation", J. Appl. Mech. 60), in the form
+of Arnold & Bruls (2007, "Convergence of the generalized-alpha scheme for constrained
+mechanical systems", Multibody Syst. Dyn. 18): the equation of motion holds exactly at
+every step, for the true acceleration qdd, and an acceleration-like variable a drives
+Newmark's updates,
 
-    q1 - q0 = h (v0 + v1) / 2,
-    M (v1 - v0) / h + C (v0 + v1) / 2 + int_0^1 f_int(q0 + s (q1 - q0)) ds = (f(t0) + f(t1)) / 2.
+    M qdd1 + C v1 + f_int(q1) = f(t1),
+    (1 - am) a1 + am a0 = (1 - af) qdd1 + af qdd0,
+    q1 = q0 + h v0 + h^2 ((1/2 - beta) a0 + beta a1),
+    v1 = v0 + h ((1 - gamma) a0 + gamma a1),
 
-For a linear structure it is Newmark's average-acceleration (trapezoidal) rule. The
-force integral is a 2-point Gauss-Legendre rule on [0, 1], exact when f_int is a cubic
-polynomial along the step (von Karman beams and Duffing chains: V is quartic). Then the
-discrete energy balance is exact, E1 - E0 = h vbar . (fbar - C vbar), vbar = (v0 + v1) / 2:
-without damping and forcing the energy is conserved to the Newton tolerance, at any step
-size, which keeps the stiff high modes of a fine mesh bounded. (Measured: Newmark's
-average-acceleration rule, which evaluates f_int at the step's end, is unstable on the
-undamped von Karman beam: energy grows, then Newton fails.) Second order in h.
+with a = qdd at t = 0 and, from the spectral radius at infinity rho_inf in [0, 1],
+am = (2 rho_inf - 1) / (rho_inf + 1), af = rho_inf / (rho_inf + 1),
+gamma = 1/2 - am + af, beta = (1 - am + af)^2 / 4. For a linear structure this is Chung
+& Hulbert's method: unconditionally stable, second order, the high modes (omega h -> inf)
+damped by the factor rho_inf per step, the low ones barely (the least dissipation of
+the family for a given rho_inf). rho_inf = 1 is Newmark's average-acceleration rule.
+
+Why not an energy-conserving rule: the average-vector-field midpoint rule used before is
+A-stable but not L-stable; the beam's axial modes (quasi-static, far above 1 / h) rang
+with an amplification near -1 every step, and the sampled axial accelerations were ~37x
+the transverse ones (rms) on ``beam-17 --recipe modal`` where a converged run gives 0.006x.
+Here that ringing decays by rho_inf per step. The default rho_inf = 0.5
+(:data:`DEFAULT_RHO_INF`): the high modes lose half their amplitude per step (1/4 per sample
+at the recipes' 2 steps per sample), while the numerical damping ratio stays 5e-6 at
+omega h = 0.063 (a beam's mode 1 at those steps) and 3e-3 at omega h = 0.56 (its mode 4),
+against 2-5 % of Rayleigh damping there. Measured on beam-17 modal against a 64-step
+run, rho_inf 0.5 / 0.6 / 0.8 / 0.9 leave rms errors of the rotations' sampled
+accelerations of 24 / 41 / 91 / 139 % (undamped high bending modes), and of the
+displacements w of 18 / 16 / 15 / 14 % (the upper modes' phase error at 2 steps per sample).
 
 Each step is solved for q1 by Newton's method with the exact tangent
-2 M / h^2 + C / h + sum_g w_g s_g K(q_g). The S systems form one block-diagonal banded
-matrix (bandwidth of the union of the M, C and K patterns: 5 for the beam's node-major
-DOFs), factored by LAPACK's banded Cholesky (``scipy.linalg.solveh_banded``; banded LU
-if a matrix is not positive definite).
+c_m M + c_c C + K(q1), c_m = (1 - am) / ((1 - af) beta h^2), c_c = gamma / (beta h), and a
+backtracking line search on the 2-norm of each unconverged series' residual (halving the
+step until it decreases, at most :data:`_REDUCTIONS` times; without it Newton fails from
+8 thicknesses on beam-17 at the recipes' step). The S systems form one block-diagonal
+banded matrix (bandwidth of the union of the M, C and K patterns: 5 for the beam's
+node-major DOFs), factored by LAPACK's banded Cholesky (``scipy.linalg.solveh_banded``;
+banded LU if a matrix is not positive definite).
 
 Convergence: the iterate at which the residual was last evaluated is accepted when the
 Newton correction from it satisfies max_i |dq_i| <= atol + rtol max_i |q_i| in every series.
@@ -41,6 +60,11 @@ from tqdm.auto import tqdm
 from .errors import SimulationError
 from .mechanics import MechanicalSystem
 from .structural import ConstantMassForm
+
+#: Spectral radius at infinity used when none is given.
+DEFAULT_RHO_INF = 0.5
+#: Most halvings of a Newton step in the line search.
+_REDUCTIONS = 6
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -63,9 +87,27 @@ class ImplicitSolution:
     newton_iterations: int
 
 
-#: Gauss-Legendre points and weights on [0, 1] of the averaged internal force (exact for cubics).
-_AVF_S = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
-_AVF_W = np.array([0.5, 0.5])
+@dataclasses.dataclass(frozen=True)
+class GeneralizedAlpha:
+    """The parameters of the generalized-alpha method for a spectral radius at infinity.
+
+    Attributes
+    ----------
+    am, af, gamma, beta : float
+    """
+
+    am: float
+    af: float
+    gamma: float
+    beta: float
+
+    @classmethod
+    def from_rho_inf(cls, rho_inf: float) -> "GeneralizedAlpha":
+        """Chung & Hulbert's second-order, least-dissipative member for ``rho_inf`` in [0, 1]."""
+        if not 0.0 <= rho_inf <= 1.0:
+            raise ValueError(f"rho_inf must be in [0, 1], got {rho_inf}")
+        am, af = (2 * rho_inf - 1) / (rho_inf + 1), rho_inf / (rho_inf + 1)
+        return cls(am=am, af=af, gamma=0.5 - am + af, beta=0.25 * (1 - am + af) ** 2)
 
 
 class _Banded:
@@ -109,13 +151,14 @@ def integrate_implicit(
     qdot0: np.ndarray,
     *,
     substeps: int = 1,
+    rho_inf: float = DEFAULT_RHO_INF,
     rtol: float = 1e-10,
     atol: float = 0.0,
     max_iterations: int = 25,
     progress: bool = False,
-    desc: str = "AVF",
+    desc: str = "generalized-alpha",
 ) -> ImplicitSolution:
-    """Integrate M q'' + C q' + f_int(q) = force(t) for S series (energy-conserving AVF rule).
+    """Integrate M q'' + C q' + f_int(q) = force(t) for S series (generalized-alpha).
 
     Parameters
     ----------
@@ -129,6 +172,9 @@ def integrate_implicit(
         Initial state of every series.
     substeps : int
         Integration steps per output interval (step h = (t[1] - t[0]) / substeps).
+    rho_inf : float
+        Spectral radius at infinity in [0, 1]: the factor by which the modes far above
+        1 / h decay per step (0: at once; 1: never, Newmark's average acceleration).
     rtol, atol : float
         Newton tolerance on the correction (in the units of q), see the module docstring.
     max_iterations : int
@@ -149,6 +195,7 @@ def integrate_implicit(
         For inconsistent arguments.
     """
     form = system if isinstance(system, ConstantMassForm) else ConstantMassForm.from_system(system)
+    method = GeneralizedAlpha.from_rho_inf(rho_inf)
     t = np.asarray(t, float)
     q, v = np.array(q0, float), np.array(qdot0, float)
     n = form.n
@@ -160,10 +207,11 @@ def integrate_implicit(
         raise ValueError(f"substeps must be a positive integer, got {substeps}")
     S = q.shape[0]
     h = (t[1] - t[0]) / substeps
+    am, af, gamma, beta = method.am, method.af, method.gamma, method.beta
     M, C = form.M, form.C
-    tangent = form.batch_tangent(len(_AVF_S) * S)
+    tangent = form.batch_tangent(S)
     banded = _Banded(form, S)
-    base = banded.band(2.0 * M / h**2 + C / h)
+    base = banded.band((1 - am) / ((1 - af) * beta * h**2) * M + gamma / (beta * h) * C)
     mass_band = banded.band(M)[: banded.bw + 1, :n]  # upper band of one block
 
     def accelerate(f_ext, v_, f_int):
@@ -177,38 +225,58 @@ def integrate_implicit(
             raise ValueError(f"force(t) must return an (S, n) = ({S}, {n}) array, got {f_ext.shape}")
         return f_ext
 
-    f0 = checked_force(t[0])
-    f_int = tangent(np.concatenate([q] * len(_AVF_S)))[0][:S]
-    a = accelerate(f0, v, f_int)
+    def check_finite(q1, step, time, it):
+        finite = np.isfinite(step) & np.isfinite(q1).all(axis=1)
+        if not finite.all():
+            raise SimulationError(
+                f"{form.system.name}: non-finite state at t = {time:.6g} in series "
+                f"{int(np.flatnonzero(~finite)[0])} (Newton iteration {it + 1}); reduce the "
+                "step (substeps), the load or the initial amplitude")
+
+    qdd = accelerate(checked_force(t[0]), v, tangent(q)[0])
+    a = qdd.copy()
     out = {k: np.empty((t.size, S, n)) for k in ("q", "qdot", "qddot")}
-    out["q"][0], out["qdot"][0], out["qddot"][0] = q, v, a
+    out["q"][0], out["qdot"][0], out["qddot"][0] = q, v, qdd
     iterations = 0
     for k in tqdm(range(t.size - 1), desc=desc, unit="sample", disable=not progress):
         for j in range(substeps):
             time = t[k + 1] if j == substeps - 1 else t[k] + (j + 1) * h
             f1 = checked_force(time)
-            known = 0.5 * (f0 + f1) + (2.0 / h) * (v @ M.T)  # (S, n)
-            q1 = q + h * v
+            q_known = q + h * v + (0.5 - beta) * h**2 * a  # q1 = q_known + beta h^2 a1
+            v_known = v + (1 - gamma) * h * a  # v1 = v_known + gamma h a1
+            qdd_known = (am * a - af * qdd) / (1 - af)  # qdd1 = qdd_known + c a1
+
+            def residual(q1):
+                """(R (S, n), |R| (S,), f_int (S, n), K nonzeros, a1, v1) at q1."""
+                a1 = (q1 - q_known) / (beta * h**2)
+                v1 = v_known + gamma * h * a1
+                f_int, k_values = tangent(q1)
+                qdd1 = qdd_known + (1 - am) / (1 - af) * a1
+                r = qdd1 @ M.T + v1 @ C.T + f_int - f1
+                return r, np.linalg.norm(r, axis=1), f_int, k_values, a1, v1
+
+            q1 = q + h * v + 0.5 * h**2 * a
+            r, norm, f_int, k_values, a1, v1 = residual(q1)
+            iterations += 1
             for it in range(max_iterations):
-                dq_step = q1 - q
-                points = np.concatenate([q + s_g * dq_step for s_g in _AVF_S])  # (2S, n)
-                f_pts, k_pts = tangent(points)
-                f_avg = sum(w_g * f_pts[g * S:(g + 1) * S] for g, w_g in enumerate(_AVF_W))
-                k_avg = sum(w_g * s_g * k_pts[g * S:(g + 1) * S]
-                            for g, (w_g, s_g) in enumerate(zip(_AVF_W, _AVF_S)))
-                residual = dq_step @ (2.0 / h**2 * M + C / h).T + f_avg - known
-                dq = -banded.solve(base, k_avg, residual)
-                iterations += 1
+                dq = -banded.solve(base, k_values, r)
                 step = np.abs(dq).max(axis=1)
-                finite = np.isfinite(step) & np.isfinite(q1).all(axis=1)
-                if not finite.all():
-                    raise SimulationError(
-                        f"{form.system.name}: non-finite state at t = {time:.6g} in series "
-                        f"{int(np.flatnonzero(~finite)[0])} (Newton iteration {it + 1}); reduce the "
-                        "step (substeps), the load or the initial amplitude")
-                if (step <= atol + rtol * np.abs(q1).max(axis=1)).all():
+                check_finite(q1, step, time, it)
+                done = step <= atol + rtol * np.abs(q1).max(axis=1)
+                if done.all():
                     break
-                q1 = q1 + dq
+                # backtracking on the 2-norm of each unconverged series' residual: halve the
+                # step until it decreases
+                lam = np.ones(S)
+                for reduction in range(_REDUCTIONS + 1):
+                    trial = residual(q1 + lam[:, None] * dq)
+                    iterations += 1
+                    worse = ~done & ~(trial[1] < norm)  # or non-finite
+                    if not worse.any() or reduction == _REDUCTIONS:
+                        break
+                    lam[worse] *= 0.5
+                q1 = q1 + lam[:, None] * dq
+                r, norm, f_int, k_values, a1, v1 = trial
             else:
                 worst = int(np.argmax(step / (atol + rtol * np.abs(q1).max(axis=1) + 1e-300)))
                 raise SimulationError(
@@ -216,10 +284,8 @@ def integrate_implicit(
                     f"at t = {time:.6g} (series {worst}: last correction {step[worst]:.3g} against "
                     f"atol {atol:g} + rtol {rtol:g} x max|q|); reduce the step (substeps), the load "
                     "or the initial amplitude")
-            v1 = 2.0 * (q1 - q) / h - v
-            q, v, f0 = q1, v1, f1
-        f_int = tangent(np.concatenate([q] * len(_AVF_S)))[0][:S]
-        out["q"][k + 1], out["qdot"][k + 1] = q, v
-        out["qddot"][k + 1] = accelerate(f0, v, f_int)
+            qdd = accelerate(f1, v1, f_int)
+            q, v, a = q1, v1, a1
+        out["q"][k + 1], out["qdot"][k + 1], out["qddot"][k + 1] = q, v, qdd
     arrays = {key: value.transpose(1, 0, 2) for key, value in out.items()}
     return ImplicitSolution(t=t, **arrays, newton_iterations=iterations)

@@ -1,13 +1,21 @@
-"""The implicit AVF integrator: accuracy against DOP853, energy, equations of motion, failures."""
+"""The generalized-alpha integrator: accuracy against DOP853, its spectral analysis, energy,
+ringing-free samples on a stiff beam, large amplitudes, failures."""
+import dataclasses
+
+import casadi as ca
 import numpy as np
 import pytest
+import scipy.linalg
 from scipy.integrate import solve_ivp
 
 from llnn_sym import get_system
 from llnn_sym.errors import SimulationError
-from llnn_sym.implicit import integrate_implicit
+from llnn_sym.implicit import DEFAULT_RHO_INF, GeneralizedAlpha, integrate_implicit
+from llnn_sym.mechanics import ConstantDamping, MechanicalSystem
 from llnn_sym.structural import ConstantMassForm
 from llnn_sym.systems import Beam
+from llnn_sym.systems.beam import beam_of
+from training.datasets import generate
 
 
 def _energy(system, q, qdot):
@@ -43,45 +51,164 @@ def test_second_order_against_a_tight_explicit_reference():
     assert np.allclose(sol.qddot, ode_acc, rtol=0, atol=1e-12)  # qddot is the EOM's
 
 
-def _beam_release(beam: Beam, S: int, peak: float):
-    omega, phi = beam.modes(3)
-    shape = np.random.default_rng(1).standard_normal((S, 3)) @ phi.T
+def _amplification(method: GeneralizedAlpha, omega_h: float, xi: float) -> np.ndarray:
+    """(3, 3) map of (x, h x', h^2 a) over one step of x'' + 2 xi w x' + w^2 x = 0.
+
+    The step's equations written out for one mode, the true acceleration eliminated by
+    the equation of motion: q1 - beta a1 = ..., v1 - gamma a1 = ..., (1 - am) a1 +
+    am a0 = (1 - af) qdd1 + af qdd0 (Arnold & Bruls 2007), all in units of h.
+    """
+    am, af, g, b = method.am, method.af, method.gamma, method.beta
+    w2, c = omega_h**2, 2 * xi * omega_h
+    new = np.array([[1.0, 0.0, -b], [0.0, 1.0, -g], [(1 - af) * w2, (1 - af) * c, 1 - am]])
+    old = np.array([[1.0, 1.0, 0.5 - b], [0.0, 1.0, 1 - g], [-af * w2, -af * c, -am]])
+    return np.linalg.solve(new, old)
+
+
+@pytest.mark.parametrize("rho_inf", [0.0, 0.5, 1.0])
+def test_spectral_radius_at_infinity_and_second_order_phase(rho_inf):
+    method = GeneralizedAlpha.from_rho_inf(rho_inf)
+    assert np.abs(np.linalg.eigvals(_amplification(method, 1e8, 0.0))).max() == pytest.approx(
+        rho_inf, abs=1e-5)
+    errors = []
+    for omega_h in (0.02, 0.04):  # principal root exp(i w h) to O((w h)^3): second order
+        lam = np.linalg.eigvals(_amplification(method, omega_h, 0.0))
+        errors.append(abs(lam[np.argmax(lam.imag)] - np.exp(1j * omega_h)))
+    assert 7.0 < errors[1] / errors[0] < 9.0
+
+
+def _linear_chain(xi_stiff: float) -> tuple[MechanicalSystem, np.ndarray, np.ndarray]:
+    """A 2-DOF linear system with Rayleigh damping C = b K; returns it, M and K."""
+    M, K = np.diag([1.0, 2.0]), np.array([[30.0, -10.0], [-10.0, 10.0]])
+    C = xi_stiff * K
+    system = MechanicalSystem(name="linear-2", m=2, potential=lambda q: 0.5 * ca.bilin(K, q, q),
+                              mass=lambda q: ca.DM(M), damping=ConstantDamping(C))
+    return system, M, K
+
+
+@pytest.mark.parametrize("rho_inf,b", [(0.0, 0.0), (DEFAULT_RHO_INF, 0.0), (DEFAULT_RHO_INF, 0.01),
+                                       (1.0, 0.0)])
+def test_linear_response_is_the_methods_amplification(rho_inf, b):
+    """Mode by mode, the integrated states are powers of the method's amplification matrix:
+    the numerical dissipation (and the energy decay it implies) is exactly the method's."""
+    system, M, K = _linear_chain(b)
+    lam, phi = scipy.linalg.eigh(K, M)
+    omega = np.sqrt(lam)
+    h = 2.0 / omega[-1]  # omega h = 0.6 and 2 (a low and a stiff mode)
+    t = np.arange(40) * h
+    q0, v0 = np.array([[0.3, -0.2]]), np.array([[0.5, 1.0]])
+    sol = integrate_implicit(system, lambda tt: np.zeros((1, 2)), t, q0, v0, rho_inf=rho_inf)
+    method = GeneralizedAlpha.from_rho_inf(rho_inf)
+    eta, deta = phi.T @ M @ q0[0], phi.T @ M @ v0[0]  # modal coordinates
+    expected = np.zeros((t.size, 2))
+    for i, w in enumerate(omega):
+        xi = 0.5 * b * w
+        x = np.array([eta[i], h * deta[i], h**2 * (-w**2 * eta[i] - 2 * xi * w * deta[i])])
+        A = _amplification(method, w * h, xi)
+        for k in range(t.size):
+            expected[k, i] = x[0]
+            x = A @ x
+    assert np.allclose(sol.q[0], expected @ phi.T, rtol=0, atol=1e-9)
+    energy = 0.5 * (np.einsum("ni,ij,nj->n", sol.qdot[0], M, sol.qdot[0])
+                    + np.einsum("ni,ij,nj->n", sol.q[0], K, sol.q[0]))
+    if rho_inf == 1.0:  # Newmark's average acceleration: a linear structure's energy is kept
+        assert np.abs(energy / energy[0] - 1).max() < 1e-10
+    else:
+        assert energy[-1] < (0.9 if rho_inf == 0.0 else 0.99) * energy[0]
+
+
+def _beam_release(beam: Beam, S: int, peak: float, modes: int = 3):
+    omega, phi = beam.modes(modes)
+    shape = np.random.default_rng(1).standard_normal((S, modes)) @ phi.T
     shape *= peak / np.abs(shape[:, beam.dofs("w")]).max(axis=1, keepdims=True)
     q0, qdot0 = beam.condense_axial(shape, np.zeros_like(shape))
     return q0, qdot0, 2 * np.pi / omega[0]
 
 
-def test_energy_is_conserved_without_damping():
-    """Free vibration at a peak of one thickness: E constant to the Newton tolerance."""
+def test_low_mode_energy_drift_is_small_without_damping():
+    """Undamped free vibration in mode 1 on the recipes' step (T1 / 100), 10 periods: at a
+    small amplitude E decays as the spectral analysis predicts (|lambda|^(2 steps), 6e-4
+    at rho_inf 0.5); at a peak of one thickness (harmonics in the higher, damped modes) the
+    drift stays below 1.5 % (measured 0.8 %)."""
     beam = Beam(elements=8, damping_ratios=(0.0, 0.0))
-    q0, qdot0, T1 = _beam_release(beam, 2, beam.thickness)
-    t = np.arange(0, 2 * T1, T1 / 40)
-    sol = integrate_implicit(beam.system, lambda tt: np.zeros((2, beam.n)), t, q0, qdot0,
-                             substeps=2)
-    E = _energy(beam.system, sol.q, sol.qdot)
-    assert np.abs(E / E[:, :1] - 1).max() < 1e-8
-    assert np.abs(sol.q[..., beam.dofs("w")]).max() > 0.5 * beam.thickness  # it did move
+    omega, _ = beam.modes(1)
+    drift = []
+    for peak in (0.01, 1.0):
+        q0, qdot0, T1 = _beam_release(beam, 1, peak * beam.thickness, modes=1)
+        t = np.arange(501) * T1 / 50
+        sol = integrate_implicit(beam.system, lambda tt: np.zeros((1, beam.n)), t, q0, qdot0,
+                                 substeps=2)
+        E = _energy(beam.system, sol.q, sol.qdot)[0]
+        drift.append(1 - E[-1] / E[0])
+        assert np.abs(sol.q[..., beam.dofs("w")]).max() > 0.9 * peak * beam.thickness
+    lam = np.linalg.eigvals(_amplification(GeneralizedAlpha.from_rho_inf(DEFAULT_RHO_INF),
+                                           omega[0] * T1 / 100, 0.0))
+    predicted = 1 - np.abs(lam).max() ** (2 * 1000)
+    assert drift[0] == pytest.approx(predicted, rel=0.05)
+    assert 0 < drift[1] < 0.015
 
 
 def test_energy_balance_with_damping_and_forcing():
-    """E_k+1 - E_k = h vbar . (fbar - C vbar) per step (substeps = 1), to round-off."""
+    """E_k+1 - E_k against the work of the force and the damping (trapezoidal in time),
+    at rho_inf = 1 (exact for a linear structure) on a beam in its nonlinear regime: the
+    balance holds to the step's truncation error and converges at second order."""
     beam = Beam(elements=8)
     q0, qdot0, T1 = _beam_release(beam, 2, 0.5 * beam.thickness)
     load = beam.point_load(0.3)
     F = 0.5 * beam.thickness * 384 * beam.EI / beam.length**3
+    form = ConstantMassForm.from_system(beam.system)
 
     def force(tt):
         return np.outer([1.0, -0.5], load) * F * np.sin(40.0 * tt)
 
-    t = np.arange(0, T1, T1 / 60)
-    sol = integrate_implicit(beam.system, force, t, q0, qdot0)
+    gaps = []
+    for steps in (120, 240):
+        t = np.arange(0, T1, T1 / steps)
+        sol = integrate_implicit(beam.system, force, t, q0, qdot0, rho_inf=1.0)
+        E = _energy(beam.system, sol.q, sol.qdot)
+        f = np.stack([force(tk) for tk in t], 1)
+        power = np.einsum("snk,snk->sn", sol.qdot, f - sol.qdot @ form.C.toarray().T)
+        work = 0.5 * (t[1] - t[0]) * (power[:, 1:] + power[:, :-1])
+        gaps.append(np.abs(np.cumsum(work - np.diff(E, axis=1), axis=1)).max()
+                    / np.abs(np.cumsum(work, axis=1)).max())
+    assert gaps[1] < 3e-3 and 3.5 < gaps[0] / gaps[1] < 5.0  # measured 9.6e-3, 2.3e-3
+
+
+def test_beam_samples_are_free_of_axial_ringing():
+    """beam-8 modal recipe at 2 steps per sample: the rms axial-to-transverse acceleration
+    ratio within 2x of a 16-steps-per-sample run (measured 1.4x; the AVF midpoint rule used
+    before: 12.1 against 0.007, its axial modes ringing with amplification -1 every step)."""
+    from training import datasets
+
+    runs = {}
+    rec = datasets.RECIPES["beam-N"]["modal"]
+    for substeps in (2, 16):
+        datasets.RECIPES["beam-N"]["modal"] = dataclasses.replace(rec, substeps=substeps)
+        try:
+            runs[substeps] = generate("beam-8", recipe="modal", series=2, seed=0,
+                                      duration=0.4, progress=False)
+        finally:
+            datasets.RECIPES["beam-N"]["modal"] = rec
+    beam = beam_of(get_system("beam-8"))
+    ratio = {k: np.sqrt((ds.qddot[..., beam.dofs("u")] ** 2).mean()
+                        / (ds.qddot[..., beam.dofs("w")] ** 2).mean()) for k, ds in runs.items()}
+    assert 0.5 < ratio[2] / ratio[16] < 2.0
+    assert ratio[16] < 0.05
+
+
+def test_large_amplitude_free_vibration_converges():
+    """Released from 8 thicknesses (modes 1-3; Newton without the line search fails here at
+    the recipes' step, t = 0.08 T1): integrates, the samples satisfy the equation of motion."""
+    beam = Beam(elements=17)
+    q0, qdot0, T1 = _beam_release(beam, 4, 8 * beam.thickness)
+    t = np.arange(0, 0.2 * T1, T1 / 50)
+    sol = integrate_implicit(beam.system, lambda tt: np.zeros((4, beam.n)), t, q0, qdot0,
+                             substeps=2)
     form = ConstantMassForm.from_system(beam.system)
-    E = _energy(beam.system, sol.q, sol.qdot)
-    f = np.stack([force(tk) for tk in t], 1)
-    vbar, fbar = 0.5 * (sol.qdot[:, 1:] + sol.qdot[:, :-1]), 0.5 * (f[:, 1:] + f[:, :-1])
-    work = (t[1] - t[0]) * np.einsum("snk,snk->sn", vbar, fbar - vbar @ form.C.toarray().T)
-    assert np.allclose(np.diff(E, axis=1), work, rtol=0, atol=1e-9 * np.abs(E).max())
-    assert (np.abs(work) > 1e-6 * np.abs(E).max()).any()
+    f_int = np.stack([form.system.tangent_function(q)[0].full().ravel()
+                      for q in sol.q.reshape(-1, beam.n)])
+    residual = sol.qddot.reshape(-1, beam.n) @ form.M.T + sol.qdot.reshape(-1, beam.n) @ form.C.T + f_int
+    assert np.abs(residual).max() < 1e-8 * np.abs(f_int).max()
 
 
 def test_failures_are_clear_errors():
@@ -92,6 +219,9 @@ def test_failures_are_clear_errors():
                            np.zeros((1, 5)), max_iterations=2)
     with pytest.raises(ValueError, match=r"\(S, 5\)"):
         integrate_implicit(system, lambda tt: np.zeros((1, 5)), t, np.zeros(5), np.zeros(5))
+    with pytest.raises(ValueError, match=r"rho_inf must be in \[0, 1\]"):
+        integrate_implicit(system, lambda tt: np.zeros((1, 5)), t, np.zeros((1, 5)),
+                           np.zeros((1, 5)), rho_inf=1.5)
     with pytest.raises(ValueError, match="ConstantDamping"):
         ConstantMassForm.from_system(get_system("five-dof").__class__(
             name="x", m=1, potential=lambda q: q**2, mass=lambda q: 1.0 + 0 * q,

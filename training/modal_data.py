@@ -29,7 +29,7 @@ import dataclasses
 import numpy as np
 import scipy.sparse.linalg
 
-from llnn_sym.implicit import integrate_implicit
+from llnn_sym.implicit import DEFAULT_RHO_INF, integrate_implicit
 from llnn_sym.mechanics import MechanicalSystem
 from llnn_sym.structural import ConstantMassForm
 from llnn_sym.systems.beam import Beam, beam_of
@@ -144,5 +144,5 @@ def generate_modal(system: MechanicalSystem, rec: ModalRecipe, S: int, seed: int
     return dict(t=t, q=sol.q, qdot=sol.qdot, qddot=sol.qddot, f=f, dt=float(dt),
                 duration=float(t[-1]), details=details,
                 initial_state="modal" if rec.initial_level[1] > 0 else "rest",
-                integrator=f"energy-conserving AVF midpoint (llnn_sym.implicit), {rec.substeps} "
-                           "steps per sample, Newton rtol 1e-10")
+                integrator=f"generalized-alpha, rho_inf {DEFAULT_RHO_INF} (llnn_sym.implicit), "
+                           f"{rec.substeps} steps per sample, Newton rtol 1e-10")
