@@ -25,19 +25,19 @@ A-stable but not L-stable; the beam's axial modes (quasi-static, far above 1 / h
 with an amplification near -1 every step, and the sampled axial accelerations were ~37x
 the transverse ones (rms) on ``beam-17 --recipe modal`` where a converged run gives 0.006x.
 Here that ringing decays by rho_inf per step. The default rho_inf = 0.5
-(:data:`DEFAULT_RHO_INF`): the high modes lose half their amplitude per step (1/4 per sample
-at the recipes' 2 steps per sample), while the numerical damping ratio stays 5e-6 at
-omega h = 0.063 (a beam's mode 1 at those steps) and 3e-3 at omega h = 0.56 (its mode 4),
-against 2-5 % of Rayleigh damping there. Measured on beam-17 modal against a 64-step
-run, rho_inf 0.5 / 0.6 / 0.8 / 0.9 leave rms errors of the rotations' sampled
-accelerations of 24 / 41 / 91 / 139 % (undamped high bending modes), and of the
-displacements w of 18 / 16 / 15 / 14 % (the upper modes' phase error at 2 steps per sample).
+(:data:`DEFAULT_RHO_INF`): the high modes lose half their amplitude per step, while the
+numerical damping ratio (spectral analysis) is 5e-6 at omega h = 0.063, 7e-4 at 0.35 and
+3e-3 at 0.56 (a beam's modes 1, 3 and 4 at T1 / 100), against 2-5 % of Rayleigh damping
+there. Measured on beam-17 modal at T1 / 100 against T1 / 3200, rho_inf 0.5 / 0.6 / 0.8 /
+0.9 leave rms errors of the rotations' sampled accelerations of 24 / 41 / 91 / 139 %
+(the undamped high bending modes), and of the displacements w of 18 / 16 / 15 / 14 %
+(the upper modes' phase error; 5.7 % at T1 / 200, 1.7 % at T1 / 400 for rho_inf 0.5).
 
 Each step is solved for q1 by Newton's method with the exact tangent
 c_m M + c_c C + K(q1), c_m = (1 - am) / ((1 - af) beta h^2), c_c = gamma / (beta h), and a
 backtracking line search on the 2-norm of each unconverged series' residual (halving the
 step until it decreases, at most :data:`_REDUCTIONS` times; without it Newton fails from
-8 thicknesses on beam-17 at the recipes' step). The S systems form one block-diagonal
+8 thicknesses on beam-17 at steps of T1 / 100). The S systems form one block-diagonal
 banded matrix (bandwidth of the union of the M, C and K patterns: 5 for the beam's
 node-major DOFs), factored by LAPACK's banded Cholesky (``scipy.linalg.solveh_banded``;
 banded LU if a matrix is not positive definite).
@@ -244,7 +244,7 @@ def integrate_implicit(
             f1 = checked_force(time)
             q_known = q + h * v + (0.5 - beta) * h**2 * a  # q1 = q_known + beta h^2 a1
             v_known = v + (1 - gamma) * h * a  # v1 = v_known + gamma h a1
-            qdd_known = (am * a - af * qdd) / (1 - af)  # qdd1 = qdd_known + c a1
+            qdd_known = (am * a - af * qdd) / (1 - af)  # + (1 - am) / (1 - af) a1
 
             def residual(q1):
                 """(R (S, n), |R| (S,), f_int (S, n), K nonzeros, a1, v1) at q1."""

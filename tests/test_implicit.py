@@ -126,7 +126,7 @@ def _beam_release(beam: Beam, S: int, peak: float, modes: int = 3):
 
 
 def test_low_mode_energy_drift_is_small_without_damping():
-    """Undamped free vibration in mode 1 on the recipes' step (T1 / 100), 10 periods: at a
+    """Undamped free vibration in mode 1 at steps of T1 / 100, 10 periods: at a
     small amplitude E decays as the spectral analysis predicts (|lambda|^(2 steps), 6e-4
     at rho_inf 0.5); at a peak of one thickness (harmonics in the higher, damped modes) the
     drift stays below 1.5 % (measured 0.8 %)."""
@@ -198,7 +198,7 @@ def test_beam_samples_are_free_of_axial_ringing():
 
 def test_large_amplitude_free_vibration_converges():
     """Released from 8 thicknesses (modes 1-3; Newton without the line search fails here at
-    the recipes' step, t = 0.08 T1): integrates, the samples satisfy the equation of motion."""
+    steps of T1 / 100, at t = 0.08 T1): integrates, the samples satisfy the equation of motion."""
     beam = Beam(elements=17)
     q0, qdot0, T1 = _beam_release(beam, 4, 8 * beam.thickness)
     t = np.arange(0, 0.2 * T1, T1 / 50)

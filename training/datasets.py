@@ -96,13 +96,13 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
                                  "displacements in their span"),
     },
     "beam-N": {
-        "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 2,
+        "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 4,
                              "ours: loads on the first 4 bending modes and initial "
                              "displacements in their span, up to 2 thicknesses"),
         "points": ModalRecipe(16, 4, "points", (0.2, 1.5), (0.0, 0.0), (0.2, 1.2), 8, 8.0, 50,
-                              2, "ours: point loads at x/L = 0.2, 0.5, 0.7 from rest",
+                              4, "ours: point loads at x/L = 0.2, 0.5, 0.7 from rest",
                               points=(0.2, 0.5, 0.7)),
-        "free": ModalRecipe(16, 4, "none", (0.0, 0.0), (0.5, 3.0), (0.0, 0.0), 1, 8.0, 50, 2,
+        "free": ModalRecipe(16, 4, "none", (0.0, 0.0), (0.5, 3.0), (0.0, 0.0), 1, 8.0, 50, 4,
                             "ours: free motion from displacements in the span of the first "
                             "4 bending modes, 0.5 to 3 thicknesses"),
     },
