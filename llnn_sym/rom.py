@@ -7,8 +7,9 @@ physical units:
 
     encoder  z = E((q - q_shift) / q_scale)          decoder  q = q_shift + q_scale D(z)
     V(z)     = energy_scale P(z)
-    structured T: M(z) = energy_scale (L(z) L(z)^T + eps I) in closed form
-    mlp T:        T(z, zdot) = energy_scale K([z; zdot]),  M = d2T/dzdot2
+    structured T: M(z) = kinetic_scale (L(z) L(z)^T + eps I) in closed form
+    mlp T:        T(z, zdot) = kinetic_scale K([z; zdot]),  M = d2T/dzdot2
+                  (kinetic_scale: energy_scale in runs that do not save it)
     damping       C = alpha M + beta K                       (RayleighDamping, paper eq. 13)
                   or, with model.damping = "reference", that matrix at z0 = encode(0),
                   a constant                                 (ConstantDamping)
@@ -132,6 +133,8 @@ def rom_from_arrays(
     if not np.all(scale != 0):
         raise ModelFolderError("weights: array normalization.q_scale has a zero entry")
     energy_scale = _scalar(arrays, "normalization.energy_scale")
+    kinetic_scale = (_scalar(arrays, "normalization.kinetic_scale")
+                     if "normalization.kinetic_scale" in arrays else energy_scale)  # older runs
     alpha, beta = _scalar(arrays, "damping.alpha"), _scalar(arrays, "damping.beta")
     enc, dec, pot, kin = (nets[k] for k in ("encoder", "decoder", "potential", "kinetic"))
 
@@ -152,12 +155,12 @@ def rom_from_arrays(
 
         def mass(z):
             L = _cholesky_factor(kin(z), m)
-            return energy_scale * (ca.mtimes(L, L.T) + eye)
+            return kinetic_scale * (ca.mtimes(L, L.T) + eye)
 
     else:
 
         def kinetic_energy(z, zdot):
-            return energy_scale * kin(ca.vertcat(z, zdot))
+            return kinetic_scale * kin(ca.vertcat(z, zdot))
 
     system = MechanicalSystem(
         name=name,

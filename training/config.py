@@ -22,6 +22,7 @@ DTYPES = ("float32", "float64")
 SCHEDULERS = ("plateau", "cosine")
 SCALES = ("per-dof", "global")
 PROJECTIONS = ("paper", "consistent")
+POD_INNERS = ("euclidean", "mass")
 SELECTIONS = ("active", "global")
 INITS = ("default", "fit")
 
@@ -114,6 +115,11 @@ class TrainConfig:
         encode = S^-1 Phi^T, with S the rms of each POD coordinate (so z is O(1)).
         Encoder and decoder are then one coordinate map by construction
         (E(D(z)) = z, J_enc J_dec = I) and are not trained.
+    pod_inner : {"euclidean", "mass"}
+        The inner product of the POD: ``mass`` weights it with the constant mass matrix of
+        ``data.system`` (the standard for FE structures, whose consistent mass is not a
+        multiple of I: the basis is mass-orthonormal and the latent mass of the projected
+        data is exactly Phi^T M Phi = I; see :func:`training.trainer.fix_pod_autoencoder`).
     projection : {"paper", "consistent"}
         What the force term fits. ``paper``: f_q = J_enc^T f_z against the measured f
         (eq. 14), while Algorithm 2 drives the latent ODE with J_dec^T f: two models
@@ -158,6 +164,7 @@ class TrainConfig:
     normalize: bool = True
     scale: str = "per-dof"
     pod: bool = False
+    pod_inner: str = "euclidean"
     projection: str = "paper"
     selection: str = "active"
     init: str = "default"
@@ -180,7 +187,7 @@ class TrainConfig:
         if self.dtype not in DTYPES:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
         for key, allowed in (("scheduler", SCHEDULERS), ("scale", SCALES),
-                             ("projection", PROJECTIONS), ("selection", SELECTIONS),
+                             ("projection", PROJECTIONS), ("pod_inner", POD_INNERS), ("selection", SELECTIONS),
                              ("init", INITS)):
             if getattr(self, key) not in allowed:
                 raise ConfigError(

@@ -180,10 +180,10 @@ def reference_damping(model: LLNN):
 def _structured_kinetic_terms(model: LLNN, act, z, zdot, zddot):
     """H_T zddot + (d2T/dzdot dz) zdot, H_T zdot and dT/dz for T = 1/2 zdot^T W(z) zdot.
 
-    W = es (L L^T + eps I) in closed form; dL/dt = dL[zdot] from one jvp of the
+    W = ks (L L^T + eps I) in closed form (ks = kinetic_scale); dL/dt = dL[zdot] from one jvp of the
     Cholesky network; dT/dz from one reverse pass of it.
     """
-    es, eps, m = model.energy_scale, model.cfg.mass_epsilon, model.cfg.m
+    es, eps, m = model.kinetic_scale, model.cfg.mass_epsilon, model.cfg.m
     rows, cols = model._tril_rows, model._tril_cols
     diag = rows == cols
     jet = _mlp_jet(model.kinetic, act, z, zdot)
@@ -224,7 +224,7 @@ def _mlp_kinetic_terms(model: LLNN, act, z, zdot, zddot):
         [torch.cat([zdot, zddot], dim=-1), torch.cat([torch.zeros_like(zdot), zdot], dim=-1)]
     )
     g, Hx = _mlp_grad_hvp(model.kinetic, act, torch.cat([x, x]), tangents)
-    es = model.energy_scale
+    es = model.kinetic_scale
     return es * Hx[:B, m:], es * Hx[B:, m:], es * g[:B, :m]
 
 
@@ -356,7 +356,7 @@ def latent_mass(model: LLNN, z, zdot):
     eye = torch.eye(m, dtype=z.dtype, device=z.device)
     tangents = torch.cat([torch.zeros(m * B, m, dtype=z.dtype), eye.repeat_interleave(B, 0)], -1)
     _, Hx = _mlp_grad_hvp(model.kinetic, act, x, tangents)
-    return model.energy_scale * Hx[:, m:].reshape(m, B, m).permute(1, 2, 0)
+    return model.kinetic_scale * Hx[:, m:].reshape(m, B, m).permute(1, 2, 0)
 
 
 def decode_state(model: LLNN, z, zdot):

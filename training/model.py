@@ -7,10 +7,12 @@ This module fixes the model's mathematics, which the symbolic rebuild
     decode(z)  = q_shift + q_scale * D(z)                         q (n,)
     V(z)       = energy_scale * (P(z) + V_poly(z)),  V_poly = sum_{d<=D} T_d[z, ..., z] / d!
                  (D = potential_degree; none for D = 0; T_d symmetric, llnn_sym.polynomial)
-    structured T:  W(z) = energy_scale * (L(z) L(z)^T + eps I),   T = 1/2 zdot^T W(z) zdot
+    structured T:  W(z) = kinetic_scale * (L(z) L(z)^T + eps I),  T = 1/2 zdot^T W(z) zdot
                    L lower triangular, filled from the m(m+1)/2 outputs of the MLP K(z)
                    in ``numpy.tril_indices(m)`` order, its diagonal through softplus
-    mlp T:         T(z, zdot) = energy_scale * K([z; zdot])
+    mlp T:         T(z, zdot) = kinetic_scale * K([z; zdot])
+                   (kinetic_scale = energy_scale unless train.init = "fit" sets it from
+                   the fitted mass, so that L is of order one for fast structures)
     Rayleigh:      C = alpha H_T + beta H_V                        (paper eq. 13)
                    or, with damping = "reference", that matrix at z0 = encode(0), zdot = 0
 
@@ -20,7 +22,8 @@ layer, none after the last). Saved arrays (see :func:`weight_arrays`):
     {encoder,decoder,potential,kinetic}.layers.{i}.weight   (out, in)
     {encoder,decoder,potential,kinetic}.layers.{i}.bias     (out,)
     potential.polynomial.{d} (m,)*d                         T_d, d = 1..D, symmetric
-    normalization.q_shift (n,), normalization.q_scale (n,), normalization.energy_scale ()
+    normalization.q_shift (n,), normalization.q_scale (n,), normalization.energy_scale (),
+    normalization.kinetic_scale () (optional in saved folders: energy_scale if absent)
     damping.alpha (), damping.beta ()                       effective values
 """
 from __future__ import annotations
@@ -75,6 +78,7 @@ class LLNN(nn.Module):
         self.register_buffer("q_shift", torch.zeros(n))
         self.register_buffer("q_scale", torch.ones(n))
         self.register_buffer("energy_scale", torch.tensor(1.0))
+        self.register_buffer("kinetic_scale", torch.tensor(1.0))
         # alpha = softplus(raw) >= 0 and beta likewise: Rayleigh damping dissipates where H_V >= 0.
         self.alpha_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
         self.beta_raw = nn.Parameter(torch.tensor(_inv_softplus(0.05)))
@@ -94,11 +98,12 @@ class LLNN(nn.Module):
     def beta(self) -> torch.Tensor:
         return nn.functional.softplus(self.beta_raw)
 
-    def set_normalization(self, q_shift, q_scale, energy_scale: float) -> None:
+    def set_normalization(self, q_shift, q_scale, energy_scale: float, kinetic_scale: float | None = None) -> None:
         """Fix the affine maps that let the networks see O(1) numbers."""
         self.q_shift.copy_(torch.as_tensor(q_shift, dtype=self.q_shift.dtype))
         self.q_scale.copy_(torch.as_tensor(q_scale, dtype=self.q_scale.dtype))
         self.energy_scale.fill_(float(energy_scale))
+        self.kinetic_scale.fill_(float(energy_scale if kinetic_scale is None else kinetic_scale))
 
     def encode(self, q: torch.Tensor) -> torch.Tensor:
         """z = encode(q), (..., n) -> (..., m)."""
@@ -155,13 +160,13 @@ class LLNN(nn.Module):
         """Latent mass matrix W(z) (..., m, m), symmetric positive definite; structured T only."""
         L = self.cholesky(z)
         eye = torch.eye(self.cfg.m, dtype=z.dtype, device=z.device)
-        return self.energy_scale * (L @ L.transpose(-1, -2) + self.cfg.mass_epsilon * eye)
+        return self.kinetic_scale * (L @ L.transpose(-1, -2) + self.cfg.mass_epsilon * eye)
 
     def T(self, z: torch.Tensor, zdot: torch.Tensor) -> torch.Tensor:
         """Kinetic energy, (..., m), (..., m) -> (...)."""
         if self.cfg.kinetic == "structured":
             return 0.5 * torch.einsum("...i,...ij,...j->...", zdot, self.W(z), zdot)
-        return self.energy_scale * self.kinetic(torch.cat([z, zdot], dim=-1))[..., 0]
+        return self.kinetic_scale * self.kinetic(torch.cat([z, zdot], dim=-1))[..., 0]
 
 
 def weight_arrays(model: LLNN) -> dict[str, np.ndarray]:
@@ -176,6 +181,7 @@ def weight_arrays(model: LLNN) -> dict[str, np.ndarray]:
     out["normalization.q_shift"] = model.q_shift.double().numpy().copy()
     out["normalization.q_scale"] = model.q_scale.double().numpy().copy()
     out["normalization.energy_scale"] = model.energy_scale.double().numpy().copy()
+    out["normalization.kinetic_scale"] = model.kinetic_scale.double().numpy().copy()
     out["damping.alpha"] = model.alpha.detach().double().numpy().copy()
     out["damping.beta"] = model.beta.detach().double().numpy().copy()
     return out
@@ -194,6 +200,7 @@ def _inv_softplus(y: float) -> float:
 def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
     """Set a model's weights from :func:`weight_arrays` output (the inverse map)."""
     expected = weight_arrays(model)
+    arrays = {"normalization.kinetic_scale": arrays.get("normalization.energy_scale"), **arrays}  # older runs
     missing = sorted(set(expected) - set(arrays))
     if missing:
         raise ConfigError(f"weights are missing arrays: {', '.join(missing)}")
@@ -219,6 +226,7 @@ def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
             arrays["normalization.q_shift"],
             arrays["normalization.q_scale"],
             float(arrays["normalization.energy_scale"]),
+            float(arrays["normalization.kinetic_scale"]),
         )
         model.alpha_raw.fill_(_inv_softplus(float(arrays["damping.alpha"])))
         model.beta_raw.fill_(_inv_softplus(float(arrays["damping.beta"])))

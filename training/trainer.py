@@ -123,11 +123,16 @@ def fit_normalization(q: np.ndarray, f: np.ndarray, scale: str = "per-dof") -> d
                 energy_scale=f_rms * float(np.sqrt(np.mean(q_scale**2))))
 
 
-def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
+def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) -> dict:
     """Set a linear autoencoder to the POD basis of the normalized training q, and freeze it.
 
-    decode(z) = q_shift + q_scale * s Phi z, encode(q) = Phi^T (q - q_shift) / (s q_scale),
+    decode(z) = q_shift + q_scale * s Phi z, encode(q) = Phi^T W (q - q_shift) / (s q_scale),
     with s the rms of the m POD coordinates, so E(D(z)) = z exactly and z is of order one.
+    W is the inner product of the POD: the identity, or with ``mass`` the mass matrix (in
+    the normalized coordinates), so that Phi^T W Phi = I: then the latent acceleration
+    Phi^T M qddot carries the whole inertial force of the projected equations, while with
+    a Euclidean basis of a structure whose mass is not a multiple of I the part of qddot
+    outside the subspace adds Phi^T M (I - Phi Phi^T) qddot, large in resonant data.
     One scale s for all coordinates keeps them isotropic: a per-coordinate scale would
     stretch the weakly excited ones, and eq. 14 would weight their latent force residuals
     by the inverse squares of their amplitudes. The energy scale becomes the rms of the
@@ -137,6 +142,8 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
     ----------
     q, f : (N, n) ndarray
         Training samples.
+    mass : (n, n) array_like, optional
+        The constant mass matrix of the data's system (physical coordinates).
 
     Returns
     -------
@@ -145,13 +152,17 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray) -> dict:
     from llnn_sym.pod import pod_basis
 
     shift, scale = model.q_shift.double().numpy(), model.q_scale.double().numpy()
-    basis = pod_basis((q - shift) / scale, model.cfg.m)
+    x = (q - shift) / scale
+    R = np.eye(x.shape[1]) if mass is None else np.linalg.cholesky(scale[:, None] * np.asarray(mass) * scale)
+    basis = pod_basis(x @ R, model.cfg.m)  # R R^T = W: Euclidean POD of R^T x
+    modes = basis.modes if mass is None else np.linalg.solve(R.T, basis.modes)  # Phi^T W Phi = I
     rms = float(np.sqrt(np.mean(basis.singular_values[: basis.r] ** 2) / q.shape[0]))
-    decoder = basis.modes * rms  # (n, m): J_dec / q_scale
+    decoder = modes * rms  # (n, m): J_dec / q_scale
+    encoder = (R @ basis.modes).T / rms  # (m, n): Phi^T W / s
     energy_scale = float(np.sqrt(np.mean(((f * scale) @ decoder) ** 2))) or 1.0
     (enc,), (dec,) = linear_layers(model.encoder), linear_layers(model.decoder)
     with torch.no_grad():
-        enc.weight.copy_(torch.as_tensor(basis.modes.T / rms))
+        enc.weight.copy_(torch.as_tensor(encoder))
         dec.weight.copy_(torch.as_tensor(decoder))
         enc.bias.zero_()
         dec.bias.zero_()
@@ -168,7 +179,10 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     :func:`llnn_sym.polynomial.fit_lagrangian` fits W zddot + D zdot + grad V_poly(z) =
     J_dec^T f on the encoded samples; then the structured mass W(z) starts constant at
     that M (the Cholesky network's last layer: zero weights, the factor in its bias),
-    the polynomial part of V at the fitted tensors, the potential network P at zero
+    with its own scale (``kinetic_scale``, the mean of its eigenvalues, so that the
+    Cholesky factor is of order one also where the mass is orders of magnitude below the
+    force-based energy scale, as for fast structures in SI units), the polynomial part
+    of V at the fitted tensors, the potential network P at zero
     (its last layer zeroed: it learns what the polynomial misses), and alpha, beta at
     the least-squares fit of D = alpha M + beta H_V(z0). Training then goes on from a
     model that already balances the forces; a network started at random must first
@@ -195,7 +209,13 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         as_np = lambda t: t.double().numpy()  # noqa: E731
         fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree)
         es = float(model.energy_scale)
-        W = fit["M"] / es - cfg.mass_epsilon * np.eye(cfg.m)
+        eigenvalues = np.linalg.eigvalsh(0.5 * (fit["M"] + fit["M"].T))
+        if not eigenvalues.max() > 0:
+            raise ConfigError("train.init = 'fit': the least-squares latent mass has no positive "
+                              "eigenvalue; the data do not determine the inertia (forced too slowly?)")
+        ks = float(eigenvalues[eigenvalues > 0].mean())  # the mass's own scale: L is O(1)
+        model.kinetic_scale.fill_(ks)
+        W = fit["M"] / ks - cfg.mass_epsilon * np.eye(cfg.m)
         w, v = np.linalg.eigh(0.5 * (W + W.T))
         L = np.linalg.cholesky((v * np.maximum(w, 1e-6 * max(w.max(), 1e-12))) @ v.T)
         rows, cols = model._tril_rows.numpy(), model._tril_cols.numpy()
@@ -224,6 +244,18 @@ def _hessian_term(T: np.ndarray, z: np.ndarray, d: int) -> np.ndarray:
     for _ in range(d - 2):
         T = T @ z
     return T / math.factorial(d - 2)
+
+
+def system_mass(name: str) -> np.ndarray:
+    """The constant mass matrix (n, n) of the built-in system ``name`` (``train.pod_inner = "mass"``)."""
+    from llnn_sym.structural import ConstantMassForm
+    from llnn_sym.systems import get_system
+
+    try:
+        return ConstantMassForm.from_system(get_system(name)).M.toarray()
+    except ValueError as exc:
+        raise ConfigError(f"train.pod_inner = 'mass' needs the mass matrix of data.system = {name!r}: "
+                          f"{exc}") from None
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -298,7 +330,8 @@ def train(
     else:
         scales = LossScales.unit(n, dtype)
     if tc.pod:
-        fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n))
+        fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n),
+                            system_mass(cfg.data.system) if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
         init_from_fit(model, *train_t)
     if initial_weights is not None:
