@@ -100,3 +100,25 @@ def test_a_pod_run_trains_selects_on_global_error_and_scores_the_last_epoch(tmp_
     assert np.isfinite(m["best_val_rollout"]) and m["alpha"] is not None
     z = result.model.encode(torch.as_tensor(chain_data.q[0]))
     assert torch.allclose(result.model.encode(result.model.decode(z)), z, atol=1e-10)
+
+
+def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
+    from training.trainer import system_mass
+
+    data = generate("beam-6", recipe="modal", series=3, seed=0, progress=False)
+    n = data.n
+    M = system_mass("beam-6")
+    model = LLNN(ModelConfig(n=n, m=3, encoder_depth=0, decoder_depth=0, potential_depth=1,
+                             potential_width=8, kinetic_width=8)).double()
+    q, f = data.q.reshape(-1, n), data.f.reshape(-1, n)
+    norm = fit_normalization(q, f, "global")
+    model.set_normalization(norm["q_shift"], norm["q_scale"], norm["energy_scale"])
+    fix_pod_autoencoder(model, q, f, M)
+    J_dec = (model.decoder[0].weight * model.q_scale[:, None]).detach().numpy()
+    J_enc = (model.encoder[0].weight / model.q_scale).detach().numpy()
+    np.testing.assert_allclose(J_enc @ J_dec, np.eye(3), atol=1e-10)
+    gram = J_dec.T @ M @ J_dec  # = (c s)^2 Phi^T M Phi = (c s)^2 I
+    np.testing.assert_allclose(gram / gram[0, 0], np.eye(3), atol=1e-10)
+    np.testing.assert_allclose(J_enc, J_dec.T @ M / gram[0, 0], rtol=1e-8, atol=1e-12)  # encoder = Phi^T M / ...
+    with pytest.raises(ConfigError, match="pod_inner = 'mass'"):
+        system_mass("no-such-system")
