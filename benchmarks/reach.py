@@ -13,20 +13,27 @@ the SAME training split (``Dataset.split`` with the config's fraction and seed):
                   validation series only)
 ``linear``        the full model linearized at q = 0 (n DOFs; m = n)
 
-and simulate every model on every held-out case (benchmarks/held_out.py) under the same
-force function, against one truth simulation per case (CVODES, rtol 1e-10, atol 1e-12,
-or the system's own integrator hook). Errors (llnn_sym.metrics): ``global_e_q`` =
-||Q - Q_hat||_F / ||Q||_F over all DOFs and samples, ``worst_active_e_q`` = the largest
-per-DOF relative error over the active DOFs (rms >= 1 % of the largest); the same for
-qdot in the JSON. ``train_s`` is the fit time (L-LNN: metrics.json ``train_seconds``;
-OpInf: POD, regression and the validation-based selection); ``peak_rss_mb`` is measured
-for the L-LNN child only (null for the in-process baselines). On five-dof every model is
+and simulate every model on every held-out case (benchmarks/held_out.py, outside the
+training distribution of the entry's recipe) under the same force function, against one
+truth simulation per case: CVODES (rtol 1e-10, atol 1e-12) or, for the stiff FE beams, the
+energy-conserving AVF integrator (llnn_sym.implicit, :class:`Implicit`; ``--truth-check``
+adds its Richardson error estimate). The n-sized linearized model uses the truth's
+integrator; POD-Galerkin CVODES (BDF, rtol 1e-8, atol 1e-10); OpInf its own ``predict``
+(scipy solve_ivp, DOP853, or BDF on the stiff beams). Errors (llnn_sym.metrics):
+``global_e_q`` = ||Q - Q_hat||_F / ||Q||_F over all DOFs and samples, ``worst_active_e_q`` =
+the largest per-DOF relative error over the active DOFs (rms >= 1 % of the largest); the
+same for qdot in the JSON. ``train_s`` is the fit time (L-LNN: metrics.json
+``train_seconds``; POD-Galerkin: POD and building the ROM; OpInf: POD, regression and the
+validation-based selection). ``peak_rss_mb``: the L-LNN child's ru_maxrss; every baseline
+is fitted and simulated in a forked child process, whose ru_maxrss includes the memory it
+inherits (data and truth runs: ``details.rss_at_fork_mb``). On five-dof every model is
 also scored on the paper's case with the shipped-model metric (training/validate.py:
-DOP853 truth, per-DOF e_q and e_qdot).
+DOP853 truth, per-DOF e_q and e_qdot). ``--floor 4,8`` adds POD-Galerkin ROMs of those
+sizes (the linear floor); ``--plot DIR`` draws the system's plot case (reach_plots.py).
 
-    python benchmarks/reach.py [--systems five-dof,duffing-50] [--models llnn,pod-galerkin,opinf,linear]
+    python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,opinf,linear]
                                [--config SYSTEM=PATH] [--m SYSTEM=M] [--evaluate [--run SYSTEM=PATH]]
-                               [--quick] [--out DIR] [--json]
+                               [--floor M,M] [--truth-check] [--plot DIR] [--quick] [--out DIR] [--json]
 """
 from __future__ import annotations
 
@@ -35,6 +42,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import subprocess
 import sys
 import tempfile
@@ -48,17 +56,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 
 from baselines import fit_opinf, linearized_system, timed  # noqa: E402
-from held_out import HeldOut, held_out_cases  # noqa: E402
+from held_out import GlobalHeldOut, HeldOut, Structure  # noqa: E402
 
-from llnn_sym.errors import UserError  # noqa: E402
+from llnn_sym.errors import IntegrationError, UserError  # noqa: E402
 from llnn_sym.galerkin import galerkin_rom  # noqa: E402
+from llnn_sym.implicit import integrate_implicit  # noqa: E402
 from llnn_sym.integrate import simulate  # noqa: E402
 from llnn_sym.mechanics import MechanicalSystem  # noqa: E402
 from llnn_sym.metrics import global_error, worst_active_error  # noqa: E402
 from llnn_sym.pod import pod_basis  # noqa: E402
 from llnn_sym.systems import get_system  # noqa: E402
 from training.config import load_config  # noqa: E402
-from training.datasets import generate, smooth  # noqa: E402
+from training.datasets import RECIPES, _recipe, generate, smooth  # noqa: E402
 from training.run_folder import read_config  # noqa: E402
 from training.validate import Case, SimulationFailed, paper_case, relative_errors, simulate_truth  # noqa: E402
 
@@ -69,7 +78,7 @@ FALLBACK_CONFIG = CONFIGS / "five_dof.toml"
 TRUTH_TOLERANCES = dict(rtol=1e-10, atol=1e-12)
 ROM_TOLERANCES = dict(rtol=1e-8, atol=1e-10)
 #: --quick: a tiny version for tests
-QUICK = dict(overrides=["data.series=6", "train.epochs=2", "train.rollout_seconds=0.0"], t_end=2.0,
+QUICK = dict(overrides=["data.series=6", "train.epochs=2", "train.rollout_seconds=0.0"],
              regularizers=(1e-6, 1e-2, 1.0), validation_series=2)
 
 
@@ -80,37 +89,100 @@ def cvodes(system: MechanicalSystem, case: Case, tolerances=TRUTH_TOLERANCES):
 
 
 @dataclasses.dataclass(frozen=True)
+class Implicit:
+    """The truth integrator of a stiff FE model: llnn_sym.implicit (energy-conserving AVF).
+
+    ``substeps`` steps per sample; the error of the result is estimated by Richardson,
+    ||q_s - q_{s/2}||_F / ||q_s||_F / 3 (second order), see :meth:`error_estimate`.
+    """
+
+    substeps: int
+
+    def __call__(self, system: MechanicalSystem, case: Case):
+        return self.run(system, case, self.substeps)
+
+    @staticmethod
+    def run(system: MechanicalSystem, case: Case, substeps: int):
+        sol = integrate_implicit(system, lambda t: np.asarray(case.force(t), float)[None], case.t,
+                                 case.q0[None], case.qdot0[None], substeps=substeps)
+        return sol.q[0], sol.qdot[0]
+
+    def error_estimate(self, system: MechanicalSystem, case: Case, q: np.ndarray) -> float:
+        """Richardson estimate of the global q error of ``q`` (this integrator's result)."""
+        return global_error(q, self.run(system, case, self.substeps // 2)[0]) / 3.0
+
+
+@dataclasses.dataclass(frozen=True)
 class SystemSpec:
     """A benchmark system.
 
     Attributes
     ----------
-    truth : callable () -> MechanicalSystem
+    system : str
+        The truth, a :func:`llnn_sym.systems.get_system` name.
+    recipe : str
+        The training recipe (training/datasets.py RECIPES); the held-out cases are outside it.
+    config : str or None
+        The L-LNN config, a file in training/configs/; missing (or None): FALLBACK_CONFIG with
+        model.n, model.m (= ``m``), data.system, data.recipe and data.series (the recipe's) set.
     m : int
-        Latent size when the config does not set it (the fallback config's model.m).
-    held_out : HeldOut
+        Latent size when no config sets it.
+    held_out : HeldOut or GlobalHeldOut
     simulate_truth : callable (system, case) -> (q, qdot)
         The truth integrator (also used for the n-sized linearized model): CVODES by
-        default; a stiff FE model plugs its implicit integrator in here.
+        default; a stiff FE model uses :class:`Implicit`.
     paper : bool
         Also score the paper's validation case (training/validate.py metric).
+    stiff : bool
+        The ROMs are stiff (a fine FE mesh): OpInf is integrated by BDF instead of DOP853.
+    plot_case : str
+        The held-out case ``--plot`` draws.
     """
 
-    truth: Callable[[], MechanicalSystem]
+    system: str
+    recipe: str
+    config: str | None
     m: int
-    held_out: HeldOut
+    held_out: HeldOut | GlobalHeldOut
     simulate_truth: Callable = cvodes
     paper: bool = False
+    stiff: bool = False
+    plot_case: str = "modal-decay"
+
+    def truth(self) -> MechanicalSystem:
+        return get_system(self.system)
 
 
-#: The systems. HOOK: a new system is one entry, e.g. for the von Karman beam
-#: "beam-50": SystemSpec(lambda: get_system("beam-50"), 8, HeldOut((-2,), W, A, peak), implicit_simulate),
-#: "beam-200": ..., "beam-1000": ... (and its config training/configs/beam_1000.toml).
+BEAM_RECIPE = RECIPES["beam-N"]["modal"]
+#: beams on the ``modal`` recipe: point load at 0.35 L (training: modal loads), levels in the
+#: nonlinear regime (peak deflections 0.6-2 h measured on beam-17, benchmarks/RESULTS.md)
+BEAM_HELD_OUT = GlobalHeldOut(BEAM_RECIPE, point=0.35, level=35.0, band_factors=(1.2, 1.5), slow_level=2.0,
+                              slow_factors=(0.2, 0.35), chirp_level=0.2, chirp=(0.5, 1.3), static_peak=1.0,
+                              modal_peak=1.5)
+#: the duffing-50 chain on the ``global`` recipe: the point load on the last mass
+CHAIN_HELD_OUT = GlobalHeldOut(RECIPES["duffing-N"]["global"], point=1.0, level=6.0, band_factors=(1.2, 1.5),
+                               slow_level=2.0, slow_factors=(0.2, 0.35), chirp_level=0.5, chirp=(0.5, 1.3),
+                               static_peak=1.0, modal_peak=1.5)
+#: AVF steps per sample of the beams' truth (dt = T1 / 50): Richardson error estimate <= 3e-3
+BEAM_TRUTH = Implicit(substeps=32)
+
+
+def _beam(elements: int) -> SystemSpec:
+    return SystemSpec(f"beam-{elements}", "modal", f"beam_{elements}.toml", 8, BEAM_HELD_OUT, BEAM_TRUTH,
+                      stiff=True)
+
+
+#: The systems (a new one is one entry).
 SYSTEMS: dict[str, SystemSpec] = {
-    "five-dof": SystemSpec(lambda: get_system("five-dof"), 4,
-                           HeldOut(forced=(-1,), band=5.0, amplitude=1.0, shape_peak=0.5, rough=True), paper=True),
-    "duffing-50": SystemSpec(lambda: get_system("duffing-50"), 8,
-                             HeldOut(forced=(-1,), band=5.0, amplitude=1.0, shape_peak=1.0)),
+    "five-dof": SystemSpec("five-dof", "paper", "five_dof.toml", 4,
+                           HeldOut(forced=(-1,), band=5.0, amplitude=1.0, shape_peak=0.5, rough=True), paper=True,
+                           plot_case="rough-decay"),
+    "duffing-50-paper": SystemSpec("duffing-50", "paper", None, 8,
+                                   HeldOut(forced=(-1,), band=5.0, amplitude=1.0, shape_peak=1.0)),
+    "duffing-50-global": SystemSpec("duffing-50", "global", "duffing_50.toml", 8, CHAIN_HELD_OUT),
+    "beam-17": _beam(17),
+    "beam-67": _beam(67),
+    "beam-335": _beam(335),
 }
 
 
@@ -135,20 +207,37 @@ def _names(text: str, allowed, flag: str) -> list[str]:
     return names
 
 
+def _sizes_arg(text: str) -> list[int]:
+    try:
+        sizes = [int(k) for k in text.split(",") if k.strip()]
+    except ValueError:
+        sizes = [0]
+    if any(k < 1 for k in sizes):
+        raise UserError(f"--floor {text!r}: expected comma-separated positive latent sizes, e.g. 4,8")
+    return sizes
+
+
 def config_for(name: str, spec: SystemSpec, path: str | None, m: str | None, quick: bool):
-    """(config path, overrides, RunConfig) of a system's L-LNN training."""
+    """(config path, overrides, RunConfig) of a system's L-LNN training and its data."""
     overrides = list(QUICK["overrides"]) if quick else []
-    if path is None and (CONFIGS / f"{name.replace('-', '_')}.toml").is_file():
-        path = str(CONFIGS / f"{name.replace('-', '_')}.toml")
+    if path is None and spec.config is not None and (CONFIGS / spec.config).is_file():
+        path = str(CONFIGS / spec.config)
     if path is None:
         path = str(FALLBACK_CONFIG)
-        overrides = [f"model.n={spec.truth().n}", f"model.m={spec.m}", f'data.system="{name}"', *overrides]
+        series = _recipe(spec.system, spec.recipe)[1].series
+        overrides = [f"model.n={spec.truth().n}", f"model.m={spec.m}", f'data.system="{spec.system}"',
+                     f'data.recipe="{spec.recipe}"', f"data.series={series}", *overrides]
     if m is not None:
         overrides.append(f"model.m={int(m)}")
     cfg = load_config(path, overrides)
-    if cfg.data.system != name:
-        raise UserError(f"config {path}: data.system = {cfg.data.system!r}, expected {name!r}")
+    _check_data(f"config {path}", cfg, spec)
     return path, overrides, cfg
+
+
+def _check_data(where: str, cfg, spec: SystemSpec):
+    if (cfg.data.system, cfg.data.recipe) != (spec.system, spec.recipe):
+        raise UserError(f"{where}: data.system, data.recipe = {cfg.data.system!r}, {cfg.data.recipe!r}; "
+                        f"the held-out cases of this entry need {spec.system!r}, {spec.recipe!r}")
 
 
 # --------------------------------------------------------------------------- models
@@ -166,9 +255,46 @@ def _guarded(simulate_case):
     def run(case: Case):
         try:
             return simulate_case(case)
-        except (RuntimeError, SimulationFailed):
+        except (RuntimeError, SimulationFailed, IntegrationError):
             return np.full((case.t.size, case.n), np.inf), np.full((case.t.size, case.n), np.inf)
     return run
+
+
+def _rss_mb() -> float:
+    """This process's resident set size now (MB), from /proc/self/statm."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def in_child(fn: Callable[[], dict]) -> tuple[dict, float, float]:
+    """``fn()`` in a forked child: (its result, the child's peak RSS in MB, this process's RSS at the fork).
+
+    The child starts with this process's memory (the data and truth runs), so its peak
+    (``os.wait4``'s ru_maxrss) is that of a process that holds the data and fits and
+    simulates one model.
+    """
+    start_rss = _rss_mb()
+    read, write = os.pipe()
+    sys.stdout.flush(), sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        os.close(read)
+        try:
+            payload = pickle.dumps((True, fn()))
+        except BaseException as exc:  # noqa: BLE001 -- reported by the parent
+            payload = pickle.dumps((False, f"{type(exc).__name__}: {exc}"))
+        with os.fdopen(write, "wb") as out:
+            out.write(payload)
+        os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as inp:
+        payload = inp.read()
+    _, _, usage = os.wait4(pid, 0)
+    if not payload:
+        raise RuntimeError("the baseline's child process died without a result (out of memory?)")
+    ok, value = pickle.loads(payload)
+    if not ok:
+        raise RuntimeError(f"baseline failed in its child process: {value}")
+    return value, usage.ru_maxrss / 1024, start_rss  # ru_maxrss: KiB
 
 
 def train_llnn(config: str, overrides: list[str], data_path: Path, run_dir: Path) -> dict:
@@ -190,7 +316,7 @@ def train_llnn(config: str, overrides: list[str], data_path: Path, run_dir: Path
     return dict(wall_s=wall, metrics=metrics, peak_rss_mb=usage.ru_maxrss / 1024)  # ru_maxrss: KiB
 
 
-def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None) -> dict:
+def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -> dict:
     from training.run_folder import load_model
     from training.validate import simulate_model
 
@@ -203,7 +329,7 @@ def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None) -> dict
                  details=dict(run=str(run), epochs=metrics.get("epochs"), best_epoch=metrics.get("best_epoch"),
                               selected_on=metrics.get("selected_on"),
                               wall_s=trained["wall_s"] if trained else None))
-    return _scored(entry, _guarded(lambda case: simulate_model(model, case)), cases, truth_runs, paper)
+    return _scored(entry, _guarded(lambda case: simulate_model(model, case)), cases, truth_runs, paper, keep)
 
 
 def _resolve(run: str):
@@ -212,11 +338,14 @@ def _resolve(run: str):
     return resolve_run_dir(run)
 
 
-def _scored(entry: dict, simulate_case, cases, truth_runs, paper) -> dict:
+def _scored(entry: dict, simulate_case, cases, truth_runs, paper, keep=None) -> dict:
+    """``entry`` with the errors of ``simulate_case`` on every case; q of the case ``keep`` in "_q"."""
     entry["cases"] = {}
     for name, case in cases.items():
         (q, v), seconds = timed(simulate_case, case)
         entry["cases"][name] = dict(**_errors(*truth_runs[name], q, v), simulate_s=seconds)
+        if name == keep:
+            entry["_q"] = q
     if paper is not None:
         case, (q_true, v_true) = paper
         q, v = simulate_case(case)
@@ -224,39 +353,86 @@ def _scored(entry: dict, simulate_case, cases, truth_runs, paper) -> dict:
     return entry
 
 
+def galerkin_entry(truth, train, m: int, score) -> dict:
+    """POD-Galerkin of size m: fit (timed) and score (CVODES, BDF)."""
+    basis, fit_s = timed(pod_basis, train.q, m)
+    rom, build_s = timed(galerkin_rom, truth, basis)
+    entry = dict(model="pod-galerkin", n=truth.n, m=m, state_dim=2 * m, train_s=fit_s + build_s,
+                 details=dict(pod_energy_captured=basis.captured(), integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
+
+
+def opinf_entry(truth, train, val, m: int, quick: bool, method: str, score) -> dict:
+    kw = dict(regularizers=QUICK["regularizers"], max_validation_series=QUICK["validation_series"]) if quick else {}
+    rom, fit_s = timed(fit_opinf, train, val, 2 * m, method=method, **kw)
+    entry = dict(model="opinf", n=truth.n, m=m, state_dim=rom.r, train_s=fit_s,
+                 details=dict(structure=rom.structure, regularizer=rom.regularizer, input_rank=rom.inputs.shape[1],
+                              input_dofs=rom.input_dofs(), selection=rom.selection,
+                              integrator=f"opinf predict: scipy solve_ivp {method}, rtol 1e-8, atol 1e-10"))
+    return score(entry, lambda c: rom.simulate(c.t, c.force, c.q0, c.qdot0))
+
+
+def linear_entry(truth, spec: SystemSpec, score) -> dict:
+    lin, fit_s = timed(linearized_system, truth)
+    entry = dict(model="linear", n=truth.n, m=truth.n, state_dim=2 * truth.n, train_s=fit_s,
+                 details=dict(linearized_at="q = 0", integrator=_describe(spec.simulate_truth)))
+    return score(entry, _guarded(lambda c: spec.simulate_truth(lin, c)))
+
+
+def _describe(integrator) -> str:
+    if isinstance(integrator, Implicit):
+        return f"AVF (llnn_sym.implicit), {integrator.substeps} steps per sample"
+    return "CVODES BDF, rtol 1e-10, atol 1e-12"
+
+
 # --------------------------------------------------------------------------- one system
 def run_system(name: str, spec: SystemSpec, args) -> dict:
     truth = spec.truth()
-    run = args.run.get(name) or f"pretrained:{name}"
+    run = args.run.get(name) or f"pretrained:{spec.system}"
     if args.evaluate and "llnn" in args.models:  # the baselines get the data the run was trained on
         config, overrides, cfg = None, None, read_config(run)
+        _check_data(f"run {run}", cfg, spec)
     else:
         config, overrides, cfg = config_for(name, spec, args.config.get(name), args.m.get(name), args.quick)
     m = cfg.model.m
     d = cfg.data
+    _log(f"{name}: data ({d.recipe}, {d.series} series)")
     data, gen_s = timed(generate, d.system, series=d.series, recipe=d.recipe, noise=d.noise, seed=d.seed,
                         progress=False)
     if d.smooth:
         data = smooth(data, d.smooth)
     train, val = data.split(d.validation_fraction, seed=d.seed)
 
-    cases = held_out_cases(truth, spec.held_out, t_end=QUICK["t_end"] if args.quick else 10.0)
-    truth_runs, truth_s = {}, {}
+    cases = spec.held_out.cases(truth, short=args.quick)
+    truth_runs, truth_s, truth_error = {}, {}, {}
     for case_name, case in cases.items():
+        _log(f"{name}: truth of {case_name}")
         truth_runs[case_name], truth_s[case_name] = timed(spec.simulate_truth, truth, case)
+        if isinstance(spec.simulate_truth, Implicit) and args.truth_check:
+            truth_error[case_name] = spec.simulate_truth.error_estimate(truth, case, truth_runs[case_name][0])
     paper = None
     if spec.paper and not args.quick:
-        pcase = paper_case(name)
-        paper = (pcase, simulate_truth(name, pcase))
+        pcase = paper_case(spec.system)
+        paper = (pcase, simulate_truth(spec.system, pcase))
 
-    out = dict(system=name, n=truth.n, m=m,
+    out = dict(system=name, truth=spec.system, n=truth.n, m=m,
                data=dict(recipe=d.recipe, series=d.series, train_series=train.series,
                          validation_series=val.series, generate_s=gen_s),
-               truth_s=truth_s, cases={k: c.description for k, c in cases.items()}, models=[])
+               truth_integrator=_describe(spec.simulate_truth), truth_s=truth_s,
+               truth_peak=_peaks(truth, truth_runs), cases={k: c.description for k, c in cases.items()},
+               models=[])
+    if truth_error:
+        out["truth_error_estimate"] = truth_error
     if paper is not None:
         out["paper_case"] = paper[0].description
+    keep = spec.plot_case if args.plot else None
+    score = lambda entry, sim: _scored(entry, sim, cases, truth_runs, paper, keep)  # noqa: E731
+    baselines = dict(
+        pod_galerkin=lambda size: galerkin_entry(truth, train, size, score),
+        opinf=lambda: opinf_entry(truth, train, val, m, args.quick, "BDF" if spec.stiff else "DOP853", score),
+        linear=lambda: linear_entry(truth, spec, score))
     for model in args.models:
-        print(f"[reach] {name}: {model} ({time.strftime('%H:%M:%S')})", file=sys.stderr, flush=True)
+        _log(f"{name}: {model}")
         if model == "llnn":
             trained = None
             if not args.evaluate:
@@ -265,34 +441,38 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
                 data.save(work / "data.npz")
                 run = work / "llnn"
                 trained = train_llnn(config, overrides, work / "data.npz", run)
-            out["models"].append(llnn_entry(str(run), cases, truth_runs, paper, trained))
-        elif model == "pod-galerkin":
-            (rom, basis), fit_s = timed(lambda: _galerkin(truth, train, m))
-            entry = dict(model=model, n=truth.n, m=m, state_dim=2 * m, train_s=fit_s, peak_rss_mb=None,
-                         details=dict(pod_energy_captured=basis.captured()))
-            out["models"].append(_scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)),
-                                         cases, truth_runs, paper))
-        elif model == "opinf":
-            kw = dict(regularizers=QUICK["regularizers"], max_validation_series=QUICK["validation_series"]) \
-                if args.quick else {}
-            rom, fit_s = timed(fit_opinf, train, val, 2 * m, **kw)
-            entry = dict(model=model, n=truth.n, m=m, state_dim=rom.r, train_s=fit_s, peak_rss_mb=None,
-                         details=dict(structure=rom.structure, regularizer=rom.regularizer,
-                                      inputs=(rom.inputs + 1).tolist(), selection=rom.selection))
-            out["models"].append(_scored(entry, lambda c: rom.simulate(c.t, c.force, c.q0, c.qdot0),
-                                         cases, truth_runs, paper))
-        else:
-            lin, fit_s = timed(linearized_system, truth)
-            entry = dict(model=model, n=truth.n, m=truth.n, state_dim=2 * truth.n, train_s=fit_s,
-                         peak_rss_mb=None, details=dict(linearized_at="q = 0"))
-            out["models"].append(_scored(entry, _guarded(lambda c: spec.simulate_truth(lin, c)),
-                                         cases, truth_runs, paper))
+            out["models"].append(llnn_entry(str(run), cases, truth_runs, paper, trained, keep))
+            continue
+        jobs = [lambda size=size: baselines["pod_galerkin"](size) for size in _sizes(m, args.floor)] \
+            if model == "pod-galerkin" else [baselines[model]]
+        for job in jobs:
+            entry, peak, start = in_child(job)
+            entry["peak_rss_mb"] = peak
+            entry["details"]["rss_at_fork_mb"] = start
+            out["models"].append(entry)
+    if args.plot:
+        from reach_plots import plot_system
+
+        for path in plot_system(out, truth, cases[spec.plot_case], truth_runs[spec.plot_case][0], args.plot):
+            _log(f"{name}: wrote {path}")
+    for entry in out["models"]:
+        entry.pop("_q", None)
     return out
 
 
-def _galerkin(truth, train, m):
-    basis = pod_basis(train.q, m)
-    return galerkin_rom(truth, basis), basis
+def _sizes(m: int, floor: list[int]) -> list[int]:
+    """POD-Galerkin sizes: m, then the --floor sizes not equal to m."""
+    return [m, *[k for k in floor if k != m]]
+
+
+def _peaks(truth, truth_runs) -> dict:
+    """Per case: the truth's peak displacement over the displacement scale (a beam: |w| / h)."""
+    structure = Structure.of(truth)
+    return {k: float(np.abs(q[:, structure.response]).max() / structure.scale) for k, (q, _) in truth_runs.items()}
+
+
+def _log(text: str):
+    print(f"[reach] {text} ({time.strftime('%H:%M:%S')})", file=sys.stderr, flush=True)
 
 
 # --------------------------------------------------------------------------- output
@@ -310,6 +490,12 @@ def format_table(result: dict) -> str:
                 e = mdl["cases"].get(c)
                 cells.append("-" if e is None else f"{e['global_e_q']:.3g} / {e['worst_active_e_q']:.3g}")
             lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| system | truth | data (s) | truth integrator | truth (s) per case | truth peak / scale per case |",
+              "|---|---|---|---|---|---|"]
+    lines += [f"| {s['system']} | {s['truth']} ({s['data']['recipe']}, {s['data']['series']} series) | "
+              f"{s['data']['generate_s']:.1f} | {s['truth_integrator']} | "
+              f"{', '.join(f'{v:.1f}' for v in s['truth_s'].values())} | "
+              f"{', '.join(f'{v:.2f}' for v in s['truth_peak'].values())} |" for s in result["systems"]]
     paper = [(s["system"], mdl) for s in result["systems"] for mdl in s["models"] if "paper_case" in mdl]
     if paper:
         lines += ["", "paper case, per-DOF e_q and e_qdot (training/validate.py metric):", "",
@@ -332,9 +518,17 @@ def main(argv=None) -> int:
                         help="with --evaluate: the L-LNN run folder (default pretrained:<system>)")
     parser.add_argument("--quick", action="store_true", help="tiny version (6 series, 2 epochs, 2 s cases, no paper case)")
     parser.add_argument("--out", type=Path, help="folder for data and L-LNN runs (default: a temporary one)")
+    parser.add_argument("--floor", default="", metavar="M[,M...]",
+                        help="also POD-Galerkin ROMs of these sizes (the linear floor), e.g. 4,8")
+    parser.add_argument("--truth-check", action="store_true",
+                        help="estimate the implicit truth's error per case (Richardson: one more run at half the steps)")
+    parser.add_argument("--plot", type=Path, metavar="DIR",
+                        help="PNGs per system: the deformed structure at a few instants and the midspan over "
+                             "time, truth vs each model, on the system's plot case")
     parser.add_argument("--json", action="store_true", help="print the results as one JSON object")
     args = parser.parse_args(argv)
     try:
+        args.floor = _sizes_arg(args.floor)
         args.systems = _names(args.systems, SYSTEMS, "--systems")
         args.models = _names(args.models, MODELS, "--models")
         args.config, args.run, args.m = (_pairs(args.config, "--config"), _pairs(args.run, "--run"),
