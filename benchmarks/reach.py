@@ -353,12 +353,18 @@ def _scored(entry: dict, simulate_case, cases, truth_runs, paper, keep=None) -> 
     return entry
 
 
-def galerkin_entry(truth, train, m: int, score) -> dict:
-    """POD-Galerkin of size m: fit (timed) and score (CVODES, BDF)."""
+def galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
+    """POD-Galerkin of size m: fit (timed) and score (CVODES, BDF).
+
+    ``details.projection_global_e_q``: per case, the error of the truth's own projection on
+    the basis, q_s + Phi Phi^T (q - q_s) (the best any ROM in that subspace can do).
+    """
     basis, fit_s = timed(pod_basis, train.q, m)
     rom, build_s = timed(galerkin_rom, truth, basis)
+    projection = {k: global_error(q, basis.reconstruct(basis.project(q))) for k, (q, _) in truth_runs.items()}
     entry = dict(model="pod-galerkin", n=truth.n, m=m, state_dim=2 * m, train_s=fit_s + build_s,
-                 details=dict(pod_energy_captured=basis.captured(), integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+                 details=dict(pod_energy_captured=basis.captured(), projection_global_e_q=projection,
+                              integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
     return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
 
 
@@ -428,7 +434,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     keep = spec.plot_case if args.plot else None
     score = lambda entry, sim: _scored(entry, sim, cases, truth_runs, paper, keep)  # noqa: E731
     baselines = dict(
-        pod_galerkin=lambda size: galerkin_entry(truth, train, size, score),
+        pod_galerkin=lambda size: galerkin_entry(truth, train, size, truth_runs, score),
         opinf=lambda: opinf_entry(truth, train, val, m, args.quick, "BDF" if spec.stiff else "DOP853", score),
         linear=lambda: linear_entry(truth, spec, score))
     for model in args.models:
