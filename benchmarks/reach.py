@@ -268,9 +268,10 @@ def _rss_mb() -> float:
 def in_child(fn: Callable[[], dict]) -> tuple[dict, float, float]:
     """``fn()`` in a forked child: (its result, the child's peak RSS in MB, this process's RSS at the fork).
 
-    The child starts with this process's memory (the data and truth runs), so its peak
-    (``os.wait4``'s ru_maxrss) is that of a process that holds the data and fits and
-    simulates one model.
+    The child shares this process's memory (the data and truth runs) copy-on-write; its
+    peak (``os.wait4``'s ru_maxrss) counts the inherited pages it touches plus what the fit
+    and the simulations allocate (measured: a 200 MB allocation in a child forked at 176 MB
+    RSS peaked at 318 MB, so inherited pages it never touches are not counted).
     """
     start_rss = _rss_mb()
     read, write = os.pipe()

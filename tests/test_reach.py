@@ -52,16 +52,18 @@ def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
     assert models["linear"]["cases"]["static-decay"]["global_e_q"] > 1e-2  # the cubic springs matter
 
 
-def test_opinf_is_fitted_and_selected_on_validation(capsys):
+def test_opinf_is_fitted_and_selected_on_validation(capsys, tmp_path):
     pytest.importorskip("opinf")
-    out = run_json(capsys, "--systems", "five-dof", "--models", "opinf")
+    out = run_json(capsys, "--systems", "five-dof", "--models", "opinf", "--plot", str(tmp_path))
     (entry,) = out["systems"][0]["models"]
     assert entry["m"] == 4 and entry["state_dim"] == 8
     selection = entry["details"]["selection"]
     assert {s["structure"] for s in selection} == {"quadratic", "cubic"} and len(selection) == 6
     best = min(selection, key=lambda s: s["validation_global_e_q"])
     assert (best["structure"], best["regularizer"]) == (entry["details"]["structure"], entry["details"]["regularizer"])
-    assert entry["details"]["inputs"] == [5]  # the paper recipe forces DOF 5 only
+    assert entry["details"]["input_rank"] == 1 and entry["details"]["input_dofs"] == [5]  # paper recipe: DOF 5
+    assert entry["peak_rss_mb"] > 50 and entry["details"]["rss_at_fork_mb"] > 50  # fitted in a forked child
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["five-dof-midspan.png", "five-dof-shapes.png"]
     assert np.isfinite(best["validation_global_e_q"])
     assert all(isinstance(c["global_e_q"], float) for c in entry["cases"].values())  # inf if it blew up
 
@@ -100,3 +102,56 @@ def test_bad_arguments_are_one_line_errors(capsys):
     assert "unknown system 'nope'" in capsys.readouterr().err
     assert reach.main(["--models", "llnn,sindy"]) == 2
     assert "--models" in capsys.readouterr().err
+
+
+def test_beam_cases_leave_the_modal_recipe_and_the_implicit_truth_matches_cvodes():
+    from llnn_sym.systems.beam import beam_of
+    from llnn_sym.structural import ConstantMassForm
+
+    truth = get_system("beam-6")  # the beam entries' cases on a tiny mesh
+    spec = reach.SYSTEMS["beam-17"]
+    rec = spec.held_out.recipe
+    cases = spec.held_out.cases(truth, short=True)
+    assert set(cases) == {"out-of-band", "quasi-static", "chirp", "static-decay", "modal-decay"}
+    beam, w, u = beam_of(truth), beam_of(truth).dofs("w"), beam_of(truth).dofs("u")
+    omega, phi = ConstantMassForm.from_system(truth).modes(4)
+    T1 = 2 * np.pi / omega[0]
+    case = cases["out-of-band"]
+    assert case.t[-1] == pytest.approx(2 * T1) and case.dt == pytest.approx(T1 / rec.samples_per_period)
+    load = case.force(0.3)
+    assert np.allclose(load / np.linalg.norm(load), beam.point_load(0.35) / np.linalg.norm(beam.point_load(0.35)))
+    f = np.array([case.force(t) @ phi[:, 0] for t in np.linspace(0, T1, 2001)])  # spectrum above the band
+    spectrum = np.abs(np.fft.rfft(f))
+    assert np.fft.rfftfreq(f.size, T1 / 2000)[spectrum.argmax()] * 2 * np.pi > rec.band[1] * omega[3]
+    chirp = cases["chirp"].force(0.37 * T1)
+    assert abs(chirp @ phi[:, 0]) > 0 and abs(chirp @ phi[:, 1]) > 0  # modes 1 and 2 both driven
+    static = cases["static-decay"]
+    assert np.abs(static.q0[w]).max() == pytest.approx(spec.held_out.static_peak * beam.thickness)
+    f_int = np.asarray(truth.tangent_function(static.q0)[0]).ravel()
+    assert np.abs(f_int[u]).max() < 1e-8 * np.abs(f_int).max()  # axial DOFs released in balance
+    assert np.abs(cases["modal-decay"].qdot0).max() > 0  # training shapes start at rest
+
+    case = cases["static-decay"]
+    q, v = reach.BEAM_TRUTH(truth, case)
+    q_ref, v_ref = reach.cvodes(truth, case)
+    assert np.abs(q[:, w]).max() > 0.5 * beam.thickness
+    assert reach.global_error(q_ref, q) < 1e-4 and reach.global_error(v_ref, v) < 1e-3
+
+
+def test_linearized_beam_stays_sparse_and_integrates_implicitly():
+    truth = get_system("beam-6")
+    lin = baselines.linearized_system(truth)
+    K = lin.tangent_function(np.zeros(truth.n))[1]
+    assert K.nnz() < truth.n**2 / 2
+    case = reach.SYSTEMS["beam-17"].held_out.cases(truth, short=True)["chirp"]
+    q, _ = reach.BEAM_TRUTH(lin, case)
+    q_ref, _ = reach.cvodes(lin, case)
+    assert reach.global_error(q_ref, q) < 1e-4
+
+
+def test_in_child_returns_the_result_and_its_peak_memory():
+    big = 200  # MB allocated in the child only
+    result, peak, start = reach.in_child(lambda: dict(total=float(np.ones(big * 2**17).sum())))
+    assert result == dict(total=big * 2**17) and peak > big and start > 0
+    with pytest.raises(RuntimeError, match="ZeroDivisionError"):
+        reach.in_child(lambda: 1 / 0)
