@@ -38,9 +38,10 @@ is one-dimensional in x / L (a chain's DOF i sits at (i + 1) / n). The cases:
                  to ``chirp`` [1] omega_2 over the case
 ``static-decay`` free decay from the linear static deflection shape of a uniform load,
                  peak ``static_peak`` x scale
-``modal-decay``  free decay from modes ``modal_modes`` (weights ``modal_weights``), peak
-                 ``modal_peak`` x scale, with the velocity of the same modes at their own
-                 frequencies (training initial shapes have none)
+``modal-decay``  free decay from modes ``modal_modes`` (weights ``modal_weights``; each mode
+                 signed so that the load p = x / L does positive work on it, the same shape
+                 on every mesh), peak ``modal_peak`` x scale, with the velocity of the same
+                 modes at their own frequencies (training initial shapes have none)
 
 A beam's initial shapes are released with the axial DOFs in static balance with the
 transverse ones (:meth:`Beam.condense_axial`, as the training recipes do).
@@ -223,13 +224,15 @@ class GlobalHeldOut:
         rec = self.recipe
         K = max(rec.modes, 2, max(self.modal_modes))
         omega, phi = structure.modes(K)
+        ramp_load = structure.distributed_load(lambda x: x)
+        phi = phi * np.sign(ramp_load @ phi)  # signs of the physics, not of the mesh's largest entry
         T1 = 2.0 * np.pi / omega[0]
         t_end, dt = (2.0 if short else self.periods) * T1, T1 / rec.samples_per_period
         top = rec.band[1] * omega[rec.modes - 1]
         rest = np.zeros(truth.n)
         free = LoadHistory(rest, _zero)
         point = structure.unit(structure.point_load(self.point))
-        ramp = structure.unit(structure.distributed_load(lambda x: x))
+        ramp = structure.unit(ramp_load)
         uniform = structure.static(structure.distributed_load(lambda x: np.ones_like(x)))
         w_hi = [f * top for f in self.band_factors]
         w_lo = [f * omega[0] for f in self.slow_factors]
