@@ -92,19 +92,22 @@ def cvodes(system: MechanicalSystem, case: Case, tolerances=TRUTH_TOLERANCES):
 class Implicit:
     """The truth integrator of a stiff FE model: llnn_sym.implicit (energy-conserving AVF).
 
-    ``substeps`` steps per sample; the error of the result is estimated by Richardson,
-    ||q_s - q_{s/2}||_F / ||q_s||_F / 3 (second order), see :meth:`error_estimate`.
+    ``substeps`` steps per sample; Newton tolerance rtol 1e-10 x max|q| + ``atol`` (in the
+    units of q: without an absolute floor the test fails on round-off when a nearly
+    single-mode motion passes through q ~ 0, measured on beam-335). The error of the result is
+    estimated by Richardson, ||q_s - q_{s/2}||_F / ||q_s||_F / 3 (second order), see
+    :meth:`error_estimate`.
     """
 
     substeps: int
+    atol: float
 
     def __call__(self, system: MechanicalSystem, case: Case):
         return self.run(system, case, self.substeps)
 
-    @staticmethod
-    def run(system: MechanicalSystem, case: Case, substeps: int):
+    def run(self, system: MechanicalSystem, case: Case, substeps: int):
         sol = integrate_implicit(system, lambda t: np.asarray(case.force(t), float)[None], case.t,
-                                 case.q0[None], case.qdot0[None], substeps=substeps)
+                                 case.q0[None], case.qdot0[None], substeps=substeps, atol=self.atol)
         return sol.q[0], sol.qdot[0]
 
     def error_estimate(self, system: MechanicalSystem, case: Case, q: np.ndarray) -> float:
@@ -163,8 +166,9 @@ BEAM_HELD_OUT = GlobalHeldOut(BEAM_RECIPE, point=0.35, level=35.0, band_factors=
 CHAIN_HELD_OUT = GlobalHeldOut(RECIPES["duffing-N"]["global"], point=1.0, level=6.0, band_factors=(1.2, 1.5),
                                slow_level=2.0, slow_factors=(0.2, 0.35), chirp_level=0.5, chirp=(0.5, 1.3),
                                static_peak=1.0, modal_peak=1.5)
-#: AVF steps per sample of the beams' truth (dt = T1 / 50): Richardson error estimate <= 3e-3
-BEAM_TRUTH = Implicit(substeps=32)
+#: AVF steps per sample of the beams' truth (dt = T1 / 50; Richardson error estimates in
+#: benchmarks/RESULTS.md), Newton atol 1e-12 m (1e-9 h)
+BEAM_TRUTH = Implicit(substeps=32, atol=1e-12)
 
 
 def _beam(elements: int) -> SystemSpec:
@@ -388,7 +392,7 @@ def linear_entry(truth, spec: SystemSpec, score) -> dict:
 
 def _describe(integrator) -> str:
     if isinstance(integrator, Implicit):
-        return f"AVF (llnn_sym.implicit), {integrator.substeps} steps per sample"
+        return f"AVF (llnn_sym.implicit), {integrator.substeps} steps per sample, Newton atol {integrator.atol:g}"
     return "CVODES BDF, rtol 1e-10, atol 1e-12"
 
 
