@@ -322,10 +322,14 @@ def train_llnn(config: str, overrides: list[str], data_path: Path, run_dir: Path
 
 
 def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -> dict:
+    """The L-LNN's CasADi rebuild (equal to the torch model to ~1e-15, see llnn export) on the
+    cases, by CVODES BDF like POD-Galerkin: adaptive and stiff-safe, and much faster than
+    scipy's solve_ivp stepping the torch model."""
+    from llnn_sym.rom import rom_from_run
     from training.run_folder import load_model
-    from training.validate import simulate_model
 
-    model, cfg = load_model(run)
+    _, cfg = load_model(run)
+    rom = rom_from_run(_resolve(run), sym="SX")
     metrics = trained["metrics"] if trained else json.loads(
         (Path(_resolve(run)) / "metrics.json").read_text())
     entry = dict(model="llnn", n=cfg.model.n, m=cfg.model.m, state_dim=2 * cfg.model.m,
@@ -333,8 +337,9 @@ def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -
                  peak_rss_mb=trained["peak_rss_mb"] if trained else None,
                  details=dict(run=str(run), epochs=metrics.get("epochs"), best_epoch=metrics.get("best_epoch"),
                               selected_on=metrics.get("selected_on"),
-                              wall_s=trained["wall_s"] if trained else None))
-    return _scored(entry, _guarded(lambda case: simulate_model(model, case)), cases, truth_runs, paper, keep)
+                              wall_s=trained["wall_s"] if trained else None,
+                              integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+    return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep)
 
 
 def _resolve(run: str):

@@ -189,6 +189,7 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
         "q_shift": system.params["q_shift"].tolist(),
         "q_scale": system.params["q_scale"].tolist(),
         "energy_scale": system.params["energy_scale"],
+        "kinetic_scale": system.params["kinetic_scale"],
         "model": config.to_dict(),
         "coordinate_names": list(system.coordinate_names),
         "physical_names": list(system.physical_names),

@@ -43,7 +43,9 @@ node-major DOFs), factored by LAPACK's banded Cholesky (``scipy.linalg.solveh_ba
 banded LU if a matrix is not positive definite).
 
 Convergence: the iterate at which the residual was last evaluated is accepted when the
-Newton correction from it satisfies max_i |dq_i| <= atol + rtol max_i |q_i| in every series.
+Newton correction from it satisfies max_i |dq_i| <= atol + rtol max_i |q_i| in every series,
+with max_i |q_i| floored at the largest it has been in that series (a motion through q = 0
+is not judged on round-off).
 The returned accelerations are those of the equation of motion at each sample's state
 and force, q'' = M^-1 (f - C q' - f_int(q)) (the datasets' convention).
 """
@@ -238,6 +240,8 @@ def integrate_implicit(
     out = {k: np.empty((t.size, S, n)) for k in ("q", "qdot", "qddot")}
     out["q"][0], out["qdot"][0], out["qddot"][0] = q, v, qdd
     iterations = 0
+    peak = np.abs(q).max(axis=1)  # (S,) largest |q| so far: the relative test's floor, so that
+    # a motion through q = 0 (all DOFs at once) is not judged on round-off
     for k in tqdm(range(t.size - 1), desc=desc, unit="sample", disable=not progress):
         for j in range(substeps):
             time = t[k + 1] if j == substeps - 1 else t[k] + (j + 1) * h
@@ -262,7 +266,7 @@ def integrate_implicit(
                 dq = -banded.solve(base, k_values, r)
                 step = np.abs(dq).max(axis=1)
                 check_finite(q1, step, time, it)
-                done = step <= atol + rtol * np.abs(q1).max(axis=1)
+                done = step <= atol + rtol * np.maximum(np.abs(q1).max(axis=1), peak)
                 if done.all():
                     break
                 # backtracking on the 2-norm of each unconverged series' residual: halve the
@@ -278,7 +282,7 @@ def integrate_implicit(
                 q1 = q1 + lam[:, None] * dq
                 r, norm, f_int, k_values, a1, v1 = trial
             else:
-                worst = int(np.argmax(step / (atol + rtol * np.abs(q1).max(axis=1) + 1e-300)))
+                worst = int(np.argmax(step / (atol + rtol * np.maximum(np.abs(q1).max(axis=1), peak) + 1e-300)))
                 raise SimulationError(
                     f"{form.system.name}: Newton did not converge in {max_iterations} iterations "
                     f"at t = {time:.6g} (series {worst}: last correction {step[worst]:.3g} against "
@@ -286,6 +290,7 @@ def integrate_implicit(
                     "or the initial amplitude")
             qdd = accelerate(f1, v1, f_int)
             q, v, a = q1, v1, a1
+            peak = np.maximum(peak, np.abs(q).max(axis=1))
         out["q"][k + 1], out["qdot"][k + 1], out["qddot"][k + 1] = q, v, qdd
     arrays = {key: value.transpose(1, 0, 2) for key, value in out.items()}
     return ImplicitSolution(t=t, **arrays, newton_iterations=iterations)

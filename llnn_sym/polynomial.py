@@ -58,6 +58,17 @@ def polynomial_expr(tensors: list[np.ndarray], z: Expr) -> Expr:
     return out
 
 
+def polynomial_hessian(tensors: list[np.ndarray], z: np.ndarray) -> np.ndarray:
+    """The Hessian of V_poly at z, (m, m): sum_{d>=2} T_d[z, ..., z, :, :] / (d - 2)!."""
+    out = np.zeros((z.size, z.size))
+    for d, T in enumerate(tensors, start=1):
+        for _ in range(d - 2):
+            T = T @ z
+        if d >= 2:
+            out += T / math.factorial(d - 2)
+    return out
+
+
 def _monomials(m: int, degree: int) -> list[tuple[int, ...]]:
     """Every multiset of 1..degree latent indices (sorted tuples)."""
     return [a for d in range(1, degree + 1) for a in itertools.combinations_with_replacement(range(m), d)]

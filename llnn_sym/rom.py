@@ -6,7 +6,7 @@ expressions with the normalization folded in, so the system takes and returns
 physical units:
 
     encoder  z = E((q - q_shift) / q_scale)          decoder  q = q_shift + q_scale D(z)
-    V(z)     = energy_scale P(z)
+    V(z)     = energy_scale (P(z) + V_poly(z))   (V_poly: model.potential_degree, llnn_sym.polynomial)
     structured T: M(z) = kinetic_scale (L(z) L(z)^T + eps I) in closed form
     mlp T:        T(z, zdot) = kinetic_scale K([z; zdot]),  M = d2T/dzdot2
                   (kinetic_scale: energy_scale in runs that do not save it)
@@ -22,8 +22,8 @@ its ``.casadi`` files, see :mod:`llnn_sym.rom_folder`).
 The system's ``params`` hold the metadata: ``alpha``, ``beta``, ``kinetic``
 (variant), ``activation``, ``mass_epsilon``, ``damping`` (variant; ``damping_matrix``
 (m, m) for ``reference``) and the training normalization
-``q_shift``, ``q_scale`` ((n,) arrays, the range the model was trained on) and
-``energy_scale``.
+``q_shift``, ``q_scale`` ((n,) arrays, the range the model was trained on),
+``energy_scale`` and ``kinetic_scale``.
 """
 from __future__ import annotations
 
@@ -185,6 +185,7 @@ def rom_from_arrays(
             q_shift=shift,
             q_scale=scale,
             energy_scale=energy_scale,
+            kinetic_scale=kinetic_scale,
         ),
     )
     if config.damping == "reference":  # the Rayleigh matrix frozen at z0 = encode(0)

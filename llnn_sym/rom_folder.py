@@ -137,7 +137,7 @@ def _check_against(meta: dict, system: MechanicalSystem, path: Path) -> None:
     """rom.json's n, m, variants, alpha, beta and normalization agree with the rebuilt model."""
     actual = {"n": system.n, "m": system.m, **{k: system.params[k] for k in (
         "kinetic", "activation", "mass_epsilon", "damping", "alpha", "beta", "energy_scale",
-        "q_shift", "q_scale", "damping_matrix") if k in system.params}}
+        "kinetic_scale", "q_shift", "q_scale", "damping_matrix") if k in system.params}}
     for key, value in actual.items():
         if key not in meta:
             continue

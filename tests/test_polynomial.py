@@ -70,3 +70,31 @@ def test_a_fitted_start_already_balances_the_forces_of_a_duffing_chain(tmp_path)
         RunConfig(ModelConfig(n=6, m=4), train=TrainConfig(init="fit"))
     with pytest.raises(ConfigError, match="potential_degree must be"):
         ModelConfig(n=6, m=4, potential_degree=5)
+
+
+def test_a_kinetic_scale_of_its_own_reaches_the_casadi_rebuild():
+    torch.manual_seed(1)
+    cfg = ModelConfig(n=4, m=2, potential_degree=2, potential_depth=1, potential_width=8,
+                      kinetic_width=8, encoder_width=8, decoder_width=8)
+    model = LLNN(cfg).double()
+    model.set_normalization(np.zeros(4), np.ones(4), 2.0, kinetic_scale=7.0)
+    system = rom_from_arrays(cfg, weight_arrays(model), sym="SX")
+    z = torch.randn(2, dtype=torch.float64)
+    np.testing.assert_allclose(np.array(system.mass_function(z.numpy(), np.zeros(2))),
+                               model.W(z[None])[0].detach().numpy(), rtol=1e-12)
+    assert system.params["kinetic_scale"] == 7.0 and system.params["energy_scale"] == 2.0
+
+
+def test_resume_refuses_to_change_how_the_model_was_set_up(tmp_path):
+    data = generate("duffing-6", recipe="global", series=6, seed=1, progress=False)
+    data.meta["system"] = "two-dof"
+    model = ModelConfig(n=6, m=3, potential_degree=4, damping="reference", encoder_depth=0,
+                        decoder_depth=0, potential_depth=1, potential_width=8, kinetic_width=8)
+    base = dict(epochs=2, pod=True, scale="global", init="fit", dtype="float64")
+    train(RunConfig(model, train=TrainConfig(**base)), tmp_path, data, progress=False)
+    with pytest.raises(ConfigError, match="train.init"):
+        train(RunConfig(model, train=TrainConfig(**{**base, "epochs": 3, "init": "default"})), tmp_path, data,
+              resume=True, progress=False)
+    resumed = train(RunConfig(model, train=TrainConfig(**{**base, "epochs": 3})), tmp_path, data,
+                    resume=True, progress=False)
+    assert resumed.metrics["epochs"] == 3

@@ -125,8 +125,9 @@ class TrainConfig:
         (eq. 14), while Algorithm 2 drives the latent ODE with J_dec^T f: two models
         unless J_enc J_dec = I. ``consistent``: J_enc^T f_z against J_enc^T J_dec^T f,
         i.e. the latent force against the generalized force J_dec^T f that simulation
-        uses (the target is not differentiated). With ``pod`` both give the same
-        gradients (J_enc^T J_dec^T = Phi Phi^T, and f - Phi Phi^T f is constant).
+        uses (the target is not differentiated). With ``pod``, ``scale = "global"`` and the
+        Euclidean inner product both give the same gradients (J_enc^T J_dec^T = Phi Phi^T, and
+        f - Phi Phi^T f is constant); not with per-DOF scales or a mass-weighted basis.
     init : {"default", "fit"}
         ``fit`` starts training at the least-squares Lagrangian of the latent training
         data (constant mass, damping, the polynomial part of V;
@@ -217,9 +218,10 @@ class RunConfig:
             raise ConfigError("train.init = 'fit' starts a constant structured mass and the polynomial "
                               "part of V: it needs model.kinetic = 'structured' and model.potential_degree "
                               f">= 2 (got {self.model.kinetic!r} and {self.model.potential_degree})")
-        if self.model.m > self.model.n:
-            raise ConfigError(f"model.m = {self.model.m} latent coordinates must not exceed "
-                              f"model.n = {self.model.n} DOFs")
+        if self.train.pod_inner != "euclidean" and not self.train.pod:
+            raise ConfigError("train.pod_inner weights the POD basis: it needs train.pod = true")
+        if self.train.selection != "active" and not self.train.rollout_seconds:
+            raise ConfigError("train.selection chooses the rollout score: it needs train.rollout_seconds > 0")
 
     def to_dict(self) -> dict[str, dict]:
         """``{"model": {...}, "data": {...}, "train": {...}}`` with TOML key names."""

@@ -99,7 +99,8 @@ def substeps(model, dt: float, limit: int = 64) -> int:
         _, HV = potential_grad_hvp(model, _activation_derivatives(model.cfg.activation), z0.expand(m, m), eye)
         W = latent_mass(model, z0, torch.zeros_like(z0))[0]
         K = (model.energy_scale * 0.5 * (HV + HV.T)).double().numpy()
-        C = (reference_damping(model) if model.cfg.damping == "reference" else model.alpha * W).double().numpy()
+        C = (reference_damping(model) if model.cfg.damping == "reference"
+             else model.alpha * W + model.beta * torch.as_tensor(K, dtype=W.dtype)).double().numpy()
         W = W.double().numpy()
     try:
         stiff = np.linalg.eigvals(np.linalg.solve(W, K))

@@ -167,6 +167,7 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
         enc.bias.zero_()
         dec.bias.zero_()
         model.energy_scale.fill_(energy_scale)
+        model.kinetic_scale.fill_(energy_scale)
     model.encoder.requires_grad_(False)
     model.decoder.requires_grad_(False)
     return dict(captured=basis.captured(), energy_scale=energy_scale)
@@ -198,7 +199,7 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     -------
     float: the fit's relative residual.
     """
-    from llnn_sym.polynomial import fit_lagrangian
+    from llnn_sym.polynomial import fit_lagrangian, polynomial_hessian
 
     from .loss import latent_input, latent_kinematics
 
@@ -221,7 +222,7 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         rows, cols = model._tril_rows.numpy(), model._tril_cols.numpy()
         entries = L[rows, cols]
         diag = rows == cols
-        entries[diag] = np.log(np.expm1(entries[diag]))  # softplus^-1
+        entries[diag] = [_inv_softplus(v) for v in entries[diag]]
         last = linear_layers(model.kinetic)[-1]
         last.weight.zero_()
         last.bias.copy_(torch.as_tensor(entries))
@@ -231,19 +232,12 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         last.weight.zero_()
         last.bias.zero_()
         z0 = model.encode(q.new_zeros(1, cfg.n)).double().numpy()[0]
-        K0 = sum(_hessian_term(T, z0, d) for d, T in enumerate(fit["tensors"], start=1) if d >= 2)
+        K0 = polynomial_hessian(fit["tensors"], z0)
         A = np.stack([fit["M"].ravel(), K0.ravel()], 1)
         alpha, beta = np.maximum(np.linalg.lstsq(A, fit["D"].ravel(), rcond=None)[0], 1e-6)
         model.alpha_raw.fill_(_inv_softplus(float(alpha)))
         model.beta_raw.fill_(_inv_softplus(float(beta)))
     return fit["residual"]
-
-
-def _hessian_term(T: np.ndarray, z: np.ndarray, d: int) -> np.ndarray:
-    """The Hessian of T[z, ..., z] / d! at z, (m, m), for a symmetric T of order d >= 2."""
-    for _ in range(d - 2):
-        T = T @ z
-    return T / math.factorial(d - 2)
 
 
 def system_mass(name: str) -> np.ndarray:
@@ -256,6 +250,14 @@ def system_mass(name: str) -> np.ndarray:
     except ValueError as exc:
         raise ConfigError(f"train.pod_inner = 'mass' needs the mass matrix of data.system = {name!r}: "
                           f"{exc}") from None
+
+
+def _checked_mass(name: str, n: int) -> np.ndarray:
+    M = system_mass(name)
+    if M.shape != (n, n):
+        raise ConfigError(f"train.pod_inner = 'mass': data.system = {name!r} has n = {M.shape[0]} DOFs, "
+                          f"the data n = {n}; set data.system to the data's system")
+    return M
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -331,7 +333,7 @@ def train(
         scales = LossScales.unit(n, dtype)
     if tc.pod:
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n),
-                            system_mass(cfg.data.system) if tc.pod_inner == "mass" else None)
+                            _checked_mass(cfg.data.system, n) if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
         init_from_fit(model, *train_t)
     if initial_weights is not None:
@@ -357,6 +359,10 @@ def train(
                     f"cannot resume {run_dir}: its [{table}] table differs from this config's; "
                     "only [train] keys may change on --resume"
                 )
+        changed = [k for k in _SETUP_KEYS if saved["train"].get(k) != cfg.to_dict()["train"][k]]
+        if changed:
+            raise ConfigError(f"cannot resume {run_dir}: train.{', train.'.join(changed)} set up the model "
+                              "at the start (normalization, basis, initialization) and cannot change on --resume")
         if ckpt["data_fingerprint"] != data_id:
             raise ConfigError(f"cannot resume {run_dir}: it was trained on a different dataset")
         model.load_state_dict(ckpt["model"])
@@ -506,6 +512,10 @@ def _kept(epoch: int | None, run_dir: Path) -> str:
     if epoch is None:
         return f"no checkpoint was written, {run_dir} is as it was"
     return f"the last good checkpoint (epoch {epoch}) is kept in {run_dir}"
+
+
+#: [train] keys that shape the model before the first epoch: fixed for a run's life
+_SETUP_KEYS = ("normalize", "scale", "pod", "pod_inner", "init")
 
 
 def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason, saved: dict) -> dict:
