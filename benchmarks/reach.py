@@ -162,10 +162,12 @@ BEAM_RECIPE = RECIPES["beam-N"]["modal"]
 BEAM_HELD_OUT = GlobalHeldOut(BEAM_RECIPE, point=0.35, level=35.0, band_factors=(1.2, 1.5), slow_level=2.0,
                               slow_factors=(0.2, 0.35), chirp_level=0.2, chirp=(0.5, 1.3), static_peak=1.0,
                               modal_peak=1.5)
-#: the duffing-50 chain on the ``global`` recipe: the point load on the last mass
-CHAIN_HELD_OUT = GlobalHeldOut(RECIPES["duffing-N"]["global"], point=1.0, level=6.0, band_factors=(1.2, 1.5),
-                               slow_level=2.0, slow_factors=(0.2, 0.35), chirp_level=0.5, chirp=(0.5, 1.3),
-                               static_peak=1.0, modal_peak=1.5)
+#: the duffing-50 chain on the ``global`` recipe: the point load on the last mass; levels and
+#: peaks just above the recipe's (loads 0.01-0.1, initial peaks <= 0.2; its responses peak at
+#: 0.13-0.29), not in the strongly nonlinear regime where no 8-dimensional ROM holds the response
+CHAIN_HELD_OUT = GlobalHeldOut(RECIPES["duffing-N"]["global"], point=1.0, level=0.3, band_factors=(1.2, 1.5),
+                               slow_level=0.15, slow_factors=(0.2, 0.35), chirp_level=0.1, chirp=(0.5, 1.3),
+                               static_peak=0.25, modal_peak=0.3)
 #: AVF steps per sample of the beams' truth (dt = T1 / 50; Richardson error estimates in
 #: benchmarks/RESULTS.md), Newton atol 1e-12 m (1e-9 h)
 BEAM_TRUTH = Implicit(substeps=32, atol=1e-12)

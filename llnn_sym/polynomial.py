@@ -104,7 +104,8 @@ def _symmetric_matrix(values: np.ndarray, m: int) -> np.ndarray:
     return A + np.triu(A, 1).T
 
 
-def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0) -> dict:
+def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
+                   ridge: float = 0.0) -> dict:
     """Least-squares M (m, m), D (m, m) and T_1..T_degree of M zddot + D zdot + grad V_poly = force.
 
     Parameters
@@ -115,6 +116,9 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
         Highest order of V_poly, 2 to 4.
     samples : int
         At most this many samples (a seeded random subset) enter the fit.
+    ridge : float
+        Tikhonov weight on the potential's coefficients (columns scaled to unit norm first),
+        0 for plain least squares; it keeps poorly excited directions of V from extrapolating.
 
     Returns
     -------
@@ -135,8 +139,13 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     b = force.reshape(-1)
     norms = np.linalg.norm(A, axis=0)
     norms[norms == 0] = 1.0
-    coef = np.linalg.lstsq(A / norms, b, rcond=1e-12)[0] / norms
     k = m * (m + 1) // 2
+    scaled, rhs = A / norms, b
+    if ridge > 0:
+        penalty = np.zeros((A.shape[1] - 2 * k, A.shape[1]))
+        penalty[:, 2 * k:] = np.sqrt(ridge) * np.eye(A.shape[1] - 2 * k)
+        scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([b, np.zeros(penalty.shape[0])])
+    coef = np.linalg.lstsq(scaled, rhs, rcond=1e-12)[0] / norms
     tensors = [np.zeros((m,) * d) for d in range(1, degree + 1)]
     for c, a in zip(coef[2 * k:], monomials):
         value = c * math.prod(math.factorial(a.count(i)) for i in set(a))

@@ -122,3 +122,14 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
     np.testing.assert_allclose(J_enc, J_dec.T @ M / gram[0, 0], rtol=1e-8, atol=1e-12)  # encoder = Phi^T M / ...
     with pytest.raises(ConfigError, match="pod_inner = 'mass'"):
         system_mass("no-such-system")
+
+
+@pytest.mark.parametrize("name", ["two_dof", "five_dof", "duffing_50", "beam_17", "beam_335"])
+def test_every_shipped_config_loads_and_builds_its_model(name):
+    from pathlib import Path
+
+    from training.config import load_config
+
+    cfg = load_config(Path(__file__).parents[1] / "training" / "configs" / f"{name}.toml")
+    model = LLNN(cfg.model)
+    assert model.cfg.n >= model.cfg.m and sum(p.numel() for p in model.parameters()) > 0

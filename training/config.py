@@ -133,6 +133,8 @@ class TrainConfig:
         data (constant mass, damping, the polynomial part of V;
         :func:`training.trainer.init_from_fit`); needs ``model.kinetic = "structured"``
         and ``model.potential_degree`` >= 2.
+    fit_ridge : float
+        Tikhonov weight of that fit on the potential's coefficients (0: plain least squares).
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
@@ -169,6 +171,7 @@ class TrainConfig:
     projection: str = "paper"
     selection: str = "active"
     init: str = "default"
+    fit_ridge: float = 0.0
     threads: int = 1
 
     def __post_init__(self):
@@ -179,6 +182,7 @@ class TrainConfig:
         _check_range(self, "train", "scheduler_factor", 0.0, 1.0, open_=True)
         _check_range(self, "train", "time_budget_s", 0.0, math.inf)
         _check_range(self, "train", "rollout_seconds", 0.0, math.inf)
+        _check_range(self, "train", "fit_ridge", 0.0, math.inf)
         if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
             raise ConfigError(f"train.ema_decay must be in [0, 1) (0: off), got {self.ema_decay!r}")
         for key in ("batch_size", "epochs", "checkpoint_every", "rollout_every"):
