@@ -107,7 +107,7 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
 
     data = generate("beam-6", recipe="modal", series=3, seed=0, progress=False)
     n = data.n
-    M = system_mass("beam-6")
+    M = system_mass("beam-6", data.n)
     model = LLNN(ModelConfig(n=n, m=3, encoder_depth=0, decoder_depth=0, potential_depth=1,
                              potential_width=8, kinetic_width=8)).double()
     q, f = data.q.reshape(-1, n), data.f.reshape(-1, n)
@@ -121,7 +121,7 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
     np.testing.assert_allclose(gram / gram[0, 0], np.eye(3), atol=1e-10)
     np.testing.assert_allclose(J_enc, J_dec.T @ M / gram[0, 0], rtol=1e-8, atol=1e-12)  # encoder = Phi^T M / ...
     with pytest.raises(ConfigError, match="pod_inner = 'mass'"):
-        system_mass("no-such-system")
+        system_mass("no-such-system", 3)
 
 
 @pytest.mark.parametrize("name", ["two_dof", "five_dof", "duffing_50", "beam_17", "beam_335"])

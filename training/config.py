@@ -111,8 +111,9 @@ class TrainConfig:
         differ by orders of magnitude, e.g. axial and transverse displacements).
     pod : bool
         Fix the linear autoencoder (``model.encoder_depth = decoder_depth = 0``) to the
-        POD basis of the normalized training displacements: decode z = Phi S z,
-        encode = S^-1 Phi^T, with S the rms of each POD coordinate (so z is O(1)).
+        POD basis of the normalized training displacements: decode z = s Phi z,
+        encode = Phi^T W / s, with s one scale for all coordinates, their rms (so z is
+        O(1)), and W the POD's inner product (``pod_inner``).
         Encoder and decoder are then one coordinate map by construction
         (E(D(z)) = z, J_enc J_dec = I) and are not trained.
     pod_inner : {"euclidean", "mass"}

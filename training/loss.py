@@ -166,15 +166,21 @@ def latent_force(model: LLNN, z, zdot, zddot):
     return inertial_mixed - dT_dz + es * dV + damping
 
 
-def reference_damping(model: LLNN):
-    """C0 = alpha H_T(z0) + beta H_V(z0), z0 = encode(0): the constant damping matrix of
-    ``model.damping = "reference"``, (m, m), symmetric."""
+def reference_matrices(model: LLNN):
+    """H_T and H_V at the reference configuration z0 = encode(0), zdot = 0: (m, m) each,
+    symmetric (the latent mass and linear stiffness there)."""
     act = _activation_derivatives(model.cfg.activation)
     m = model.cfg.m
     z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
     _, HV = potential_grad_hvp(model, act, z0.expand(m, m), torch.eye(m, dtype=z0.dtype, device=z0.device))
-    HT = latent_mass(model, z0, torch.zeros_like(z0))[0]
-    return model.alpha * HT + model.beta * model.energy_scale * 0.5 * (HV + HV.T)
+    return latent_mass(model, z0, torch.zeros_like(z0))[0], model.energy_scale * 0.5 * (HV + HV.T)
+
+
+def reference_damping(model: LLNN):
+    """C0 = alpha H_T(z0) + beta H_V(z0), z0 = encode(0): the constant damping matrix of
+    ``model.damping = "reference"`` (and the paper's law at z0), (m, m), symmetric."""
+    HT, HV = reference_matrices(model)
+    return model.alpha * HT + model.beta * HV
 
 
 def _structured_kinetic_terms(model: LLNN, act, z, zdot, zddot):

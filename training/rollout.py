@@ -28,8 +28,8 @@ import torch
 from llnn_sym.metrics import active_dofs, global_error
 
 from .datasets import Dataset
-from .loss import (_activation_derivatives, decode_state, latent_force, latent_input, latent_kinematics,
-                   latent_mass, potential_grad_hvp, reference_damping)
+from .loss import (decode_state, latent_force, latent_input, latent_kinematics, latent_mass,
+                   reference_damping, reference_matrices)
 
 
 def rollout_error(model, series: Dataset, seconds: float, metric: str = "active") -> float:
@@ -92,16 +92,9 @@ def substeps(model, dt: float, limit: int = 64) -> int:
     """RK4 substeps per sample interval dt so that omega_max dt / substeps <= 0.5, omega_max
     the largest of the model's linear frequencies and damping rates at z0 = encode(0)
     (eigenvalues of W^-1 H_V and W^-1 C), at most ``limit``; 1 if they are not finite."""
-    m = model.cfg.m
-    with torch.no_grad():
-        z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n))
-        eye = torch.eye(m, dtype=z0.dtype)
-        _, HV = potential_grad_hvp(model, _activation_derivatives(model.cfg.activation), z0.expand(m, m), eye)
-        W = latent_mass(model, z0, torch.zeros_like(z0))[0]
-        K = (model.energy_scale * 0.5 * (HV + HV.T)).double().numpy()
-        C = (reference_damping(model) if model.cfg.damping == "reference"
-             else model.alpha * W + model.beta * torch.as_tensor(K, dtype=W.dtype)).double().numpy()
-        W = W.double().numpy()
+    with torch.no_grad():  # C = alpha W + beta K at z0 under both damping laws
+        W, K = reference_matrices(model)
+        W, K, C = (x.double().numpy() for x in (W, K, reference_damping(model)))
     try:
         stiff = np.linalg.eigvals(np.linalg.solve(W, K))
         damp = np.linalg.eigvals(np.linalg.solve(W, C))

@@ -223,7 +223,7 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         rows, cols = model._tril_rows.numpy(), model._tril_cols.numpy()
         entries = L[rows, cols]
         diag = rows == cols
-        entries[diag] = [_inv_softplus(v) for v in entries[diag]]
+        entries[diag] = [_inv_softplus(value) for value in entries[diag]]
         last = linear_layers(model.kinetic)[-1]
         last.weight.zero_()
         last.bias.copy_(torch.as_tensor(entries))
@@ -241,20 +241,17 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     return fit["residual"]
 
 
-def system_mass(name: str) -> np.ndarray:
-    """The constant mass matrix (n, n) of the built-in system ``name`` (``train.pod_inner = "mass"``)."""
+def system_mass(name: str, n: int) -> np.ndarray:
+    """The constant mass matrix (n, n) of the built-in system ``name`` (``train.pod_inner = "mass"``),
+    checked to have the data's n."""
     from llnn_sym.structural import ConstantMassForm
     from llnn_sym.systems import get_system
 
     try:
-        return ConstantMassForm.from_system(get_system(name)).M.toarray()
+        M = ConstantMassForm.from_system(get_system(name)).M.toarray()
     except ValueError as exc:
         raise ConfigError(f"train.pod_inner = 'mass' needs the mass matrix of data.system = {name!r}: "
                           f"{exc}") from None
-
-
-def _checked_mass(name: str, n: int) -> np.ndarray:
-    M = system_mass(name)
     if M.shape != (n, n):
         raise ConfigError(f"train.pod_inner = 'mass': data.system = {name!r} has n = {M.shape[0]} DOFs, "
                           f"the data n = {n}; set data.system to the data's system")
@@ -334,7 +331,7 @@ def train(
         scales = LossScales.unit(n, dtype)
     if tc.pod:
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n),
-                            _checked_mass(cfg.data.system, n) if tc.pod_inner == "mass" else None)
+                            system_mass(cfg.data.system, n) if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
         init_from_fit(model, *train_t, ridge=tc.fit_ridge)
     if initial_weights is not None:
@@ -395,6 +392,7 @@ def train(
                 config=cfg.to_dict(), data_fingerprint=data_id, **state,
             ))
         saved["epoch"] = state["epoch"]
+        return best
 
     N = train_t[0].shape[0]
     stop_reason = "epochs"
@@ -462,8 +460,7 @@ def train(
                 break
     finally:
         bar.close()
-    checkpoint(stop_reason)
-    weights = state["best_weights"] or weight_arrays(judged)
+    weights = checkpoint(stop_reason)
     metrics = _metrics(cfg, state, N, stop_reason, weights)
     best = LLNN(cfg.model).to(dtype)
     load_weight_arrays(best, weights)
