@@ -328,13 +328,11 @@ def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -
     cases, by CVODES BDF like POD-Galerkin: adaptive and stiff-safe, and much faster than
     scipy's solve_ivp stepping the torch model."""
     from llnn_sym.rom import rom_from_run
-    from training.run_folder import load_model
 
-    _, cfg = load_model(run)
-    rom = rom_from_run(_resolve(run), sym="SX")
-    metrics = trained["metrics"] if trained else json.loads(
-        (Path(_resolve(run)) / "metrics.json").read_text())
-    entry = dict(model="llnn", n=cfg.model.n, m=cfg.model.m, state_dim=2 * cfg.model.m,
+    run_dir = _resolve(run)
+    rom = rom_from_run(run_dir, sym="SX")
+    metrics = trained["metrics"] if trained else json.loads((Path(run_dir) / "metrics.json").read_text())
+    entry = dict(model="llnn", n=rom.n, m=rom.m, state_dim=2 * rom.m,
                  train_s=metrics.get("train_seconds"),
                  peak_rss_mb=trained["peak_rss_mb"] if trained else None,
                  details=dict(run=str(run), epochs=metrics.get("epochs"), best_epoch=metrics.get("best_epoch"),
