@@ -4,6 +4,8 @@
                        C(0) qdot + dV/dq(0) + K(0) q = f), simulated like the truth
 ``fit_opinf``          Operator Inference (``opinf``, optional: the ``bench`` extra) on the
                        POD coordinates of the state [q; qdot]
+``fit_sindy``          SINDy with control (``pysindy``, optional: the ``bench`` extra) on the
+                       same POD coordinates and input basis as OpInf
 
 OpInf, as fitted here: POD of the training snapshots [q; qdot] (2n,) to r (= 2m, the
 state dimension of an L-LNN with m latent coordinates, so "the same size"); the time
@@ -19,10 +21,26 @@ from the start of the validation series with their recorded force (cubic spline 
 samples, as opinf's ``predict`` does); the training series are used for nothing else.
 Integration: opinf's ``predict`` (scipy ``solve_ivp``, DOP853 by default, BDF for stiff
 ROMs, rtol 1e-8, atol 1e-10).
+
+SINDy, as fitted here: the same POD state x (r,) and input u = U^T f (p,) as OpInf, the same
+exact derivatives; the model is dx/dt = Xi theta(x, u) with theta the monomials of x up to
+a degree d and u entering linearly (pysindy ``GeneralizedLibrary`` of a ``PolynomialLibrary``
+on x and a degree-1 one on u: a mechanical force enters the equations of motion linearly;
+products x u and powers of u are left out), fitted by sequentially thresholded ridge
+regression (``STLSQ``, ridge alpha ``SINDY_ALPHA``, columns normalized and each target
+scaled to unit norm, so a threshold tau drops a term whose share of its equation's
+derivative is below tau). The degree on ``SINDY_DEGREES`` (libraries of at most
+``SINDY_MAX_TERMS`` terms) and the threshold on ``SINDY_THRESHOLDS`` are chosen together
+like OpInf's, by the validation series' global q error (a candidate whose coefficients
+equal an earlier one's is not simulated again). Integration: scipy ``solve_ivp`` DOP853,
+rtol 1e-8, atol 1e-10, with the same blow-up stop and a budget of
+``SINDY_EVALUATIONS_PER_SAMPLE`` evaluations per sample; the library is evaluated as one product
+of powers (checked against pysindy's own ``predict`` at fit time).
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 import warnings
 
@@ -41,6 +59,14 @@ STRUCTURES = {"quadratic": "QuadraticOperator", "cubic": "CubicOperator"}
 TOLERANCES = dict(rtol=1e-8, atol=1e-10)
 #: relative singular value above which a training force direction is an input
 INPUT_RANK_TOL = 1e-10
+#: SINDy library degrees and STLSQ thresholds (on normalized columns) tried by :func:`fit_sindy`
+SINDY_DEGREES = (1, 2, 3, 4, 5)
+SINDY_THRESHOLDS = (0.0, 1e-3, 1e-2, 1e-1)
+SINDY_ALPHA = 1e-8
+#: libraries with more terms than this are skipped (memory: samples x terms doubles)
+SINDY_MAX_TERMS = 300
+#: right-hand-side evaluations per output sample before a SINDy rollout counts as failed
+SINDY_EVALUATIONS_PER_SAMPLE = 60
 #: a simulation whose POD state norm exceeds this multiple of the training maximum has blown up
 BLOWUP = 1e3
 
@@ -163,6 +189,174 @@ def fit_opinf(train, validation, r: int, regularizers=REGULARIZERS, structures=t
                     best = (err, structure, reg, model.copy())
     _, structure, reg, model = best
     return OpInfROM(basis, model, inputs, structure, reg, bound, selection, method)
+
+
+@dataclasses.dataclass(frozen=True)
+class SINDyROM:
+    """A fitted SINDy-with-control ROM of the state [q; qdot] (see the module docstring).
+
+    Attributes
+    ----------
+    basis : PODBasis
+        Of the snapshots [q; qdot], modes (2n, r).
+    inputs : (n, p) ndarray
+        Orthonormal input basis U: the ROM is driven by u = U^T f.
+    coefficients : (r, k) ndarray
+        Xi: dx/dt = Xi theta(x, u).
+    powers : (k, r + p) int ndarray
+        theta_j(x, u) = prod_i [x; u]_i ** powers[j, i].
+    degree : int
+    threshold : float
+    bound : float
+        POD-state norm beyond which a simulation counts as blown up.
+    selection : list of dict
+        ``{"degree", "threshold", "terms", "validation_global_e_q"}`` of every candidate.
+    """
+
+    basis: PODBasis
+    inputs: np.ndarray
+    coefficients: np.ndarray
+    powers: np.ndarray
+    degree: int
+    threshold: float
+    bound: float
+    selection: list
+
+    @property
+    def r(self) -> int:
+        return self.basis.r
+
+    @property
+    def terms(self) -> int:
+        """Non-zero coefficients of Xi."""
+        return int(np.count_nonzero(self.coefficients))
+
+    def rhs(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """dx/dt (r,) at x (r,) and u (p,)."""
+        return self.coefficients @ np.prod(np.concatenate([x, u]) ** self.powers, axis=1)
+
+    def simulate(self, t, force, q0, qdot0) -> tuple[np.ndarray, np.ndarray]:
+        """q, qdot (N, n) on the grid t (N,) under ``force`` (callable t -> (n,) or (N, n) samples).
+
+        Non-finite (inf) where the ROM blew up or the integrator stopped early.
+        """
+        from scipy.integrate import solve_ivp
+        from scipy.interpolate import CubicSpline
+
+        n, t = self.basis.modes.shape[0] // 2, np.asarray(t, float)
+        if callable(force):
+            u_of = lambda tk: np.asarray(force(tk), float) @ self.inputs  # noqa: E731
+        else:
+            u_of = CubicSpline(t, np.asarray(force, float) @ self.inputs)
+        blowup = lambda tk, x: np.linalg.norm(x) - self.bound  # noqa: E731
+        blowup.terminal = True
+        x0 = self.basis.project(np.concatenate([q0, qdot0]))
+        budget, calls = SINDY_EVALUATIONS_PER_SAMPLE * t.size, 0
+        failed = (np.full((t.size, n), np.inf), np.full((t.size, n), np.inf))
+
+        def rhs(tk, x):
+            nonlocal calls
+            calls += 1
+            if calls > budget:
+                raise _Budget
+            return self.rhs(x, u_of(tk))
+
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore")
+            try:
+                sol = solve_ivp(rhs, (t[0], t[-1]), x0, t_eval=t, events=blowup, method="DOP853", **TOLERANCES)
+            except _Budget:
+                return failed
+        if sol.y.shape[1] != t.size or not np.all(np.isfinite(sol.y)):
+            return failed
+        full = self.basis.reconstruct(sol.y.T)
+        return full[:, :n], full[:, n:]
+
+
+class _Budget(Exception):
+    """A SINDy rollout spent its evaluation budget (a stiff or exploding ROM)."""
+
+
+def fit_sindy(train, validation, r: int, degrees=SINDY_DEGREES, thresholds=SINDY_THRESHOLDS,
+              max_validation_series: int | None = None) -> SINDyROM:
+    """Fit and select a SINDy-with-control ROM of size r (see the module docstring).
+
+    Parameters
+    ----------
+    train, validation : training.datasets.Dataset
+    r : int
+        POD dimension of [q; qdot].
+    degrees : sequence of int
+        Polynomial degrees of the state library.
+    thresholds : sequence of float
+        STLSQ thresholds (0: plain ridge regression).
+    max_validation_series : int, optional
+        Use only the first this many validation series for selection (default all).
+    """
+    import pysindy as ps
+
+    n = train.n
+    X = np.concatenate([train.q, train.qdot], axis=-1).reshape(-1, 2 * n)
+    Xdot = np.concatenate([train.qdot, train.qddot], axis=-1).reshape(-1, 2 * n)
+    basis = pod_basis(X, r)
+    states, ddts = basis.project(X), Xdot @ basis.modes
+    inputs = _input_basis(train.f.reshape(-1, n))
+    u = train.f.reshape(-1, n) @ inputs
+    p = inputs.shape[1]
+    bound = BLOWUP * float(np.linalg.norm(states, axis=1).max())
+    val = list(range(validation.series if max_validation_series is None else
+                     min(max_validation_series, validation.series)))
+
+    scale = np.linalg.norm(ddts, axis=0)
+    best, selection, seen = None, [], []
+    for degree in degrees:
+        if math.comb(r + degree, degree) > SINDY_MAX_TERMS:
+            continue
+        for threshold in thresholds:
+            parts, columns = [ps.PolynomialLibrary(degree=degree)], [list(range(r))]
+            if p:
+                parts.append(ps.PolynomialLibrary(degree=1, include_bias=False))
+                columns.append(list(range(r, r + p)))
+            library = ps.GeneralizedLibrary(parts, inputs_per_library=columns)
+            model = ps.SINDy(optimizer=ps.STLSQ(threshold=threshold, alpha=SINDY_ALPHA, normalize_columns=True),
+                             feature_library=library)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                model.fit(states, t=1.0, x_dot=ddts / scale, u=u if p else None)
+            rom = SINDyROM(basis, inputs, np.asarray(model.coefficients()) * scale[:, None],
+                           _library_powers(library, r + p), degree, threshold, bound, selection)
+            every = max(1, len(states) // 7)
+            _check_library(rom, model, scale, states[::every][:7], u[::every][:7])
+            same = [e for c, e in seen if c.shape == rom.coefficients.shape and np.array_equal(c, rom.coefficients)]
+            if same:
+                err = same[0]
+            else:
+                q_pred = [rom.simulate(validation.t[s], validation.f[s], validation.q[s, 0],
+                                       validation.qdot[s, 0])[0] for s in val]
+                err = global_error(validation.q[val], np.array(q_pred))
+                seen.append((rom.coefficients, err))
+            selection.append(dict(degree=degree, threshold=threshold, terms=rom.terms, validation_global_e_q=err))
+            if best is None or err < best[0]:
+                best = (err, rom)
+    return best[1]
+
+
+def _library_powers(library, variables: int) -> np.ndarray:
+    """Exponents (k, variables) of a fitted GeneralizedLibrary of PolynomialLibrary parts."""
+    blocks = []
+    for part, columns in zip(library.libraries, library.inputs_per_library):
+        powers = np.zeros((part.powers_.shape[0], variables), dtype=int)
+        powers[:, np.asarray(columns, int)] = part.powers_
+        blocks.append(powers)
+    return np.concatenate(blocks)
+
+
+def _check_library(rom: SINDyROM, model, scale, states: np.ndarray, u: np.ndarray) -> None:
+    """Raise unless :meth:`SINDyROM.rhs` equals pysindy's ``predict`` (times ``scale``) on a few samples."""
+    expected = model.predict(states, u=u if u.shape[1] else None) * scale
+    ours = np.array([rom.rhs(x, uk) for x, uk in zip(states, u)])
+    if not np.allclose(ours, expected, rtol=1e-9, atol=1e-12 * max(1.0, float(np.abs(expected).max()))):
+        raise RuntimeError("SINDy: the product-of-powers library does not reproduce pysindy's predict")
 
 
 def _input_basis(force: np.ndarray) -> np.ndarray:

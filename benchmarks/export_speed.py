@@ -40,10 +40,11 @@ from tqdm.auto import tqdm
 STATES = 10_000
 
 
-def best_time(call, number: int, repeat: int = 5) -> float:
-    """Best per-call CPU time of ``call`` in seconds (this thread's, immune to other load)."""
+def best_time(call, number: int, repeat: int = 5, timer=time.thread_time) -> float:
+    """Best per-call time of ``call`` in seconds: this thread's CPU time (immune to other load) by
+    default; ``timer=time.perf_counter`` for wall time (code that may run on other threads)."""
     call()
-    return min(timeit.repeat(call, number=number, repeat=repeat, timer=time.thread_time)) / number
+    return min(timeit.repeat(call, number=number, repeat=repeat, timer=timer)) / number
 
 
 def random_two_dof_run(folder: Path) -> Path:

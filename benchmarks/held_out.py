@@ -14,7 +14,7 @@ model at q = 0 (K0 = d2V/dq2(0), M0 = M(0)):
 ``static-decay`` free decay from the static deflection under a uniform load
                  (K0^-1 1), scaled to a peak displacement ``shape_peak``
 ``modal-decay``  free decay from a smooth combination of the first three linear modes
-                 (weights 1, 0.5, 0.25, signs seeded), peak ``shape_peak``, with the
+                 (weights 1, 0.5, 0.25, signs seeded; the first two where n = 2), peak ``shape_peak``, with the
                  velocity of the same modes at their own frequencies
 ``rough-decay``  (only where ``rough``) free decay from random per-DOF displacements,
                  uniform in [-shape_peak, shape_peak] (seeded): high-mode content
@@ -137,8 +137,8 @@ def held_out_cases(truth: MechanicalSystem, spec: HeldOut, t_end: float = 10.0,
     static = np.linalg.solve(K0, np.ones(n))
     omega2, modes = scipy.linalg.eigh(K0, M0)
     omega = np.sqrt(np.maximum(omega2[:3], 0.0))
-    signs = np.random.default_rng([spec.seed, 1]).choice([-1.0, 1.0], size=3)
-    weights = signs * np.array([1.0, 0.5, 0.25])[: modes.shape[1]]
+    signs = np.random.default_rng([spec.seed, 1]).choice([-1.0, 1.0], size=3)[: omega.size]
+    weights = signs * np.array([1.0, 0.5, 0.25])[: omega.size]
     shape = modes[:, :3] @ weights
     scale = spec.shape_peak / np.abs(shape).max()
     modal_v = modes[:, :3] @ (weights * omega)
