@@ -37,7 +37,8 @@ per tool: the largest relative difference of ``ode`` and of its Jacobian d xdot 
 the best-of-5 process CPU time (all threads, so libtorch's count; torch set to one thread) of
 one call from Python with DM arguments, and per state of the function mapped over 1,000
 states; the build time; and the shared libraries a compiled
-result needs at run time (``ldd``). A tool that is not installed, or fails, is a row with
+result needs at run time (``ldd``; torch2casadi writes no C, its graphs run in the ONNX Runtime
+library, whose needs are listed). A tool that is not installed, or fails, is a row with
 the reason. With ``--json`` the last line printed is one JSON object.
 """
 from __future__ import annotations
@@ -67,6 +68,7 @@ from reach import _names  # noqa: E402
 
 from llnn_sym.errors import SimulationError, UserError  # noqa: E402
 from llnn_sym.metrics import global_error  # noqa: E402
+from llnn_sym.specs import resolve_run_dir  # noqa: E402
 from llnn_sym.systems import get_system  # noqa: E402
 from training.datasets import generate, smooth  # noqa: E402
 from training.run_folder import read_config  # noqa: E402
@@ -131,7 +133,7 @@ def fit_models(run: str, models, train, val, m: int, quick: bool = False) -> lis
         _log(f"{run}: fit {name}")
         if name == "llnn":
             model, _ = load_model(run)
-            metrics = json.loads((_run_dir(run) / "metrics.json").read_text())
+            metrics = json.loads((Path(resolve_run_dir(run)) / "metrics.json").read_text())
             entries.append(dict(model="llnn", state_dim=2 * m, fit_s=metrics.get("train_seconds"),
                                 details=dict(run=run, epochs=metrics.get("epochs"),
                                              selected_on=metrics.get("selected_on")),
@@ -149,12 +151,6 @@ def fit_models(run: str, models, train, val, m: int, quick: bool = False) -> lis
                             details=dict(**details, input_rank=rom.inputs.shape[1], selection=rom.selection),
                             simulate=lambda c, rom=rom: rom.simulate(c.t, c.force, c.q0, c.qdot0)))
     return entries
-
-
-def _run_dir(run: str) -> Path:
-    from llnn_sym.specs import resolve_run_dir
-
-    return Path(resolve_run_dir(run))
 
 
 def score(entries: list[dict], system: str, cases: dict[str, Case]) -> list[dict]:
@@ -269,7 +265,7 @@ def measure(name: str, ode: ca.Function, jacobian: ca.Function | None, ref: Refe
     mapped = ode.map(batch)
     row["ode_batched_us_per_state"] = 1e6 * best_time(lambda: mapped(X, U), 1, timer=time.process_time) / batch
     row["runtime"] = None if library is None else runtime_libraries(library, search)
-    row["c_without_libtorch"] = None if library is None else not any(
+    row["c_without_libtorch"] = None if library is None else not any(  # nor ONNX Runtime
         "torch" in lib or "onnxruntime" in lib for lib in row["runtime"]["libraries"])
     return row
 
@@ -277,12 +273,12 @@ def measure(name: str, ode: ca.Function, jacobian: ca.Function | None, ref: Refe
 def runtime_libraries(library: Path, search=()) -> dict:
     """What ``library`` needs at run time (``ldd``, with ``search`` folders on LD_LIBRARY_PATH).
 
-    Returns ``{"libraries": names (without the loader and vdso), "outside_system_mb": the size
-    of those found outside /lib and /usr/lib}``.
+    Returns ``{"libraries": ``library`` and the names it links (without the loader and vdso),
+    "outside_system_mb": the size of ``library`` and of those found outside /lib and /usr/lib}``.
     """
     env = {**os.environ, "LD_LIBRARY_PATH": os.pathsep.join(map(str, search))}
     out = subprocess.run(["ldd", str(library)], capture_output=True, text=True, check=False, env=env).stdout
-    names, extra = [], 0
+    names, extra = [library.name], library.stat().st_size
     for line in out.splitlines():
         parts = line.split()
         if not parts or parts[0].startswith(("linux-vdso", "/lib64/ld-linux")):
@@ -304,7 +300,7 @@ def ours_rows(ref: Reference, folder: Path, quick: bool) -> list[dict]:
     jac_c, jac_s = None, None
     notes = "float64; the export's librom.so (ode); libc and libm only"
     if not quick:
-        build, jac_s = timed(generate_c, {"ode_jacobian": ref.jacobian}, folder / "jac", name="jac")
+        build, jac_s = timed(generate_c, {"ode_jacobian": ref.jacobian}, folder / "jac", name="ode_jacobian")
         jac_c = load_library(build.library, ["ode_jacobian"])["ode_jacobian"]
         notes += f"; the Jacobian: a second generated library, {jac_s:.1f} s more of codegen + gcc"
     rows.append(measure("ours: compiled C (casadi.external)", ode_c, jac_c, ref, ref.build_s, ref.library,
@@ -312,40 +308,38 @@ def ours_rows(ref: Reference, folder: Path, quick: bool) -> list[dict]:
     return rows
 
 
-class TorchODE:
-    """The trained model's ode on one row (training.loss): xu (1, 2m + n) -> xdot (1, 2m).
+def torch_ode(run: str, dtype=None, cramer: bool = False):
+    """The trained model's ode on one row (training.loss), a torch module xu (1, 2m + n) -> xdot (1, 2m).
 
-    ``cramer``: solve the m = 2 mass system by Cramer's rule instead of ``torch.linalg.solve``
-    (which ONNX export does not support).
+    ``dtype``: float64 by default. ``cramer``: solve the m = 2 mass system by Cramer's rule
+    instead of ``torch.linalg.solve`` (which ONNX export does not support).
     """
+    import torch
 
-    def __new__(cls, run: str, dtype=None, cramer: bool = False):
-        import torch
+    from export.reference import torch_model
+    from llnn_sym.rom import read_model_config, read_weights
+    from training.loss import latent_force, latent_input, latent_mass
 
-        from export.reference import torch_model
-        from llnn_sym.rom import read_model_config, read_weights
-        from training.loss import latent_force, latent_input, latent_mass
+    folder = Path(resolve_run_dir(run))
+    model = torch_model(read_model_config(folder), read_weights(folder)).eval().to(dtype or torch.float64)
+    m = model.cfg.m
+    if cramer and m != 2:
+        raise ValueError(f"Cramer's rule is written for m = 2, the model has m = {m}")
+    solve = _cramer if cramer else torch.linalg.solve
 
-        model = torch_model(read_model_config(_run_dir(run)), read_weights(_run_dir(run))).eval()
-        model = model.to(dtype or torch.float64)
-        m = model.cfg.m
-        if cramer and m != 2:
-            raise ValueError(f"Cramer's rule is written for m = 2, the model has m = {m}")
-        solve = _cramer if cramer else torch.linalg.solve
+    class ODE(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.model = model
 
-        class Module(torch.nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.model = model
+        def forward(self, xu):
+            z, zd, f = xu[:, :m], xu[:, m:2 * m], xu[:, 2 * m:]
+            with torch.enable_grad():
+                rhs = latent_input(self.model, z, f) - latent_force(self.model, z, zd, torch.zeros_like(z))
+                zdd = solve(latent_mass(self.model, z, zd), rhs)
+            return torch.cat([zd, zdd], -1)
 
-            def forward(self, xu):
-                z, zd, f = xu[:, :m], xu[:, m:2 * m], xu[:, 2 * m:]
-                with torch.enable_grad():
-                    rhs = latent_input(self.model, z, f) - latent_force(self.model, z, zd, torch.zeros_like(z))
-                    zdd = solve(latent_mass(self.model, z, zd), rhs)
-                return torch.cat([zd, zdd], -1)
-
-        return Module().eval()
+    return ODE().eval()
 
 
 def _cramer(M, b):
@@ -381,7 +375,7 @@ def l4casadi_row(run: str, ref: Reference, folder: Path, quick: bool) -> dict:
     import torch
 
     tic = time.perf_counter()
-    wrapped = l4casadi.L4CasADi(TorchODE(run, torch.float32), name="ode_l4c", build_dir=str(folder / "l4c"),
+    wrapped = l4casadi.L4CasADi(torch_ode(run, torch.float32), name="ode_l4c", build_dir=str(folder / "l4c"),
                                 generate_jac=True, generate_adj1=True, generate_jac_adj1=False)
     ode = _on_rows(wrapped, ref)
     build_s = time.perf_counter() - tic
@@ -414,7 +408,7 @@ def torch2casadi_row(run: str, ref: Reference, folder: Path, quick: bool) -> dic
         target = folder / f"t2c-{len(errors)}"
         tic = time.perf_counter()
         try:
-            path = torch2casadi.export(TorchODE(run, dtype, cramer), torch.zeros(1, k + p, dtype=dtype), target,
+            path = torch2casadi.export(torch_ode(run, dtype, cramer), torch.zeros(1, k + p, dtype=dtype), target,
                                        name="ode", hessian=False)
             fn = ca.GraphBuilder(str(path)).create("ode")
             ode = _on_rows(fn, ref, row=False)
@@ -424,7 +418,7 @@ def torch2casadi_row(run: str, ref: Reference, folder: Path, quick: bool) -> dic
             continue
         build_s = time.perf_counter() - tic
         jacobian, jac_note = _jacobian_or_reason(ode, ref)
-        return measure("torch2casadi", ode, jacobian, ref, build_s, None,
+        return measure("torch2casadi", ode, jacobian, ref, build_s, Path(runtime),  # no C: the ONNX Runtime runs it
                        f"{what}; CasADi's ONNX Runtime backend ({Path(runtime).name})"
                        + "".join(f"; {e}" for e in errors) + jac_note, quick)
     return dict(tool="torch2casadi", unavailable="export failed: " + " | ".join(errors))
@@ -480,25 +474,37 @@ def _fmt(v, f=".3g"):
 
 
 def format_tables(result: dict) -> str:
+    """Markdown: per system and model the largest per-DOF e_q / e_qdot of every case, the paper
+    case's per-DOF errors, and the export tools."""
     lines = []
-    for s in result.get("systems", []):
-        lines += [f"{s['system']} (n = {s['n']}, m = {s['m']}; {s['data']['train_series']} training / "
-                  f"{s['data']['validation_series']} validation series)", "",
-                  "| model | state | fit (s) | case | e_q per DOF | e_qdot per DOF | global e_q |",
-                  "|---|---|---|---|---|---|---|"]
+    per = lambda v: ", ".join(_fmt(x, ".2g") for x in v)  # noqa: E731
+    systems = result.get("systems", [])
+    cases = list(dict.fromkeys(c for s in systems for c in s.get("cases", {})))
+    if systems:
+        lines += ["| system | model | state | fit (s) | " + " | ".join(cases) + " |",
+                  "|---|---|---|---|" + "---|" * len(cases)]
+    for s in systems:
         for mdl in s["models"]:
             if "unavailable" in mdl:
-                lines.append(f"| {mdl['model']} | - | - | - | {mdl['unavailable']} | | |")
+                lines.append(f"| {s['system']} | {mdl['model']} | unavailable: {mdl['unavailable']} |"
+                             + " |" * (len(cases) + 1))
                 continue
-            for name, e in mdl["cases"].items():
-                per = lambda v: ", ".join(_fmt(x, ".2g") for x in v)  # noqa: E731
-                lines.append(f"| {mdl['model']} | {mdl['state_dim']} | {_fmt(mdl['fit_s'], '.1f')} | {name} | "
-                             f"{per(e['e_q'])} | {per(e['e_qdot'])} | {_fmt(e['global_e_q'])} |")
+            cells = [f"{_fmt(max(e['e_q']))} / {_fmt(max(e['e_qdot']))}" if e else "-"
+                     for e in (mdl["cases"].get(c) for c in cases)]
+            lines.append(f"| {s['system']} | {mdl['model']} | {mdl['state_dim']} | {_fmt(mdl['fit_s'], '.1f')} | "
+                         + " | ".join(cells) + " |")
+    paper = [(s["system"], mdl) for s in systems for mdl in s["models"] if "paper" in mdl.get("cases", {})]
+    if paper:
+        lines += ["", "paper case, per DOF:", "", "| system | model | e_q | e_qdot |", "|---|---|---|---|"]
+        lines += [f"| {s} | {mdl['model']} | {per(mdl['cases']['paper']['e_q'])} | "
+                  f"{per(mdl['cases']['paper']['e_qdot'])} |" for s, mdl in paper]
+    if systems:
         lines.append("")
     if "tools" in result:
         lines += [f"export tools on {result['tools']['run']}'s ode:", "",
                   "| tool | ode rel. diff | Jacobian rel. diff | ode call (us) | Jacobian call (us) | "
-                  "batched (us / state) | build (s) | C without libtorch | notes |",
+                  "batched (us / state) | build (s) | C without libtorch / ONNX Runtime "
+                  "(run-time MB outside the system) | notes |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for r in result["tools"]["rows"]:
             if "unavailable" in r:
@@ -507,8 +513,14 @@ def format_tables(result: dict) -> str:
             lines.append(f"| {r['tool']} | {_fmt(r['ode_max_rel_diff'], '.2g')} | "
                          f"{_fmt(r.get('jacobian_max_rel_diff'), '.2g')} | {_fmt(r['ode_call_us'], '.0f')} | "
                          f"{_fmt(r.get('jacobian_call_us'), '.0f')} | {_fmt(r['ode_batched_us_per_state'], '.1f')} | "
-                         f"{_fmt(r['build_s'], '.1f')} | {_fmt(r['c_without_libtorch'])} | {r['notes']} |")
+                         f"{_fmt(r['build_s'], '.1f')} | {_standalone(r)} | {r['notes']} |")
     return "\n".join(lines)
+
+
+def _standalone(row: dict) -> str:
+    if row["c_without_libtorch"] is None:
+        return "-"
+    return f"{'yes' if row['c_without_libtorch'] else 'no'} ({row['runtime']['outside_system_mb']:g})"
 
 
 def main(argv=None) -> int:
