@@ -15,11 +15,14 @@ decodes q and qdot, and scores the first ``seconds`` of the series by one of
 ``global``  (||Q - Q_NN||_F / ||Q||_F + ||Qdot - Qdot_NN||_F / ||Qdot||_F) / 2 over all
             series, samples and DOFs.
 
-It runs in float64 on a copy of the model.
+It runs in float64 on a copy of the model. A learned mass H_T that is singular or not finite
+somewhere on the way, or a response that blows up, scores inf and never raises:
+:func:`rollout` says which (:class:`RolloutScore`).
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -32,8 +35,21 @@ from .loss import (decode_state, latent_force, latent_input, latent_kinematics, 
                    reference_damping, reference_matrices)
 
 
+@dataclasses.dataclass(frozen=True)
+class RolloutScore:
+    """A rollout's score and, when it is inf, why (``problem``; None for a finite score)."""
+
+    value: float
+    problem: str | None = None
+
+
 def rollout_error(model, series: Dataset, seconds: float, metric: str = "active") -> float:
-    """Relative rollout error of ``model`` on the first ``seconds`` of every series.
+    """Relative rollout error of ``model`` on the first ``seconds`` of every series (see :func:`rollout`)."""
+    return rollout(model, series, seconds, metric).value
+
+
+def rollout(model, series: Dataset, seconds: float, metric: str = "active") -> RolloutScore:
+    """Relative rollout error of ``model`` on the first ``seconds`` of every series, and its problem.
 
     Parameters
     ----------
@@ -44,6 +60,12 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
         Horizon; at least two samples are used. A response that blows up scores inf.
     metric : {"active", "global"}
         See the module docstring.
+
+    Returns
+    -------
+    RolloutScore
+        inf with a ``problem`` (singular or non-finite learned mass, at which time; a response
+        that blows up) instead of an exception.
     """
     model = copy.deepcopy(model).to(torch.float64)
     t = series.t[0]
@@ -54,9 +76,14 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
     m = model.cfg.m
 
     def rhs(z, zd, f_q):
-        zdd = torch.linalg.solve(latent_mass(model, z, zd),
-                                 (latent_input(model, z, f_q) - latent_force(model, z, zd, torch.zeros_like(z)))
-                                 .unsqueeze(-1)).squeeze(-1)
+        W = latent_mass(model, z, zd)
+        if not torch.isfinite(W).all():
+            raise _MassProblem("is not finite")
+        try:
+            zdd = torch.linalg.solve(W, (latent_input(model, z, f_q) - latent_force(model, z, zd, torch.zeros_like(z)))
+                                     .unsqueeze(-1)).squeeze(-1)
+        except torch.linalg.LinAlgError:
+            raise _MassProblem("is singular") from None
         return zd, zdd
 
     with torch.no_grad():
@@ -65,18 +92,22 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
         zs, zds = [z], [zd]
         sub = substeps(model, dt)
         h = dt / sub
-        for k in range(steps):
-            for j in range(sub):  # the force at fractions a of the sample interval, linear in a
-                fa = lambda a: f[:, k] + ((j + a) / sub) * (f[:, k + 1] - f[:, k])  # noqa: E731
-                f0, fh, f1 = fa(0.0), fa(0.5), fa(1.0)
-                k1 = rhs(z, zd, f0)
-                k2 = rhs(z + 0.5 * h * k1[0], zd + 0.5 * h * k1[1], fh)
-                k3 = rhs(z + 0.5 * h * k2[0], zd + 0.5 * h * k2[1], fh)
-                k4 = rhs(z + h * k3[0], zd + h * k3[1], f1)
-                z = z + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-                zd = zd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-            zs.append(z)
-            zds.append(zd)
+        try:
+            for k in range(steps):
+                for j in range(sub):  # the force at fractions a of the sample interval, linear in a
+                    fa = lambda a: f[:, k] + ((j + a) / sub) * (f[:, k + 1] - f[:, k])  # noqa: E731
+                    f0, fh, f1 = fa(0.0), fa(0.5), fa(1.0)
+                    k1 = rhs(z, zd, f0)
+                    k2 = rhs(z + 0.5 * h * k1[0], zd + 0.5 * h * k1[1], fh)
+                    k3 = rhs(z + 0.5 * h * k2[0], zd + 0.5 * h * k2[1], fh)
+                    k4 = rhs(z + h * k3[0], zd + h * k3[1], f1)
+                    z = z + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+                    zd = zd + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+                zs.append(z)
+                zds.append(zd)
+        except _MassProblem as exc:
+            return RolloutScore(math.inf, f"the learned mass H_T {exc} at t = {t[len(zs) - 1]:.4g} s "
+                                          "of the validation rollout")
         z_all, zd_all = torch.stack(zs, 1).reshape(-1, m), torch.stack(zds, 1).reshape(-1, m)
         q, qd = (x.reshape(series.series, steps + 1, -1).numpy() for x in decode_state(model, z_all, zd_all))
     pairs = [(series.q[:, : steps + 1], q), (series.qdot[:, : steps + 1], qd)]
@@ -85,7 +116,13 @@ def rollout_error(model, series: Dataset, seconds: float, metric: str = "active"
             value = float(np.mean([global_error(true, pred) for true, pred in pairs]))
         else:
             value = float(np.mean([_relative(true, pred)[:, active_dofs(true)].mean() for true, pred in pairs]))
-    return value if np.isfinite(value) else float("inf")
+    if np.isfinite(value):
+        return RolloutScore(value)
+    return RolloutScore(math.inf, "the simulated response is not finite (the learned dynamics blow up)")
+
+
+class _MassProblem(Exception):
+    """Raised inside a rollout's right-hand side: the learned mass cannot be inverted."""
 
 
 def substeps(model, dt: float, limit: int = 64) -> int:

@@ -57,7 +57,8 @@ def safetensors_bytes(arrays: dict[str, np.ndarray], metadata: dict[str, str]) -
 def _history_csv(rows: list[dict]) -> bytes:
     buf = io.StringIO()
     if rows:
-        writer = csv.DictWriter(buf, fieldnames=list(rows[0]))
+        columns = list(dict.fromkeys(k for row in rows for k in row))  # rows of a resumed older run may lack some
+        writer = csv.DictWriter(buf, fieldnames=columns, restval="")
         writer.writeheader()
         writer.writerows(rows)
     return buf.getvalue().encode()

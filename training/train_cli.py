@@ -31,6 +31,11 @@ def main(args: argparse.Namespace) -> int:
         best = f"best validation rollout error {m['best_val_rollout']:.4g} at epoch {m['best_epoch']}"
     else:
         best = f"best validation loss {m['best_val_loss']:.4g} at epoch {m['best_epoch']}"
+    failures = m.get("rollout_failures") or []
+    if failures:
+        first = failures[0]
+        print(f"{len(failures)} validation rollout(s) scored inf (never selected), first at epoch "
+              f"{first['epoch']}: {first['problem']}; all are listed in metrics.json (rollout_failures)")
     print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, alpha {m['alpha']:.4g}, "
           f"beta {m['beta']:.4g}, {m['train_seconds']:.1f} s")
     return 0

@@ -6,7 +6,9 @@ eq. 17 (:func:`training.loss.loss_terms`) with ReduceLROnPlateau on the
 validation loss or a fixed cosine decay (``train.scheduler``), early stopping
 and a time budget. The saved weights are those of the best validation loss or,
 with ``train.rollout_seconds``, of the best rollout error on the validation
-series (:func:`training.rollout.rollout_error`); with ``train.ema_decay`` the
+series (:func:`training.rollout.rollout`: a rollout whose learned mass is singular or not
+finite, or whose response blows up, scores inf, is never selected, and is reported as a
+line on stderr and in metrics.json's ``rollout_failures``); with ``train.ema_decay`` the
 model validated and saved is the moving average of the weights. Every
 ``train.checkpoint_every`` epochs it writes the resume file, the best weights so
 far, history.csv and metrics.json, so an interrupted run resumes
@@ -23,6 +25,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -39,7 +42,7 @@ from .config import RunConfig
 from .datasets import Dataset, generate, smooth
 from .loss import LossScales, loss_terms
 from .model import LLNN, _inv_softplus, linear_layers, load_weight_arrays, weight_arrays
-from .rollout import rollout_error
+from .rollout import rollout
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -445,8 +448,13 @@ def train(
             score = val[0]
             if tc.rollout_seconds:  # every rollout_every epochs, and always at the last one
                 rolled = epoch % tc.rollout_every == 0 or epoch == tc.epochs
-                score = rollout_error(judged, val_ds, tc.rollout_seconds, tc.selection) if rolled else math.inf
+                result = rollout(judged, val_ds, tc.rollout_seconds, tc.selection) if rolled else None
+                score = result.value if rolled else math.inf
                 row["val_rollout"] = score if rolled else None
+                row["val_rollout_problem"] = (result.problem or "") if rolled else ""
+                if row["val_rollout_problem"]:  # scored inf, never selected: say why
+                    tqdm.write(f"epoch {epoch}: validation rollout scored inf: {row['val_rollout_problem']}",
+                               file=sys.stderr)
             if score < state["best_val"]:
                 state.update(best_val=score, best_epoch=epoch, best_weights=weight_arrays(judged))
             state["history"].append(row)
@@ -540,6 +548,8 @@ def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason, saved: dict
         train_samples=n_train,
         samples_per_second=(n_train * epochs / state["elapsed"]) if state["elapsed"] else None,
         stop_reason=stop_reason,
+        rollout_failures=[dict(epoch=r["epoch"], problem=r["val_rollout_problem"])
+                          for r in hist if r.get("val_rollout_problem")],
         dtype=cfg.train.dtype,
         torch_version=torch.__version__,
     )

@@ -229,7 +229,10 @@ def _integrate_latent(model, case: Case, m: int):
             z, zd = as_t(x[:m]), as_t(x[m:])
             f_in = latent_input(model, z, as_t(case.force(t)))
             rest = latent_force(model, z, zd, torch.zeros_like(z))
-            zdd = torch.linalg.solve(latent_mass(model, z, zd), f_in - rest)
+            try:
+                zdd = torch.linalg.solve(latent_mass(model, z, zd), f_in - rest)
+            except torch.linalg.LinAlgError:
+                raise SimulationError(f"simulating the learned model: its mass H_T is singular at t = {t:.6g}") from None
             return np.concatenate([x[m:], zdd[0].numpy()])
 
         sol = _solve(rhs, torch.cat([z0, zd0], -1)[0].numpy(), case, MODEL_TOLERANCES, "the learned model")
