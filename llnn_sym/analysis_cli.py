@@ -23,17 +23,22 @@ def _add_model(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_search(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--force", type=float, nargs="+", default=[0.0], metavar="F",
-                        help="constant physical force: one value for every DOF or n values (default 0)")
+    parser.add_argument("--force", nargs="+", action="extend", metavar="ITEM", help=FORCE_HELP)
     parser.add_argument("--region", type=float, nargs=2, metavar=("LO", "HI"),
                         help="search box in generalized (latent) coordinates, the same for each")
     parser.add_argument("--starts", type=int, default=64, help="Newton starts (default 64)")
 
 
-def _force(system, values) -> np.ndarray:
-    if len(values) not in (1, system.n):
-        raise UserError(f"--force: give 1 or n = {system.n} values, got {len(values)}")
-    return np.broadcast_to(finite(values, "--force"), (system.n,)).copy()
+#: the constant force of equilibria, linearize and compare (items of llnn_sym.inputs)
+FORCE_HELP = ("constant physical force (default 0): one value for every DOF (or an expression in i, the "
+              "1-based DOF index, and n), n values, or K=VALUE items for DOF K (K1:K2 a range, or a DOF "
+              "name), the rest zero, e.g. --force 0 0.5 or --force 50=1.5 or --force 3=1 7=-1")
+
+
+def _force(system, items) -> np.ndarray:
+    from .inputs import parse_values
+
+    return parse_values(items, system.n, "--force", system.physical_names)
 
 
 def _equilibria(system, args):
@@ -210,8 +215,8 @@ def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", required=True, metavar="NAME", help="the true system (two-dof, five-dof, ...)")
     parser.add_argument("--out", type=Path, metavar="DIR",
                         help="write comparison.txt, comparison.json, energy_V.png, energy_T.png here")
-    parser.add_argument("--force", type=float, nargs="+", default=[0.0], metavar="F",
-                        help="constant physical force for both (default 0)")
+    parser.add_argument("--force", nargs="+", action="extend", metavar="ITEM",
+                        help=FORCE_HELP.replace("constant physical force", "constant physical force for both"))
     parser.add_argument("--starts", type=int, default=64, help="Newton starts (default 64)")
 
 

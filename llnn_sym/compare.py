@@ -2,6 +2,7 @@
 
 ``paper_case``        the paper's validation force and initial state (sections 4.1, 4.2)
 ``relative_errors``   Algorithm 2, step 20: per-DOF relative errors of a response
+``Validation``        a case simulated on the ROM next to the truth's (or recorded) response
 ``compare``           equilibria matched in physical coordinates, modes at the stable ones
 ``energy_grids``      learned and true V(q) and T(0, qdot) on 2-D physical slices
 ``format_comparison`` the comparison as a plain-text table
@@ -42,6 +43,26 @@ class Case:
     q0: np.ndarray
     qdot0: np.ndarray
     description: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Validation:
+    """A validation case simulated on the ROM and on the truth (or recorded).
+
+    Attributes
+    ----------
+    case : Case
+    rom, truth : Trajectory
+        On the case's grid, physical outputs ``y`` (N, 2n).
+    e_q, e_qdot : (n,) ndarray
+        Algorithm 2, step 20.
+    """
+
+    case: Case
+    rom: Trajectory
+    truth: Trajectory
+    e_q: np.ndarray
+    e_qdot: np.ndarray
 
 
 def _two_dof_force(t):

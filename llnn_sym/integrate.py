@@ -112,7 +112,10 @@ def simulate(
         once with a CasADi symbol for t (write it with numpy ufuncs or casadi
         functions) and integrated as an exact function of time. An (n,) array
         is a constant force. An (N, n) array is a zero-order hold: u[k] acts on
-        [t[k], t[k+1]) (its last row is only recorded).
+        [t[k], t[k+1]) (its last row is only recorded). A recorded force
+        (:class:`llnn_sym.recorded.SampledForce`, sampled at exactly the times ``t``) is
+        integrated as an exact function of time if smooth (a cubic spline), else piece by
+        piece, its polynomial exact on each interval (the integrator restarts at every sample).
     method : {"cvodes", "idas", "rk", "collocation"}
         casadi integrator plugin. ``rk`` and ``collocation`` are fixed-step;
         set their ``number_of_finite_elements`` per output interval in ``options``.
@@ -142,12 +145,17 @@ def simulate(
     if method in ("cvodes", "idas"):
         opts = {"reltol": rtol, "abstol": atol, **opts}
     try:
-        if callable(u):
+        if hasattr(u, "coefficients"):  # a SampledForce: a smooth spline in one run, else piece by piece
+            pieces = _pieces(system, u, grid)
+            x = (_simulate_timed(system, x_init, grid, u.expression, method, opts, ca.MX) if u.smooth
+                 else _simulate_pieces(system, x_init, grid, pieces, method, opts))
+            u_grid = np.array([u(tk) for tk in grid])
+        elif callable(u):
             x = _simulate_timed(system, x_init, grid, u, method, opts)
             u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
         else:
             u_grid = _force_samples(system, u, grid.size)
-            x = _simulate_held(system, x_init, grid, u_grid, method, opts)
+            x = _simulate_pieces(system, x_init, grid, u_grid[:-1, None, :], method, opts)
     except RuntimeError as exc:  # the casadi integrator's failure, e.g. CV_TOO_MUCH_WORK
         lines = [line for line in str(exc).strip().splitlines() if line.strip()] or [repr(exc)]
         reason = lines[-1].rsplit(".cpp:", 1)[-1].split(":", 1)[-1].replace("Consult CVODES documentation.", "")
@@ -204,8 +212,9 @@ def _trace_force(system: MechanicalSystem, u: Callable, t_sym) -> ca.SX | ca.MX:
     return expr
 
 
-def _simulate_timed(system, x_init, grid, u, method, opts) -> np.ndarray:
-    S = system.S
+def _simulate_timed(system, x_init, grid, u, method, opts, S=None) -> np.ndarray:
+    """``u(t)`` traced with a symbol t of type ``S`` (default the system's)."""
+    S = S or system.S
     x, t = S.sym("x", 2 * system.m), S.sym("t")
     dae = {"x": x, "t": t, "ode": system.ode(x, _trace_force(system, u, t))}
     F = ca.integrator("simulate", method, dae, grid[0], grid[1:], opts)
@@ -213,15 +222,32 @@ def _simulate_timed(system, x_init, grid, u, method, opts) -> np.ndarray:
     return np.vstack([x_init, xf.T])
 
 
-def _simulate_held(system, x_init, grid, u_grid, method, opts) -> np.ndarray:
-    """Zero-order hold: one integrator over the unit interval, time scaled by h, mapped along."""
+def _pieces(system: MechanicalSystem, u, grid: np.ndarray) -> np.ndarray:
+    """The (N - 1, d + 1, n) polynomial coefficients of a SampledForce on ``grid``, checked."""
+    if u.t.shape != grid.shape or not np.allclose(u.t, grid, rtol=0, atol=1e-12 * max(1.0, abs(grid).max())):
+        raise UserError("u: a sampled force is integrated on its own sample times; give t = u.t")
+    if u.coefficients.shape[2] != system.n:
+        raise UserError(f"u: the sampled force has {u.coefficients.shape[2]} entries, expected n = {system.n}")
+    return u.coefficients
+
+
+def _simulate_pieces(system, x_init, grid, coefficients, method, opts) -> np.ndarray:
+    """A force polynomial per interval, u = sum_j c_j (t - t_k)^j (degree 0: zero-order hold):
+    one integrator over the unit interval, time scaled by h, mapped along the intervals."""
     S = system.S
-    x, p = S.sym("x", 2 * system.m), S.sym("p", system.n + 1)  # p = [u; h]
-    dae = {"x": x, "p": p, "ode": p[-1] * system.ode(x, p[:-1])}
+    degree, n = coefficients.shape[1] - 1, system.n
+    x, p, tau = S.sym("x", 2 * system.m), S.sym("p", (degree + 1) * n + 1), S.sym("tau")  # p = [c_0; ...; c_d; h]
+    h = p[-1]
+    u = p[:n]
+    for j in range(1, degree + 1):
+        u = u + p[j * n:(j + 1) * n] * (h * tau) ** j
+    dae = {"x": x, "p": p, "ode": h * system.ode(x, u)}
+    if degree:
+        dae["t"] = tau
     F = ca.integrator("simulate", method, dae, 0.0, 1.0, opts)
-    xm, pm = ca.MX.sym("x", 2 * system.m), ca.MX.sym("p", system.n + 1)
+    xm, pm = ca.MX.sym("x", 2 * system.m), ca.MX.sym("p", p.numel())
     step = ca.Function("step", [xm, pm], [F(x0=xm, p=pm)["xf"]])
-    params = np.vstack([u_grid[:-1].T, np.diff(grid)[None, :]])
+    params = np.vstack([coefficients.reshape(grid.size - 1, -1).T, np.diff(grid)[None, :]])
     xf = np.array(step.mapaccum(grid.size - 1)(x_init, params), float)
     return np.vstack([x_init, xf.T])
 

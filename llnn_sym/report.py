@@ -30,10 +30,11 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .compare import Case, compare, energy_grids, paper_case, plot_energy_contours, relative_errors
+from .compare import Validation, compare, energy_grids, paper_case, plot_energy_contours, relative_errors
 from .errors import UserError
-from .integrate import Trajectory, simulate
+from .integrate import simulate
 from .mechanics import MechanicalSystem
+from .metrics import active_dofs
 from .specs import load_model, resolve_run_dir
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
@@ -48,26 +49,6 @@ _TRUE_COLOR, _ROM_COLOR = "#222222", "#e4572e"
 
 
 # --------------------------------------------------------------------------- inputs
-@dataclasses.dataclass(frozen=True)
-class Validation:
-    """The paper's validation case simulated on the ROM and on the truth.
-
-    Attributes
-    ----------
-    case : Case
-    rom, truth : Trajectory
-        On the case's grid, physical outputs ``y`` (N, 2n).
-    e_q, e_qdot : (n,) ndarray
-        Algorithm 2, step 20.
-    """
-
-    case: Case
-    rom: Trajectory
-    truth: Trajectory
-    e_q: np.ndarray
-    e_qdot: np.ndarray
-
-
 def validate_paper_case(model: MechanicalSystem, truth: MechanicalSystem, dt: float = 0.01) -> Validation:
     """Simulate the paper's case (``compare.paper_case``) on both and compute the errors.
 
@@ -135,20 +116,31 @@ def _pyplot():
     return plt
 
 
-def plot_responses(v: Validation, path: Path, paper: dict | None = None, rom_label: str = "ROM") -> None:
+#: most DOFs one response figure shows (rows); beyond, the active DOFs with the largest e_q
+MAX_PLOTTED_DOFS = 8
+
+
+def plot_responses(v: Validation, path: Path, paper: dict | None = None, rom_label: str = "ROM",
+                   truth_label: str = "truth") -> None:
     """q_i(t) and qdot_i(t), truth solid and ROM dashed, one row per DOF.
 
     ``paper``: the paper's errors (an entry of :data:`PAPER_ERRORS`), quoted in the titles.
+    More than :data:`MAX_PLOTTED_DOFS` DOFs: those of the active ones (:func:`llnn_sym.metrics.active_dofs`)
+    with the largest e_q, said in the title.
     """
     plt = _pyplot()
     n = v.truth.q.shape[1]
-    fig, axes = plt.subplots(n, 2, figsize=(11, 1.9 * n + 0.9), sharex=True, squeeze=False)
-    for i in range(n):
+    dofs = np.arange(n)
+    if n > MAX_PLOTTED_DOFS:
+        score = np.where(active_dofs(v.truth.q), np.nan_to_num(v.e_q, nan=0.0), -1.0)
+        dofs = np.sort(np.argsort(-score, kind="stable")[:MAX_PLOTTED_DOFS])
+    fig, axes = plt.subplots(dofs.size, 2, figsize=(11, 1.9 * dofs.size + 0.9), sharex=True, squeeze=False)
+    for row, i in enumerate(dofs):
         for col, (sym, err, key) in enumerate((("q", v.e_q, "e_q"), ("q̇", v.e_qdot, "e_qdot"))):
-            ax = axes[i, col]
+            ax = axes[row, col]
             true = v.truth.q if col == 0 else v.truth.qdot
             pred = v.rom.q if col == 0 else v.rom.qdot
-            ax.plot(v.truth.t, true[:, i], color=_TRUE_COLOR, lw=1.6, label="truth")
+            ax.plot(v.truth.t, true[:, i], color=_TRUE_COLOR, lw=1.6, label=truth_label)
             ax.plot(v.rom.t, pred[:, i], color=_ROM_COLOR, lw=1.4, ls="--", label=rom_label)
             ax.set_ylabel(f"{sym}{i + 1}")
             quote = f"   (paper {paper[key][i]:.3f})" if paper else ""
@@ -157,7 +149,8 @@ def plot_responses(v: Validation, path: Path, paper: dict | None = None, rom_lab
     fig.legend(handles, labels, loc="upper right", ncol=2)
     for ax in axes[-1]:
         ax.set_xlabel("t (s)")
-    fig.suptitle(f"{v.case.name}: true vs predicted response", fontsize=11, x=0.01, ha="left")
+    shown = "" if dofs.size == n else f" ({dofs.size} of {n} DOFs: the active ones with the largest e_q)"
+    fig.suptitle(f"{v.case.name}: {truth_label} vs predicted response{shown}", fontsize=11, x=0.01, ha="left")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -484,60 +477,10 @@ def _source_info(spec) -> dict:
     return info
 
 
-def write_report(
-    spec_or_system,
-    out_dir,
-    *,
-    truth: str | None = None,
-    mpc=None,
-    mpc_skipped: str | None = None,
-    validation: Validation | None = None,
-    comparison=None,
-    grids=None,
-    steps: Sequence[Step] = (),
-    source: str | Path | None = None,
-    title: str | None = None,
-    starts: int = 64,
-    resolution: int = 61,
-) -> Path:
-    """Write ``out_dir/report.html`` and its PNG figures; return the HTML path.
-
-    Parameters
-    ----------
-    spec_or_system : str, Path or MechanicalSystem
-        A SPEC (run folder, ``pretrained:NAME``, ROM folder, ``truth:NAME``) or a loaded model.
-    out_dir : str or Path
-        Created if needed.
-    truth : str, optional
-        The true system's name; default from n (:data:`TRUTH_FOR_N`).
-    mpc : (ClosedLoopResult, dict), str or Path, optional
-        A closed loop to show: the pair ``llnn_sym.closed_loop.run_scenario``
-        returns (plotted by ``llnn_sym.mpc_cli.plot_closed_loop``), or a file with the
-        output of ``llnn mpc ... --json`` (:func:`read_mpc_summary`; its ``--plot``
-        PNG, if the summary names one that exists, is copied next to the report).
-    mpc_skipped : str, optional
-        Why there is no MPC result (shown instead of the section).
-    validation, comparison, grids : optional
-        Results already computed (:func:`validate_paper_case`, ``compare.compare``,
-        ``compare.energy_grids``); computed here when omitted.
-    steps : sequence of Step
-        The pipeline that produced the model, shown as a table.
-    source : str or Path, optional
-        The SPEC a loaded system came from (for the title and the model table).
-    starts, resolution : int
-        Newton starts for the equilibria and grid points per axis of the energy contours.
-    """
-    model = load_model(spec_or_system) if isinstance(spec_or_system, (str, Path)) else spec_or_system
-    truth_name = truth or TRUTH_FOR_N.get(model.n)
-    if truth_name is None:
-        raise UserError(f"{model.name} has n = {model.n} physical coordinates; give the true system "
-                        f"(--truth NAME), the defaults are {TRUTH_FOR_N}")
-    true_system = load_model(f"truth:{truth_name}")
-    if true_system.n != model.n:
-        raise UserError(f"--truth {truth_name} has n = {true_system.n}, the model has n = {model.n}")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-
+def _truth_sections(model, true_system, truth_name: str, out: Path, validation, comparison, grids, starts: int,
+                    resolution: int) -> tuple[str, str]:
+    """The sections (HTML) and cards that compare the model with its true system: the paper's case,
+    equilibria and modes, energies."""
     v = validation or validate_paper_case(model, true_system)
     cmp = comparison or compare(model, true_system, starts=starts)
     grids = grids or energy_grids(model, true_system, resolution=resolution)
@@ -553,6 +496,138 @@ def write_report(
     for which, label in (("V", "Potential energy V"), ("T", "Kinetic energy T at q = 0")):
         plot_energy_contours(grids, which, out / f"energy_{which}.png")
         energy_figs[label] = f"energy_{which}.png"
+    return "\n".join([val_html, eq_html, _energy_section(grids, energy_figs)]), val_card + eq_card
+
+
+#: integrator tolerances of the replay on recorded data: 5e-8 of the response of the pretrained
+#: two-dof ROM under a cubic-spline force (vs the exact force at rtol 1e-12; 2e-6 at rtol 1e-8).
+#: Linear and held forces restart cvodes at every sample (1e-5 at rtol 1e-8, so the tighter
+#: tolerance matters there; ~30 s per 1000 samples for a ROM)
+RECORDED_TOLERANCES = dict(rtol=1e-10, atol=1e-12)
+#: most series the report plots (the table lists them all)
+MAX_PLOTTED_SERIES = 12
+
+
+def validate_data(model: MechanicalSystem, data, interpolation: str = "cubic"):
+    """The model replayed on every series of a dataset file (:func:`llnn_sym.recorded.validate_recorded`).
+
+    ``data`` is the path of an .npz dataset (the format of ``training/datasets.py``, read by its
+    ``load_dataset``: errors name the file and the array).
+    """
+    from .recorded import validate_recorded
+
+    try:
+        from training.datasets import load_dataset
+    except ImportError:
+        raise UserError("--data: reading a dataset file needs the training package of llnn-sym "
+                        "(install llnn-sym with its training part)") from None
+    dataset = load_dataset(data, n=model.n)
+
+    def replay(t, force, q0, qdot0):
+        traj = simulate(model, None, t, force, y0=(q0, qdot0), **RECORDED_TOLERANCES)
+        return traj.q, traj.qdot
+
+    return validate_recorded(replay, dataset, str(data), interpolation)
+
+
+def _recorded_section(rec, out: Path) -> tuple[str, str]:
+    """The recorded-data section (per-series and per-DOF errors, one figure per series) and its card."""
+    rows = [[str(e["series"]), str(v.truth.t.size), f"{v.truth.t[-1] - v.truth.t[0]:g}", f"{e['global_e_q']:.4f}",
+             f"{e['global_e_qdot']:.4f}"] for v, e in zip(rec.series, rec.per_series())]
+    series_table = _table(["series", "samples", "duration (s)", "global e<sub>q</sub>", "global e<sub>q̇</sub>"], rows)
+    n = rec.e_q.size
+    dofs = range(n) if n <= 20 else np.argsort(-np.where(rec.active, rec.e_q, -1))[:5]
+    dof_table = _table(["DOF", "e<sub>q</sub>", "e<sub>q̇</sub>"],
+                       [[str(i + 1), f"{rec.e_q[i]:.4f}", f"{rec.e_qdot[i]:.4f}"] for i in dofs])
+    figures = []
+    for k, v in list(zip(rec.numbers, rec.series))[:MAX_PLOTTED_SERIES]:
+        name = f"recorded_{k}.png"
+        plot_responses(v, out / name, truth_label="recorded")
+        figures.append(f'<img src="{name}" alt="series {k}">')
+    more = len(rec.series) - len(figures)
+    note = (f"Each of the {len(rec.series)} series of {_e(rec.source)} replayed on the model from its first "
+            f"recorded state under its recorded force ({_e(rec.interpolation)} interpolation between samples), "
+            "integrated by cvodes (rtol 1e-10). Global e = ‖X − X<sup>rec</sup>‖<sub>F</sub> / "
+            "‖X<sup>rec</sup>‖<sub>F</sub> per series; per DOF over all series (Algorithm 2)"
+            + (", the 5 active DOFs with the largest e<sub>q</sub>" if n > 20 else "") + "."
+            + (f" The first {len(figures)} series are plotted, {more} more are in the table." if more else ""))
+    body = (f'<section id="recorded"><h2>Validation on recorded data</h2><p class="note">{note}</p>'
+            f'<div class="row">{series_table}{dof_table}</div>{"".join(figures)}</section>')
+    sub = f"over {len(rec.series)} recorded series; worst active DOF e_q {rec.worst_active_e_q:.4f}"
+    return body, _card("recorded-data error", f"{rec.global_e_q:.4f}", _e(sub))
+
+
+def write_report(
+    spec_or_system,
+    out_dir,
+    *,
+    truth: str | None = None,
+    mpc=None,
+    mpc_skipped: str | None = None,
+    validation: Validation | None = None,
+    comparison=None,
+    grids=None,
+    steps: Sequence[Step] = (),
+    source: str | Path | None = None,
+    title: str | None = None,
+    data: str | Path | None = None,
+    interpolation: str = "cubic",
+    starts: int = 64,
+    resolution: int = 61,
+) -> Path:
+    """Write ``out_dir/report.html`` and its PNG figures; return the HTML path.
+
+    Parameters
+    ----------
+    spec_or_system : str, Path or MechanicalSystem
+        A SPEC (run folder, ``pretrained:NAME``, ROM folder, ``truth:NAME``) or a loaded model.
+    out_dir : str or Path
+        Created if needed.
+    truth : str, optional
+        The true system's name; default from n (:data:`TRUTH_FOR_N`), none with ``data``.
+    mpc : (ClosedLoopResult, dict), str or Path, optional
+        A closed loop to show: the pair ``llnn_sym.closed_loop.run_scenario``
+        returns (plotted by ``llnn_sym.mpc_cli.plot_closed_loop``), or a file with the
+        output of ``llnn mpc ... --json`` (:func:`read_mpc_summary`; its ``--plot``
+        PNG, if the summary names one that exists, is copied next to the report).
+    mpc_skipped : str, optional
+        Why there is no MPC result (shown instead of the section).
+    validation, comparison, grids : optional
+        Results already computed (:func:`validate_paper_case`, ``compare.compare``,
+        ``compare.energy_grids``); computed here when omitted.
+    steps : sequence of Step
+        The pipeline that produced the model, shown as a table.
+    source : str or Path, optional
+        The SPEC a loaded system came from (for the title and the model table).
+    data : str or Path, optional
+        A dataset file of recorded series to replay the model on (:func:`validate_data`): a
+        section of per-series and per-DOF errors with one figure per series. Without ``truth``
+        the report then has no truth sections (a system the project does not know).
+    interpolation : str
+        How the recorded force is rebuilt between samples (:data:`llnn_sym.recorded.INTERPOLATIONS`).
+    starts, resolution : int
+        Newton starts for the equilibria and grid points per axis of the energy contours.
+    """
+    model = load_model(spec_or_system) if isinstance(spec_or_system, (str, Path)) else spec_or_system
+    truth_name = truth or (TRUTH_FOR_N.get(model.n) if data is None else None)  # recorded data need no truth
+    if truth_name is None and data is None:
+        raise UserError(f"{model.name} has n = {model.n} physical coordinates; give the true system "
+                        f"(--truth NAME), the defaults are {TRUTH_FOR_N}, or recorded data (--data FILE.npz)")
+    out = Path(out_dir)
+    truth_html, cards = "", ""
+    if truth_name is not None:
+        true_system = load_model(f"truth:{truth_name}")
+        if true_system.n != model.n:
+            raise UserError(f"--truth {truth_name} has n = {true_system.n}, the model has n = {model.n}")
+        out.mkdir(parents=True, exist_ok=True)
+        truth_html, cards = _truth_sections(model, true_system, truth_name, out, validation, comparison, grids,
+                                            starts, resolution)
+    data_html = ""
+    if data is not None:
+        recorded = validate_data(model, data, interpolation)
+        out.mkdir(parents=True, exist_ok=True)
+        data_html, card = _recorded_section(recorded, out)
+        cards = card + cards
     mpc_summary, mpc_fig = _mpc_figure(mpc, out, Path(mpc).parent if isinstance(mpc, (str, Path)) else None)
     mpc_html, mpc_card = _mpc_section(mpc_summary, mpc_skipped, mpc_fig)
 
@@ -560,6 +635,8 @@ def write_report(
         source = spec_or_system
     label = str(source) if source is not None else model.name
     heading = title or f"L-LNN reduced-order model: {label}"
+    against = " · ".join(([f"compared with the true system <b>{_e(truth_name)}</b>"] if truth_name else [])
+                         + ([f"validated on recorded data <b>{_e(data)}</b>"] if data is not None else []))
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     model_table = '<div class="kvgrid">' + "".join(
         f"<div><span>{k}</span><b>{v}</b></div>" for k, v in _model_rows(model, _source_info(source))) + "</div>"
@@ -567,13 +644,12 @@ def write_report(
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width, initial-scale=1">
 <title>{_e(heading)}</title><style>{_CSS}</style></head><body>
 <header><div><h1>{_e(heading)}</h1>
-<p>compared with the true system <b>{_e(truth_name)}</b> · llnn-sym {_e(__version__)} · {stamp}</p></div></header>
+<p>{against} · llnn-sym {_e(__version__)} · {stamp}</p></div></header>
 <main>
-<div class="cards">{val_card}{eq_card}{mpc_card}</div>
+<div class="cards">{cards}{mpc_card}</div>
 <section id="model"><h2>Model</h2>{model_table}</section>
-{val_html}
-{eq_html}
-{_energy_section(grids, energy_figs)}
+{data_html}
+{truth_html}
 {mpc_html}
 {_steps_section(steps) if steps else ""}
 <footer>Written by <code>llnn report</code>. Figures are PNG files next to this page.</footer>
@@ -592,12 +668,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", metavar="NAME", help="true system (default: two-dof for n = 2, five-dof for n = 5)")
     parser.add_argument("--mpc", metavar="FILE.json",
                         help="output of `llnn mpc SPEC --scenario NAME --json [--plot P.png]` saved to a file")
+    parser.add_argument("--data", metavar="FILE.npz",
+                        help="recorded series (the .npz format of `llnn data`): a section replaying the model "
+                             "on each from its first sample under its recorded force; without --truth, no "
+                             "truth sections")
+    parser.add_argument("--interpolation", choices=("cubic", "linear", "hold"), default="cubic",
+                        help="with --data: the force between samples (default cubic spline)")
     parser.add_argument("--starts", type=int, default=64, help="Newton starts for the equilibria (default 64)")
     parser.add_argument("--resolution", type=int, default=61, help="energy grid points per axis (default 61)")
 
 
 def main(args: argparse.Namespace) -> int:
     path = write_report(args.spec, args.out, truth=args.truth, mpc=args.mpc, starts=args.starts,
-                        resolution=args.resolution)
+                        resolution=args.resolution, data=args.data, interpolation=args.interpolation)
     print(f"wrote {path}")
     return 0

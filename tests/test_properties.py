@@ -16,7 +16,7 @@ from llnn_sym.errors import UserError  # noqa: E402
 from llnn_sym.rom_folder import read_rom_json  # noqa: E402
 from training.config import config_from_dict  # noqa: E402
 from training.datasets import load_dataset  # noqa: E402
-from training.validate import parse_force  # noqa: E402
+from llnn_sym.inputs import parse_force  # noqa: E402
 
 FAST = settings(max_examples=60, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30),

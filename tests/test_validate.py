@@ -8,12 +8,12 @@ import torch
 from llnn_sym.architecture import ModelConfig
 from llnn_sym.cli import main as llnn
 from llnn_sym.errors import UserError
+from llnn_sym.inputs import parse_force
 from training.config import RunConfig, TrainConfig
 from training.datasets import generate
 from training.model import LLNN
 from training.trainer import train
-from training.validate import (Case, paper_case, parse_force, relative_errors, simulate_latent,
-                               simulate_truth)
+from training.validate import Case, paper_case, relative_errors, simulate_latent, simulate_truth
 
 SMALL = dict(encoder_width=8, decoder_width=8, potential_depth=1, potential_width=8, kinetic_width=8)
 
@@ -23,7 +23,8 @@ def test_parse_force_evaluates_numpy_expressions_and_rejects_the_rest():
     t = 1.7
     np.testing.assert_allclose(f(t), [0.5 * (np.sin(2 * t) + np.sin(4 * t)), np.exp(-t) + np.pi])
     np.testing.assert_allclose(parse_force("0, 0, 0, 0, sin(2*t)", 5)(0.25), [0, 0, 0, 0, np.sin(0.5)])
-    bad = {"__import__('os')": "unknown name", "t.real, t": "Attribute", "sin(t)": "1 component",
+    np.testing.assert_allclose(parse_force("sin(t)", 2)(0.25), [np.sin(0.25)] * 2)  # one for every DOF
+    bad = {"__import__('os')": "unknown name", "t.real, t": "Attribute", "sin(t), t, 0": "3 component",
            "(lambda: 1)(), t": "Lambda", "pi(1), t": "only calls", "lambda: 1, t": "Lambda", "sin(t),": "1 component", "sin(t,, 2": "not a valid"}
     for text, message in bad.items():
         with pytest.raises(UserError, match=message):
@@ -106,9 +107,9 @@ def test_validate_cli_json_last_line_and_plot(tiny_run, tmp_path, capsys):
 
 
 def test_validate_cli_errors_name_the_argument(tiny_run, capsys):
-    assert llnn(["validate", str(tiny_run), "--force", "sin(t)"]) == 2
-    assert "--force 'sin(t)' has 1 component(s); the system has n = 2" in capsys.readouterr().err
-    assert llnn(["validate", str(tiny_run), "--force", "0, 0", "--q0", "1"]) == 2
-    assert "--q0 '1' has 1 value(s)" in capsys.readouterr().err
+    assert llnn(["validate", str(tiny_run), "--force", "sin(t), 0, 0"]) == 2
+    assert "--force 'sin(t), 0, 0' has 3 component(s); the system has n = 2" in capsys.readouterr().err
+    assert llnn(["validate", str(tiny_run), "--force", "0, 0", "--q0", "3=0.1"]) == 2
+    assert "--q0 '3=0.1': DOF 3 is out of range; DOFs are 1-based, 1..2 (n = 2)" in capsys.readouterr().err
     assert llnn(["validate", "pretrained:no-such-model"]) == 2
     assert "unknown pretrained model 'no-such-model'" in capsys.readouterr().err

@@ -13,13 +13,17 @@ Both are sampled every ``dt`` on [0, t_end]; the relative errors of step 20 are
 
     e_q_i = ||q_i_true - q_i_NN|| / ||q_i_true||   (and likewise e_v_i for qdot_i).
 
+On recorded data (:func:`validate_data`) the truth is the record: the model is integrated on
+each series' own grid under its force rebuilt between samples (:mod:`llnn_sym.recorded`), a
+cubic spline in one solve, linear or held forces one sample interval at a time (their kinks
+would otherwise stall the step-size control; slower).
+
 A :class:`Case` holds the force history and initial state. ``paper_case`` gives
-the paper's validation cases; :func:`parse_force` turns a comma-separated list of
-expressions in ``t`` (numpy functions only) into a force.
+the paper's validation cases; :mod:`llnn_sym.inputs` turns command-line items into forces
+and initial states.
 """
 from __future__ import annotations
 
-import ast
 import copy
 import dataclasses
 from collections.abc import Callable
@@ -29,8 +33,9 @@ from scipy.integrate import solve_ivp
 
 from llnn_sym.compare import paper_case as symbolic_paper_case
 from llnn_sym.errors import SimulationError, UserError
-from llnn_sym.limits import finite, time_grid
+from llnn_sym.limits import time_grid
 from llnn_sym.metrics import active_dofs, global_error
+from llnn_sym.recorded import SampledForce
 from llnn_sym.systems import get_system
 
 #: Integrator settings (documented in the module docstring and the README).
@@ -55,6 +60,8 @@ class Case:
     t_end, dt : float
         Simulated time and sampling step.
     description : str
+    times : (N,) ndarray, optional
+        The sample times instead of 0, dt, ..., t_end (a recorded series' own grid).
     """
 
     force: Callable[[float], np.ndarray]
@@ -63,6 +70,7 @@ class Case:
     t_end: float = 10.0
     dt: float = 0.01
     description: str = "custom"
+    times: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -71,7 +79,7 @@ class Case:
     @property
     def t(self) -> np.ndarray:
         """Sample times (N,)."""
-        return time_grid(self.t_end, self.dt, "--t-end / --dt")
+        return time_grid(self.t_end, self.dt, "--t-end / --dt") if self.times is None else self.times
 
 
 def paper_case(system: str) -> Case:
@@ -87,81 +95,6 @@ def paper_case(system: str) -> Case:
     case = symbolic_paper_case(n)
     return Case(force=case.force, q0=case.q0, qdot0=case.qdot0, t_end=float(case.t[-1]),
                 dt=float(case.t[1] - case.t[0]), description=case.description)
-
-
-# --------------------------------------------------------------------------- force expressions
-_NAMES = {name: getattr(np, name) for name in (
-    "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "sinh", "cosh", "arctan",
-    "sign", "heaviside", "minimum", "maximum", "where", "clip", "pi", "e")}
-_FUNCTIONS = {name for name, value in _NAMES.items() if callable(value)}
-MAX_FORCE_CHARACTERS = 10_000
-_NODES = (ast.Expression, ast.Tuple, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
-          ast.Constant, ast.Compare, ast.operator, ast.unaryop, ast.cmpop)
-
-
-def parse_force(text: str, n: int) -> Callable[[float], np.ndarray]:
-    """A force ``t -> (n,)`` from n comma-separated expressions in ``t``.
-
-    Only numbers, ``t``, arithmetic, comparisons and the numpy functions and
-    constants of ``_NAMES`` (sin, cos, exp, where, pi, ...) are allowed, e.g.
-    ``"0.5*(sin(2*t)+sin(4*t)), sin(2*t)+sin(4*t)"``. Every number is a float
-    (so ``9**9**9`` overflows at once instead of computing a huge integer); a
-    value that cannot be computed or is not finite, at parse time (t = 0) or
-    during a simulation, is a UserError naming the expression and t.
-    """
-    if len(text) > MAX_FORCE_CHARACTERS:
-        raise UserError(f"--force: {len(text)} characters; at most {MAX_FORCE_CHARACTERS}")
-    try:
-        tree = ast.parse(text.strip(), mode="eval")
-    except (SyntaxError, ValueError, RecursionError, MemoryError) as exc:
-        raise UserError(f"--force {text!r} is not a valid expression list: "
-                        f"{getattr(exc, 'msg', None) or type(exc).__name__}") from None
-    for node in ast.walk(tree):
-        if not isinstance(node, _NODES):
-            raise UserError(f"--force {text!r}: {type(node).__name__} is not allowed "
-                            "(only arithmetic, t and numpy functions)")
-        if isinstance(node, ast.Name) and node.id != "t" and node.id not in _NAMES:
-            raise UserError(f"--force {text!r}: unknown name {node.id!r}; allowed: t, "
-                            + ", ".join(sorted(_NAMES)))
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Call) and not (isinstance(node.func, ast.Name) and node.func.id in _FUNCTIONS):
-            raise UserError(f"--force {text!r}: only calls of the numpy functions "
-                            f"{', '.join(sorted(_FUNCTIONS))} are allowed")
-        if isinstance(node, ast.Constant):
-            if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-                raise UserError(f"--force {text!r}: {node.value!r} is not a real number")
-            node.value = float(node.value)
-    parts = tree.body.elts if isinstance(tree.body, ast.Tuple) else [tree.body]
-    if len(parts) != n:
-        raise UserError(f"--force {text!r} has {len(parts)} component(s); the system has n = {n}")
-    code = compile(tree, "<force>", "eval")
-
-    def force(t: float) -> np.ndarray:
-        try:
-            with np.errstate(all="raise"):
-                value = eval(code, {"__builtins__": {}}, {**_NAMES, "t": float(t)})  # names checked above
-                out = np.array(np.broadcast_to(np.asarray(value, dtype=float), (n,)))
-        except (ArithmeticError, TypeError, ValueError) as exc:
-            reason = "the value overflows" if isinstance(exc, OverflowError) else str(exc)
-            raise UserError(f"--force {text!r} cannot be evaluated at t = {t:g}: {reason}") from None
-        if not np.all(np.isfinite(out)):
-            raise UserError(f"--force {text!r} is not finite at t = {t:g}: {out.tolist()}")
-        return out
-
-    force(0.0)
-    return force
-
-
-def parse_vector(text: str, n: int, name: str) -> np.ndarray:
-    """``"0.3,0.4"`` -> array (n,), naming the argument on error."""
-    try:
-        v = np.array([float(x) for x in text.split(",")])
-    except ValueError:
-        raise UserError(f"{name} {text!r}: expected {n} comma-separated numbers") from None
-    finite(v, name)
-    if v.size != n:
-        raise UserError(f"{name} {text!r} has {v.size} value(s); the system has n = {n}")
-    return v
 
 
 # --------------------------------------------------------------------------- simulation
@@ -295,7 +228,15 @@ def _solve(rhs, x0, case: Case, tolerances: dict, what: str) -> np.ndarray:
 
     if not np.all(np.isfinite(x0)):
         raise SimulationError(f"simulating {what}: the initial state {np.asarray(x0).tolist()} is not finite")
-    sol = solve_ivp(checked, (0.0, t[-1]), x0, t_eval=t, **tolerances)
+    if isinstance(case.force, SampledForce) and case.force.kind != "cubic":  # kinks at the samples: piece by piece
+        states = [np.asarray(x0, float)]
+        for a, b in zip(t[:-1], t[1:]):
+            sol = solve_ivp(checked, (a, b), states[-1], first_step=b - a, **tolerances)
+            if sol.status != 0 or not np.all(np.isfinite(sol.y[:, -1])):
+                raise SimulationError(f"simulating {what} failed at t = {a:.6g}: {sol.message}")
+            states.append(sol.y[:, -1])
+        return np.array(states)
+    sol = solve_ivp(checked, (t[0], t[-1]), x0, t_eval=t, **tolerances)
     if sol.status != 0 or sol.y.shape[1] != t.size or not np.all(np.isfinite(sol.y)):
         raise SimulationError(f"simulating {what} failed before t = {t[-1]}: {sol.message}")
     return sol.y.T
@@ -314,6 +255,25 @@ def validate(model, system: str, case: Case) -> ValidationResult:
     q_pred, v_pred = simulate_model(model, case)
     return ValidationResult(case.t, q_true, v_true, q_pred, v_pred,
                             relative_errors(q_true, q_pred), relative_errors(v_true, v_pred), case)
+
+
+def validate_data(model, data, source: str, interpolation: str = "cubic", series=None):
+    """Algorithm 2 on recorded series: the model replayed on every series of ``data`` (a Dataset)
+    from its first sample under its recorded force (:func:`llnn_sym.recorded.validate_recorded`).
+
+    Returns
+    -------
+    llnn_sym.recorded.RecordedValidation
+    """
+    from llnn_sym.recorded import validate_recorded
+
+    if model.cfg.n != data.n:
+        raise UserError(f"{source}: the data have n = {data.n} DOFs, the model has n = {model.cfg.n}")
+
+    def simulate(t, force, q0, qdot0):
+        return simulate_model(model, Case(force, q0, qdot0, description=source, times=t))
+
+    return validate_recorded(simulate, data, source, interpolation, series)
 
 
 def plot(result: ValidationResult, path) -> None:
