@@ -76,6 +76,8 @@ def test_validate_takes_indexed_and_repeated_items_like_the_explicit_form(tmp_pa
     assert last() == explicit
     assert llnn(common + ["--force", "1=0", "--force", "2=sin(2*t)", "--q0", "0.1*(i==1)", "--qdot0", "0.2*(i-1)"]) == 0
     assert last() == explicit
+    assert llnn(common + ["--force", "1=0", "2=sin(2*t)", "--q0", "0.1", "0", "--qdot0", "2=0.2"]) == 0
+    assert last() == explicit
     assert llnn(common + ["--force", "3=sin(t)"]) == 2
     assert "--force '3=sin(t)': DOF 3 is out of range; DOFs are 1-based, 1..2 (n = 2)" in capsys.readouterr().err
 
