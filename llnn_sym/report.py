@@ -35,6 +35,7 @@ from .errors import UserError
 from .integrate import simulate
 from .mechanics import MechanicalSystem
 from .metrics import active_dofs
+from .recorded import INTERPOLATIONS, validate_recorded
 from .specs import load_model, resolve_run_dir
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
@@ -514,8 +515,6 @@ def validate_data(model: MechanicalSystem, data, interpolation: str = "cubic"):
     ``data`` is the path of an .npz dataset (the format of ``training/datasets.py``, read by its
     ``load_dataset``: errors name the file and the array).
     """
-    from .recorded import validate_recorded
-
     try:
         from training.datasets import load_dataset
     except ImportError:
@@ -672,7 +671,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="recorded series (the .npz format of `llnn data`): a section replaying the model "
                              "on each from its first sample under its recorded force; without --truth, no "
                              "truth sections")
-    parser.add_argument("--interpolation", choices=("cubic", "linear", "hold"), default="cubic",
+    parser.add_argument("--interpolation", choices=INTERPOLATIONS, default="cubic",
                         help="with --data: the force between samples (default cubic spline)")
     parser.add_argument("--starts", type=int, default=64, help="Newton starts for the equilibria (default 64)")
     parser.add_argument("--resolution", type=int, default=61, help="energy grid points per axis (default 61)")

@@ -159,3 +159,38 @@ def test_bad_datasets_are_named_by_file_and_field(tmp_path, truth_data, capsys):
     truth_data.save(tmp_path / "ok.npz")
     assert llnn(["validate", "pretrained:two-dof", "--data", str(tmp_path / "ok.npz"), "--series", "3"]) == 2
     assert "--series '3': no series 3; the data have 2 (1..2)" in capsys.readouterr().err
+
+
+def test_errors_and_figures_of_a_replay_at_larger_n(tmp_path):
+    from types import SimpleNamespace
+
+    import matplotlib.image
+
+    from llnn_sym.recorded import validate_recorded
+    from llnn_sym.report import MAX_PLOTTED_DOFS, plot_responses
+
+    rng = np.random.default_rng(1)
+    S, N, n = 2, 50, 12
+    t = np.tile(np.linspace(0.0, 1.0, N), (S, 1))
+    q, qdot, f = (rng.standard_normal((S, N, n)) for _ in range(3))
+    q[:, :, 5] *= 1e-6  # a DOF that barely moves: inactive
+    data = SimpleNamespace(t=t, q=q, qdot=qdot, f=f)
+    seen = []
+
+    def model(times, force, q0, qdot0):  # a fake model: 2 % off in q, exact in qdot
+        seen.append((times, force(times[3]), q0))
+        s = len(seen) - 1
+        return 1.02 * q[s], qdot[s]
+
+    rec = validate_recorded(model, data, "fake.npz", "linear")
+    for s, (times, f3, q0) in enumerate(seen):  # each series from its first sample, its own force
+        np.testing.assert_array_equal(times, t[s])
+        np.testing.assert_allclose(f3, f[s, 3], atol=1e-12)
+        np.testing.assert_array_equal(q0, q[s, 0])
+    np.testing.assert_allclose(rec.e_q, 0.02)
+    assert rec.global_e_q == pytest.approx(0.02) and rec.global_e_qdot == 0.0
+    assert rec.active.sum() == n - 1 and rec.worst_active_e_q == pytest.approx(0.02)
+    assert [e["series"] for e in rec.per_series()] == [1, 2]
+    png = tmp_path / "series.png"
+    plot_responses(rec.series[0], png, truth_label="recorded")
+    assert matplotlib.image.imread(png).shape[0] == round((1.9 * MAX_PLOTTED_DOFS + 0.9) * 110)
