@@ -21,7 +21,7 @@ from training.validate import Case, validate, validate_data
 #: The data are RK4 at dt = 0.01 (5e-8 of the response off DOP853 at rtol 1e-11, measured) and the
 #: model's force is the cubic spline through the samples (<= 5 dt^4 max|f''''| / 384 = 1e-7 of its
 #: amplitude, omega <= 5); measured differences are <= 4e-7 (10 s series), while rebuilding the force linearly moves
-#: e_q by 2e-3 on the same series: the tolerance separates the two by 100x either way.
+#: e_q by 2e-3 on the same series: the tolerance is 25x above the one and 200x below the other.
 SAME_AS_TRUTH = 1e-5
 
 
