@@ -8,6 +8,10 @@ the SAME training split (``Dataset.split`` with the config's fraction and seed):
                   (training/validate.py ``simulate_model``); m = the config's model.m
 ``pod-galerkin``  POD of the training q to r = m, Galerkin ROM with the true physics
                   (llnn_sym.galerkin)
+``qm-galerkin``   the same POD subspace plus a quadratic correction Theta k(z) fitted to the
+                  rest of the training q (a quadratic manifold, llnn_sym.manifold), Galerkin
+                  with the true physics (llnn_sym.galerkin.manifold_galerkin_rom): on the
+                  von Karman beam it carries the slaved axial motion the linear basis lacks
 ``opinf``         Operator Inference of size 2m (benchmarks/baselines.py: POD of [q; qdot],
                   linear + quadratic or cubic + input, structure and Tikhonov chosen on the
                   validation series only)
@@ -29,9 +33,9 @@ is fitted and simulated in a forked child process, whose ru_maxrss includes the 
 inherits (data and truth runs: ``details.rss_at_fork_mb``). On five-dof every model is
 also scored on the paper's case with the shipped-model metric (training/validate.py:
 DOP853 truth, per-DOF e_q and e_qdot). ``--floor 4,8`` adds POD-Galerkin ROMs of those
-sizes (the linear floor); ``--plot DIR`` draws the system's plot case (reach_plots.py).
+sizes (the linear floor; also for qm-galerkin); ``--plot DIR`` draws the system's plot case (reach_plots.py).
 
-    python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,opinf,linear]
+    python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,qm-galerkin,opinf,linear]
                                [--config SYSTEM=PATH] [--m SYSTEM=M] [--evaluate [--run SYSTEM=PATH]]
                                [--floor M,M] [--truth-check] [--plot DIR] [--quick] [--out DIR] [--json]
 """
@@ -59,7 +63,8 @@ from baselines import fit_opinf, linearized_system, timed  # noqa: E402
 from held_out import GlobalHeldOut, HeldOut, Structure  # noqa: E402
 
 from llnn_sym.errors import SimulationError, UserError  # noqa: E402
-from llnn_sym.galerkin import galerkin_rom  # noqa: E402
+from llnn_sym.galerkin import galerkin_rom, manifold_galerkin_rom  # noqa: E402
+from llnn_sym.manifold import QuadraticManifold  # noqa: E402
 from llnn_sym.implicit import integrate_implicit  # noqa: E402
 from llnn_sym.integrate import simulate  # noqa: E402
 from llnn_sym.mechanics import MechanicalSystem  # noqa: E402
@@ -71,7 +76,7 @@ from training.datasets import RECIPES, _recipe, generate, smooth  # noqa: E402
 from training.run_folder import read_config  # noqa: E402
 from training.validate import Case, paper_case, relative_errors, simulate_truth  # noqa: E402
 
-MODELS = ("llnn", "pod-galerkin", "opinf", "linear")
+MODELS = ("llnn", "pod-galerkin", "qm-galerkin", "opinf", "linear")
 CONFIGS = ROOT / "training" / "configs"
 #: config of a system without its own training/configs/<name>.toml: this one with n, m, system set
 FALLBACK_CONFIG = CONFIGS / "five_dof.toml"
@@ -378,6 +383,18 @@ def galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
     return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
 
 
+def qm_galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
+    """Galerkin of size m on the quadratic manifold of the training q (llnn_sym.manifold: the
+    same POD subspace as pod-galerkin plus Theta k(z) fitted to the rest), true physics.
+    ``details.projection_global_e_q``: the truth's own projection q -> D(E q) per case."""
+    manifold, fit_s = timed(QuadraticManifold.fit, train.q, m)
+    rom, build_s = timed(manifold_galerkin_rom, truth, manifold)
+    projection = {k: global_error(q, manifold.reconstruct(manifold.project(q))) for k, (q, _) in truth_runs.items()}
+    entry = dict(model="qm-galerkin", n=truth.n, m=m, state_dim=2 * m, train_s=fit_s + build_s,
+                 details=dict(projection_global_e_q=projection, integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
+
+
 def opinf_entry(truth, train, val, m: int, quick: bool, method: str, score) -> dict:
     kw = dict(regularizers=QUICK["regularizers"], max_validation_series=QUICK["validation_series"]) if quick else {}
     rom, fit_s = timed(fit_opinf, train, val, 2 * m, method=method, **kw)
@@ -445,6 +462,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     score = lambda entry, sim: _scored(entry, sim, cases, truth_runs, paper, keep)  # noqa: E731
     baselines = dict(
         pod_galerkin=lambda size: galerkin_entry(truth, train, size, truth_runs, score),
+        qm_galerkin=lambda size: qm_galerkin_entry(truth, train, size, truth_runs, score),
         opinf=lambda: opinf_entry(truth, train, val, m, args.quick, "BDF" if spec.stiff else "DOP853", score),
         linear=lambda: linear_entry(truth, spec, score))
     for model in args.models:
@@ -459,8 +477,9 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
                 trained = train_llnn(config, overrides, work / "data.npz", run)
             out["models"].append(llnn_entry(str(run), cases, truth_runs, paper, trained, keep))
             continue
-        jobs = [lambda size=size: baselines["pod_galerkin"](size) for size in _sizes(m, args.floor)] \
-            if model == "pod-galerkin" else [baselines[model]]
+        key = model.replace("-", "_")
+        jobs = [lambda size=size, key=key: baselines[key](size) for size in _sizes(m, args.floor)] \
+            if model.endswith("galerkin") else [baselines[model]]
         for job in jobs:
             entry, peak, start = in_child(job)
             entry["peak_rss_mb"] = peak
@@ -535,7 +554,7 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true", help="tiny version (6 series, 2 epochs, 2 s cases, no paper case)")
     parser.add_argument("--out", type=Path, help="folder for data and L-LNN runs (default: a temporary one)")
     parser.add_argument("--floor", default="", metavar="M[,M...]",
-                        help="also POD-Galerkin ROMs of these sizes (the linear floor), e.g. 4,8")
+                        help="also POD-Galerkin ROMs of these sizes (the linear floor; also for qm-galerkin), e.g. 4,8")
     parser.add_argument("--truth-check", action="store_true",
                         help="estimate the implicit truth's error per case (Richardson: one more run at half the steps)")
     parser.add_argument("--plot", type=Path, metavar="DIR",

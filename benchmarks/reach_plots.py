@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 
 from held_out import Structure  # noqa: E402
 
-COLORS = {"llnn": "tab:red", "pod-galerkin": "tab:blue", "opinf": "tab:green", "linear": "tab:orange"}
+COLORS = {"llnn": "tab:red", "pod-galerkin": "tab:blue", "qm-galerkin": "tab:purple", "opinf": "tab:green", "linear": "tab:orange"}
 #: line styles of the 1st, 2nd, ... entry of the same model (e.g. POD-Galerkin at m = 8 and 4)
 DASHES = ("--", ":", "-.")
 

@@ -182,7 +182,7 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
         "alpha": system.params["alpha"],
         "beta": system.params["beta"],
         "damping": config.damping,
-        **({"damping_matrix": system.params["damping_matrix"].tolist()} if config.damping == "reference" else {}),
+        **({"damping_matrix": system.params["damping_matrix"].tolist()} if config.damping != "hessian" else {}),
         "kinetic": config.kinetic,
         "activation": config.activation,
         "mass_epsilon": config.mass_epsilon,

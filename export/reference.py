@@ -5,7 +5,8 @@ evaluated here from the torch :class:`training.model.LLNN` with automatic
 differentiation (``torch.func``), batched over samples, in float64:
 
     mass = d2T/dzdot2,  stiffness = d2V/dz2,  damping = alpha M + beta K
-        (for model.damping = "reference" at z0 = encode(0), zdot = 0)
+        (for model.damping = "reference" at z0 = encode(0), zdot = 0;
+         "quadratic" adds G^T P G, G = d[z; z_i z_j]/dz)
     latent_force = d/dt dT/dzdot - dT/dz + dV/dz + C zdot          (paper eq. 13)
     force_q = J_enc^T latent_force(z, J_enc qdot, J_enc qddot + (dJ_enc/dt) qdot)  (eq. 14)
     ode: zddot = M^-1 (J_dec^T u - latent_force(z, zdot, 0))          (Algorithm 2)
@@ -47,9 +48,14 @@ class TorchReference:
         return hessian(self._V)(z)
 
     def _damping(self, z, zd):
-        if self.model.cfg.damping == "reference":  # frozen at z0 = encode(0), zdot = 0
-            z, zd = self.model.encode(torch.zeros(self.model.cfg.n, dtype=z.dtype)), torch.zeros_like(zd)
-        return self.model.alpha * self._mass(z, zd) + self.model.beta * self._stiffness(z)
+        z_law, zd_law = z, zd
+        if self.model.cfg.damping != "hessian":  # frozen at z0 = encode(0), zdot = 0
+            z_law, zd_law = self.model.encode(torch.zeros(self.model.cfg.n, dtype=z.dtype)), torch.zeros_like(zd)
+        C = self.model.alpha * self._mass(z_law, zd_law) + self.model.beta * self._stiffness(z_law)
+        if self.model.cfg.damping == "quadratic":  # + G^T P G, G = d[z; k(z)]/dz
+            G = jacfwd(lambda v: torch.cat([v, self.model.features(v)]))(z)
+            C = C + G.T @ self.model.damping_P() @ G
+        return C
 
     def _latent_force(self, z, zd, zdd):
         momentum = grad(self._T, argnums=1)

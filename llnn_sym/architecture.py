@@ -11,7 +11,8 @@ from .errors import ConfigError
 
 ACTIVATION_NAMES = ("gelu", "elu", "softplus", "tanh")
 KINETIC_VARIANTS = ("structured", "mlp")
-DAMPING_VARIANTS = ("hessian", "reference")
+DAMPING_VARIANTS = ("hessian", "reference", "quadratic")
+MANIFOLD_VARIANTS = ("linear", "quadratic")
 #: most weights and biases of one L-LNN (4 bytes each in float32: 400 MB, before the
 #: autograd graphs of its Hessians; the paper's models have 3e4 to 2e5)
 MAX_PARAMETERS = 100_000_000
@@ -28,6 +29,15 @@ class ModelConfig:
     constant matrix (H_T taken at zdot = 0 for the mlp kinetic energy; for systems
     whose viscous damping does not stiffen with the springs, such as C = c K_linear;
     it dissipates when H_V(z0) is positive semidefinite, e.g. q = 0 a stable equilibrium).
+    ``quadratic`` adds to that matrix G(z)^T P G(z), G = d[z; k(z)]/dz with the quadratic
+    features k(z) = [z_i z_j]_{i<=j} and a learned positive semidefinite P: exactly the
+    constant damping of a finite-element model seen on a quadratic manifold, which grows with
+    the amplitude where stiff DOFs follow soft ones (llnn_sym.manifold).
+
+    ``manifold = "quadratic"`` adds Theta k(z) to the decoder (Theta (n, p), fixed from the
+    training data's residual off the POD subspace by ``train.pod``): a quadratic manifold
+    that carries slaved motion (a von Karman beam's axial displacements) which no linear
+    subspace of size m holds; the linear encoder keeps E(D(z)) = z exact.
 
     ``potential_degree`` D > 0 adds a polynomial part to the potential network,
     V(z) = energy_scale (P(z) + sum_{d<=D} T_d[z, ..., z] / d!) with symmetric tensors T_d
@@ -50,6 +60,7 @@ class ModelConfig:
     mass_epsilon: float = 1e-3
     damping: str = "hessian"
     potential_degree: int = 0
+    manifold: str = "linear"
 
     def __post_init__(self):
         if self.activation == "relu":
@@ -70,6 +81,13 @@ class ModelConfig:
             raise ConfigError(
                 f"model.damping = {self.damping!r}; expected one of {', '.join(DAMPING_VARIANTS)}"
             )
+        if self.manifold not in MANIFOLD_VARIANTS:
+            raise ConfigError(
+                f"model.manifold = {self.manifold!r}; expected one of {', '.join(MANIFOLD_VARIANTS)}"
+            )
+        if self.manifold == "quadratic" and self.decoder_depth != 0:
+            raise ConfigError("model.manifold = 'quadratic' corrects a linear decoder: set "
+                              f"model.decoder_depth = 0 (got {self.decoder_depth}) and train.pod = true")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             low = 0 if "depth" in f.name or "degree" in f.name else 1
@@ -108,7 +126,9 @@ class ModelConfig:
 
     def parameter_count(self) -> int:
         """Weights and biases of the four networks (plus alpha and beta)."""
+        p = self.m * (self.m + 1) // 2
         total = 2 + sum(self.m**d for d in range(1, self.potential_degree + 1))
+        total += (self.m + p) * (self.m + p + 1) // 2 if self.damping == "quadratic" else 0
         for net in ("encoder", "decoder", "potential", "kinetic"):
             sizes = self.layer_sizes(net)
             total += sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))

@@ -16,11 +16,12 @@ code as every other model's. With r = n it is the truth in rotated coordinates.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
 
+from .manifold import QuadraticManifold
 from .mechanics import ConstantDamping, Expr, MechanicalSystem, _const
 from .pod import PODBasis
 
@@ -30,7 +31,7 @@ ORTHONORMAL_TOL = 1e-8
 
 @dataclasses.dataclass(frozen=True)
 class ProjectedDamping:
-    """A damping law of the truth seen through q = shift + Phi z: Phi^T d(q, Phi zdot).
+    """A damping law of the truth seen through q = D(z): J^T d(D(z), J zdot), J = dD/dz.
 
     Attributes
     ----------
@@ -38,26 +39,26 @@ class ProjectedDamping:
         The truth's damping force ``(q, qdot) -> d`` (n,).
     matrix_function : casadi.Function
         The truth's damping matrix ``(q, qdot) -> C`` (n, n).
-    modes : (n, r) ndarray
-    shift : (n,) ndarray
+    decode : callable ``z -> q``
+        The ROM's decoder (affine for a POD basis, quadratic on a manifold).
     """
 
     force_function: ca.Function
     matrix_function: ca.Function
-    modes: Any
-    shift: Any
+    decode: Callable[[Expr], Expr]
 
     def _full(self, z: Expr, zdot: Expr) -> tuple[Expr, Expr, Expr]:
-        Phi = _const(z, self.modes)
-        return _const(z, self.shift) + ca.mtimes(Phi, z), ca.mtimes(Phi, zdot), Phi
+        q = self.decode(z)
+        J = ca.jacobian(q, z)
+        return q, ca.mtimes(J, zdot), J
 
     def matrix(self, system: MechanicalSystem, z: Expr, zdot: Expr) -> Expr:
-        q, qdot, Phi = self._full(z, zdot)
-        return ca.mtimes([Phi.T, self.matrix_function(q, qdot), Phi])
+        q, qdot, J = self._full(z, zdot)
+        return ca.mtimes([J.T, self.matrix_function(q, qdot), J])
 
     def force(self, system: MechanicalSystem, z: Expr, zdot: Expr) -> Expr:
-        q, qdot, Phi = self._full(z, zdot)
-        return ca.mtimes(Phi.T, self.force_function(q, qdot))
+        q, qdot, J = self._full(z, zdot)
+        return ca.mtimes(J.T, self.force_function(q, qdot))
 
 
 def galerkin_rom(system: MechanicalSystem, basis: PODBasis, name: str | None = None) -> MechanicalSystem:
@@ -117,7 +118,7 @@ def galerkin_rom(system: MechanicalSystem, basis: PODBasis, name: str | None = N
     else:
         q, qd = system.S.sym("q", n), system.S.sym("qdot", n)
         force = ca.Function("damping_force", [q, qd], [system.damping.force(system, q, qd)])
-        damping = ProjectedDamping(force, system.damping_function, Phi, shift)
+        damping = ProjectedDamping(force, system.damping_function, full)
 
     return MechanicalSystem(
         name=name or f"{system.name}-galerkin-{r}",
@@ -133,6 +134,50 @@ def galerkin_rom(system: MechanicalSystem, basis: PODBasis, name: str | None = N
         coordinate_names=tuple(f"z{i + 1}" for i in range(r)),
         physical_names=system.physical_names,
         params=dict(truth=system.name, r=r),
+    )
+
+
+def manifold_galerkin_rom(system: MechanicalSystem, manifold: QuadraticManifold,
+                          name: str | None = None) -> MechanicalSystem:
+    """The Galerkin projection of ``system`` on a quadratic manifold q = D(z) (llnn_sym.manifold):
+    T_r = T(D(z), J zdot), V_r = V(D(z)), damping J^T d(D(z), J zdot), input J^T, J = dD/dz.
+
+    The nonlinear counterpart of :func:`galerkin_rom`: on a von Karman beam the manifold
+    carries the slaved axial motion that a linear basis of the same size cannot (membrane
+    locking), and its damping J^T C J grows with the amplitude as the truth's does.
+
+    Parameters
+    ----------
+    system : MechanicalSystem
+        The truth, in physical coordinates.
+    manifold : QuadraticManifold
+        Its modes (n, m), encoder (m, n), theta (n, p) and shift (n,).
+    """
+    if system.encoder is not None:
+        raise ValueError(f"manifold_galerkin_rom: {system.name} has its own encoder/decoder")
+    n, m = manifold.modes.shape
+    if n != system.n:
+        raise ValueError(f"manifold_galerkin_rom: manifold of n = {n} DOFs for {system.name} with n = {system.n}")
+    decode = manifold.decode_expr
+
+    def kinetic(z: Expr, zdot: Expr) -> Expr:
+        return system.kinetic_function(decode(z), ca.jtimes(decode(z), z, zdot))
+
+    q, qd = system.S.sym("q", n), system.S.sym("qdot", n)
+    force = ca.Function("damping_force", [q, qd], [system.damping.force(system, q, qd)])
+    return MechanicalSystem(
+        name=name or f"{system.name}-qm-galerkin-{m}",
+        m=m,
+        n=n,
+        potential=lambda z: system.potential_function(decode(z)),
+        damping=ProjectedDamping(force, system.damping_function, decode),
+        kinetic=kinetic,
+        encoder=lambda y: ca.mtimes(_const(y, manifold.encoder), y - _const(y, manifold.shift)),
+        decoder=decode,
+        sym=system.sym,
+        coordinate_names=tuple(f"z{i + 1}" for i in range(m)),
+        physical_names=system.physical_names,
+        params=dict(truth=system.name, r=m, manifold="quadratic"),
     )
 
 

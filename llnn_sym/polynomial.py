@@ -104,9 +104,28 @@ def _symmetric_matrix(values: np.ndarray, m: int) -> np.ndarray:
     return A + np.triu(A, 1).T
 
 
+def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
+    """Features of a symmetric P's upper triangle in G^T P G zdot, G = d[z; k(z)]/dz,
+    (N, m) each -> (N, m, (m+p)(m+p+1)/2)."""
+    from .manifold import feature_jacobian_np
+
+    N, m = z.shape
+    G = np.concatenate([np.broadcast_to(np.eye(m), (N, m, m)), feature_jacobian_np(z)], axis=1)
+    y = np.einsum("nai,ni->na", G, zdot)  # G zdot, (N, m+p)
+    rows, cols = np.triu_indices(G.shape[1])
+    F = G[:, rows, :].transpose(0, 2, 1) * y[:, None, cols]
+    return F + (rows != cols) * G[:, cols, :].transpose(0, 2, 1) * y[:, None, rows]
+
+
 def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
-                   ridge: float = 0.0) -> dict:
+                   ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3) -> dict:
     """Least-squares M (m, m), D (m, m) and T_1..T_degree of M zddot + D zdot + grad V_poly = force.
+
+    With ``damping = "quadratic"`` the damping term is G(z)^T P G(z) zdot (llnn_sym.manifold,
+    :class:`~llnn_sym.manifold.QuadraticDamping` with C0 = 0) with a symmetric P
+    (m+p, m+p) in place of D, its coefficients under a Tikhonov weight ``damping_ridge``
+    (scaled columns): damping forces are small next to the inertia and stiffness, so the
+    many entries of P are poorly determined by the data alone.
 
     Parameters
     ----------
@@ -122,7 +141,8 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
 
     Returns
     -------
-    dict with ``M``, ``D``, ``tensors`` (list of T_d) and ``residual`` (relative, on the
+    dict with ``M``, ``D`` (for quadratic damping the constant part P[:m, :m]), ``P``
+    (quadratic damping only), ``tensors`` (list of T_d) and ``residual`` (relative, on the
     samples used).
     """
     if not 2 <= degree <= 4:
@@ -133,24 +153,33 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
         pick = np.random.default_rng(seed).choice(N, samples, replace=False)
         z, zdot, zddot, force = z[pick], zdot[pick], zddot[pick], force[pick]
         N = samples
+    if damping not in ("constant", "quadratic"):
+        raise ValueError(f"damping must be 'constant' or 'quadratic', got {damping!r}")
     monomials = _monomials(m, degree)
-    A = np.concatenate([_symmetric_features(zddot), _symmetric_features(zdot),
-                        _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
+    Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
+    A = np.concatenate([_symmetric_features(zddot), Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
     b = force.reshape(-1)
     norms = np.linalg.norm(A, axis=0)
     norms[norms == 0] = 1.0
-    k = m * (m + 1) // 2
+    k, kd = m * (m + 1) // 2, Fd.shape[2]
+    weights = np.zeros(A.shape[1])
+    weights[k + kd:] = ridge
+    weights[k:k + kd] = damping_ridge if damping == "quadratic" else 0.0
     scaled, rhs = A / norms, b
-    if ridge > 0:
-        penalty = np.zeros((A.shape[1] - 2 * k, A.shape[1]))
-        penalty[:, 2 * k:] = np.sqrt(ridge) * np.eye(A.shape[1] - 2 * k)
+    if weights.any():
+        penalty = np.diag(np.sqrt(weights))[weights > 0]
         scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([b, np.zeros(penalty.shape[0])])
     coef = np.linalg.lstsq(scaled, rhs, rcond=1e-12)[0] / norms
     tensors = [np.zeros((m,) * d) for d in range(1, degree + 1)]
-    for c, a in zip(coef[2 * k:], monomials):
+    for c, a in zip(coef[k + kd:], monomials):
         value = c * math.prod(math.factorial(a.count(i)) for i in set(a))
         for perm in set(itertools.permutations(a)):
             tensors[len(a) - 1][perm] = value
     residual = float(np.linalg.norm(b - A @ coef) / max(np.linalg.norm(b), 1e-300))
-    return dict(M=_symmetric_matrix(coef[:k], m), D=_symmetric_matrix(coef[k:2 * k], m),
-                tensors=tensors, residual=residual)
+    out = dict(M=_symmetric_matrix(coef[:k], m), tensors=tensors, residual=residual)
+    if damping == "quadratic":
+        out["P"] = _symmetric_matrix(coef[k:k + kd], m + m * (m + 1) // 2)
+        out["D"] = out["P"][:m, :m]
+    else:
+        out["D"] = _symmetric_matrix(coef[k:k + kd], m)
+    return out

@@ -448,7 +448,9 @@ def _model_rows(model: MechanicalSystem, info: dict) -> list[list[str]]:
     rows = [["physical DOFs n", str(model.n)], ["latent dimension m", str(model.m)]]
     if "damping" in model.params:
         rows.append(["damping law", {"hessian": "Rayleigh on the Hessians (paper eq. 13)",
-                                     "reference": "Rayleigh, frozen at q = 0"}[model.params["damping"]]])
+                                     "reference": "Rayleigh, frozen at q = 0",
+                                     "quadratic": "Rayleigh at q = 0 + quadratic-manifold damping G^T P G"}
+                     [model.params["damping"]]])
     for key in ("alpha", "beta"):
         if key in model.params:
             rows.append([f"Rayleigh {key}", f"{float(model.params[key]):.5g}"])

@@ -6,6 +6,7 @@ expressions with the normalization folded in, so the system takes and returns
 physical units:
 
     encoder  z = E((q - q_shift) / q_scale)          decoder  q = q_shift + q_scale D(z)
+                  (model.manifold = "quadratic": D(z) + Theta k(z), llnn_sym.manifold)
     V(z)     = energy_scale (P(z) + V_poly(z))   (V_poly: model.potential_degree, llnn_sym.polynomial)
     structured T: M(z) = kinetic_scale (L(z) L(z)^T + eps I) in closed form
     mlp T:        T(z, zdot) = kinetic_scale K([z; zdot]),  M = d2T/dzdot2
@@ -13,6 +14,7 @@ physical units:
     damping       C = alpha M + beta K                       (RayleighDamping, paper eq. 13)
                   or, with model.damping = "reference", that matrix at z0 = encode(0),
                   a constant                                 (ConstantDamping)
+                  or, with "quadratic", that constant + G(z)^T P G(z)  (QuadraticDamping)
 
 Every derived quantity (mass, stiffness, forces, ode, lift, output) then comes
 from :class:`MechanicalSystem`. :func:`rom_functions` names them as the exported
@@ -21,7 +23,7 @@ folder's contract (``encode(q) -> z``, ``ode(x, u) -> xdot``, ...), and
 its ``.casadi`` files, see :mod:`llnn_sym.rom_folder`).
 The system's ``params`` hold the metadata: ``alpha``, ``beta``, ``kinetic``
 (variant), ``activation``, ``mass_epsilon``, ``damping`` (variant; ``damping_matrix``
-(m, m) for ``reference``) and the training normalization
+(m, m) for ``reference`` and ``quadratic``, ``damping_features`` P for ``quadratic``) and the training normalization
 ``q_shift``, ``q_scale`` ((n,) arrays, the range the model was trained on),
 ``energy_scale`` and ``kinetic_scale``.
 """
@@ -38,6 +40,7 @@ import numpy as np
 
 from .architecture import ModelConfig
 from .errors import ConfigError, ModelFolderError
+from .manifold import QuadraticDamping, feature_count, quadratic_features
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
 from .polynomial import array_name, polynomial_expr
@@ -141,8 +144,14 @@ def rom_from_arrays(
     def encoder(q):
         return enc((q - ca.DM(shift)) * ca.DM(1 / scale))
 
+    p = feature_count(m)
+    theta = _array(arrays, "decoder.manifold", (n, p)) if config.manifold == "quadratic" else None
+
     def decoder(z):
-        return ca.DM(shift) + ca.DM(scale) * dec(z)
+        out = dec(z)
+        if theta is not None:
+            out = out + ca.mtimes(ca.DM(theta), quadratic_features(z))
+        return ca.DM(shift) + ca.DM(scale) * out
 
     tensors = [_array(arrays, array_name(d), (m,) * d) for d in range(1, config.potential_degree + 1)]
 
@@ -188,11 +197,15 @@ def rom_from_arrays(
             kinetic_scale=kinetic_scale,
         ),
     )
-    if config.damping == "reference":  # the Rayleigh matrix frozen at z0 = encode(0)
+    if config.damping != "hessian":  # the Rayleigh matrix frozen at z0 = encode(0)
         z0 = system.encode_function(ca.DM.zeros(n))
         C0 = np.array(system.damping_function(z0, ca.DM.zeros(m)))
-        system = dataclasses.replace(system, damping=ConstantDamping(C0),
-                                     params={**system.params, "damping_matrix": C0})
+        law, params = ConstantDamping(C0), {**system.params, "damping_matrix": C0}
+        if config.damping == "quadratic":  # + G(z)^T P G(z)
+            L = np.tril(_array(arrays, "damping.factor", (m + p, m + p)))
+            P = _scalar(arrays, "normalization.damping_scale") * (L @ L.T)
+            law, params = QuadraticDamping(C0, P), {**params, "damping_features": P}
+        system = dataclasses.replace(system, damping=law, params=params)
     return system
 
 

@@ -114,3 +114,62 @@ def test_loss_terms_are_the_normalized_eq_17():
     assert t.recon.item() == pytest.approx(recon, rel=1e-12)
     assert t.force.item() == pytest.approx(force, rel=1e-10)
     assert t.total.item() == pytest.approx(recon + 0.3 * force, rel=1e-10)
+
+
+def quadratic(kinetic="structured", activation="gelu", n=4, m=2, seed=0):
+    """A tiny model on a quadratic manifold with quadratic damping, random Theta and P."""
+    torch.manual_seed(seed)
+    cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, encoder_width=8, decoder_depth=0,
+                      potential_depth=2, potential_width=8, kinetic_width=8, damping="quadratic",
+                      manifold="quadratic")
+    model = LLNN(cfg).double()
+    model.set_normalization(torch.linspace(-0.3, 0.2, n, dtype=F64), torch.linspace(0.7, 2.0, n, dtype=F64), 2.5)
+    with torch.no_grad():
+        model.manifold.copy_(0.5 * torch.randn_like(model.manifold))
+        model.damping_factor.copy_(0.4 * torch.randn_like(model.damping_factor))
+        model.damping_scale.fill_(1.7)
+        model.alpha_raw.fill_(0.3)
+        model.beta_raw.fill_(-0.8)
+    return model
+
+
+@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
+def test_quadratic_manifold_and_damping_fast_path_equals_literal(kinetic):
+    model = quadratic(kinetic)
+    q, qd, qdd, f = batch(4)
+    qh_fast, f_fast = physical_force(model, q, qd, qdd)
+    qh_lit, f_lit = physical_force_literal(model, q, qd, qdd)
+    torch.testing.assert_close(f_fast, f_lit, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(qh_fast, qh_lit, rtol=1e-12, atol=1e-12)
+    scales = LossScales(torch.linspace(0.5, 2.0, 4, dtype=F64), 1.7)
+    params = [p for p in model.parameters() if p.requires_grad]
+    g = [torch.autograd.grad(loss_terms(model, q, qd, qdd, f, 0.3, scales, literal=lit).total,
+                             params, allow_unused=True, materialize_grads=True) for lit in (False, True)]
+    for a, b in zip(*g):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10)
+
+
+def test_quadratic_manifold_maps_match_autograd():
+    """decode_state's qdot = J_dec zdot and latent_input's J_dec^T f against torch.func."""
+    model = quadratic()
+    g = torch.Generator().manual_seed(3)
+    z, zd = torch.randn(5, 2, generator=g, dtype=F64), torch.randn(5, 2, generator=g, dtype=F64)
+    f = torch.randn(5, 4, generator=g, dtype=F64)
+    J = torch.func.vmap(torch.func.jacfwd(model.decode))(z)  # (B, n, m)
+    q, qd = decode_state(model, z, zd)
+    torch.testing.assert_close(q, model.decode(z), rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(qd, torch.einsum("bij,bj->bi", J, zd), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(latent_input(model, z, f), torch.einsum("bij,bi->bj", J, f), rtol=1e-12, atol=1e-12)
+    assert model.manifold.abs().max() > 0.1 and (J - J[:1]).abs().max() > 0.1  # the decoder is curved
+
+
+def test_quadratic_damping_is_the_feature_form_and_dissipates():
+    """G^T P G zdot with G = d[z; k(z)]/dz formed explicitly; zdot^T C zdot >= 0."""
+    model = quadratic(m=3, n=5)
+    g = torch.Generator().manual_seed(4)
+    z, zd = torch.randn(6, 3, generator=g, dtype=F64), torch.randn(6, 3, generator=g, dtype=F64)
+    G = torch.func.vmap(torch.func.jacfwd(lambda v: torch.cat([v, model.features(v)])))(z)
+    C = G.transpose(1, 2) @ model.damping_P() @ G
+    force = model.quadratic_damping_force(z, zd)
+    torch.testing.assert_close(force, torch.einsum("bij,bj->bi", C, zd), rtol=1e-12, atol=1e-12)
+    assert (torch.einsum("bi,bi->b", zd, force) >= 0).all()

@@ -171,3 +171,25 @@ def test_run_folder_round_trip(tmp_path):
     (tmp_path / "config.toml").write_text("[model]\nn = 3\nm = 2\n")  # widths no longer match
     with pytest.raises(ModelFolderError, match="has shape"):
         load_rom(tmp_path)
+
+
+def test_quadratic_manifold_and_damping_match_torch():
+    """model.manifold = model.damping = "quadratic": every contract function to 1e-11 of torch."""
+    torch.manual_seed(2)
+    cfg = ModelConfig(n=4, m=2, damping="quadratic", manifold="quadratic", decoder_depth=0, **TINY)
+    model = LLNN(cfg).double()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+        model.manifold.copy_(0.5 * torch.randn_like(model.manifold))
+        model.damping_scale.fill_(0.8)
+    model.set_normalization(np.linspace(-0.2, 0.3, 4), np.linspace(0.5, 2.0, 4), 1.5)
+    arrays = weight_arrays(model)
+    ref = TorchReference(model)
+    batch = latent_samples(ref.evaluate, *physical_samples(arrays, 12, seed=1))
+    flat = lambda name, args: ref.evaluate(name, *args).reshape(12, -1)  # noqa: E731
+    rom = rom_from_arrays(cfg, arrays)
+    compare(rom_functions(rom), flat, batch, 1e-11, "test")
+    C = np.array(rom.damping_function([0.4, -0.7], [0.0, 0.0]))
+    C0 = np.array(rom.damping_function([0.0, 0.0], [0.0, 0.0]))
+    assert np.abs(C - C0).max() > 1e-3 and np.linalg.eigvalsh(C).min() > -1e-12  # grows with z, dissipates

@@ -223,6 +223,9 @@ class RunConfig:
             raise ConfigError("train.init = 'fit' starts a constant structured mass and the polynomial "
                               "part of V: it needs model.kinetic = 'structured' and model.potential_degree "
                               f">= 2 (got {self.model.kinetic!r} and {self.model.potential_degree})")
+        if self.model.manifold == "quadratic" and not self.train.pod:
+            raise ConfigError("model.manifold = 'quadratic' is fitted to the residual off the POD "
+                              "subspace: it needs train.pod = true")
         if self.train.pod_inner != "euclidean" and not self.train.pod:
             raise ConfigError("train.pod_inner weights the POD basis: it needs train.pod = true")
         if self.train.selection != "active" and not self.train.rollout_seconds:

@@ -159,10 +159,12 @@ def latent_force(model: LLNN, z, zdot, zddot):
         inertial_mixed, HT_zdot, dT_dz = _structured_kinetic_terms(model, act, z, zdot, zddot)
     else:
         inertial_mixed, HT_zdot, dT_dz = _mlp_kinetic_terms(model, act, z, zdot, zddot)
-    if model.cfg.damping == "reference":
-        damping = zdot @ reference_damping(model)
-    else:
+    if model.cfg.damping == "hessian":
         damping = model.alpha * HT_zdot + es * model.beta * HV_zdot
+    else:
+        damping = zdot @ reference_damping(model)
+        if model.cfg.damping == "quadratic":
+            damping = damping + model.quadratic_damping_force(z, zdot)
     return inertial_mixed - dT_dz + es * dV + damping
 
 
@@ -278,12 +280,15 @@ def physical_force_literal(model: LLNN, q, qdot, qddot):
     T_zdot_z = _rows_jacobian(dT_dzdot, z)  # [i, j] = d2T / dzdot_i dz_j
     mv = lambda A, v: torch.einsum("bij,bj->bi", A, v)
     C = model.alpha * H_T + model.beta * H_V
-    if model.cfg.damping == "reference":  # the same combination at z0 = encode(0), zdot = 0
+    if model.cfg.damping != "hessian":  # the same combination at z0 = encode(0), zdot = 0
         z0 = model.encode(q.new_zeros(1, q.shape[1]))
         zd0 = z0.new_zeros(z0.shape).requires_grad_(True)
         dV0 = torch.autograd.grad(model.V(z0).sum(), z0, create_graph=True)[0]
         dT0 = torch.autograd.grad(model.T(z0, zd0).sum(), zd0, create_graph=True)[0]
         C = model.alpha * _rows_jacobian(dT0, zd0) + model.beta * _rows_jacobian(dV0, z0)
+    if model.cfg.damping == "quadratic":  # + G^T P G with G = d[z; k(z)]/dz formed
+        G = _rows_jacobian(torch.cat([z, model.features(z)], dim=-1), z)
+        C = C + G.transpose(1, 2) @ model.damping_P() @ G
     f_z = (  # 10
         mv(H_T, zddot)
         + mv(C.expand(H_T.shape), zdot)
@@ -368,10 +373,17 @@ def latent_mass(model: LLNN, z, zdot):
 def decode_state(model: LLNN, z, zdot):
     """q = decode(z) and qdot = J_dec zdot (Algorithm 2, step 16), (B, m) -> (B, n) each."""
     jet = _mlp_jet(model.decoder, _activation_derivatives(model.cfg.activation), z, zdot)
-    return model.q_shift + model.q_scale * jet.y, model.q_scale * jet.dy
+    y, dy = jet.y, jet.dy
+    if model.cfg.manifold == "quadratic":
+        y, dy = y + model.features(z) @ model.manifold.T, dy + model.features_tangent(z, zdot) @ model.manifold.T
+    return model.q_shift + model.q_scale * y, model.q_scale * dy
 
 
 def latent_input(model: LLNN, z, f_q):
     """f_z = J_dec^T f_q (Algorithm 2, step 10), (B, m), (B, n) -> (B, m)."""
     jet = _mlp_jet(model.decoder, _activation_derivatives(model.cfg.activation), z, torch.zeros_like(z))
-    return _mlp_pullback(model.decoder, jet, model.q_scale * f_q)
+    g = model.q_scale * f_q
+    f_z = _mlp_pullback(model.decoder, jet, g)
+    if model.cfg.manifold == "quadratic":
+        f_z = f_z + model.features_pullback(z, g @ model.manifold)
+    return f_z

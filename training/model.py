@@ -15,6 +15,11 @@ This module fixes the model's mathematics, which the symbolic rebuild
                    the fitted mass, so that L is of order one for fast structures)
     Rayleigh:      C = alpha H_T + beta H_V                        (paper eq. 13)
                    or, with damping = "reference", that matrix at z0 = encode(0), zdot = 0
+    manifold = "quadratic":  D(z) = D_lin(z) + Theta k(z), k(z) = [z_i z_j]_{i<=j} (p,)
+                   (llnn_sym.manifold; Theta fixed from the training data with train.pod)
+    damping = "quadratic":   C(z) = C_ref + G(z)^T P G(z), G = d[z; k(z)]/dz,
+                   C_ref the "reference" matrix, P = damping_scale * L L^T ((m+p, m+p), L
+                   lower triangular)
 
 Every MLP is ``Linear -> act -> ... -> Linear`` (the activation after each hidden
 layer, none after the last). Saved arrays (see :func:`weight_arrays`):
@@ -25,6 +30,8 @@ layer, none after the last). Saved arrays (see :func:`weight_arrays`):
     normalization.q_shift (n,), normalization.q_scale (n,), normalization.energy_scale (),
     normalization.kinetic_scale () (optional in saved folders: energy_scale if absent)
     damping.alpha (), damping.beta ()                       effective values
+    decoder.manifold (n, p)                                 Theta (manifold = "quadratic")
+    damping.factor (m+p, m+p), normalization.damping_scale ()   L, its scale (damping = "quadratic")
 """
 from __future__ import annotations
 
@@ -88,6 +95,15 @@ class LLNN(nn.Module):
         rows, cols = np.tril_indices(m)
         self.register_buffer("_tril_rows", torch.as_tensor(rows), persistent=False)
         self.register_buffer("_tril_cols", torch.as_tensor(cols), persistent=False)
+        rows, cols = np.triu_indices(m)
+        self.register_buffer("_quad_rows", torch.as_tensor(rows), persistent=False)
+        self.register_buffer("_quad_cols", torch.as_tensor(cols), persistent=False)
+        p = rows.size
+        if cfg.manifold == "quadratic":
+            self.register_buffer("manifold", torch.zeros(n, p))
+        if cfg.damping == "quadratic":
+            self.damping_factor = nn.Parameter(torch.zeros(m + p, m + p))
+            self.register_buffer("damping_scale", torch.tensor(1.0))
 
     # ------------------------------------------------------------------ pieces
     @property
@@ -111,7 +127,37 @@ class LLNN(nn.Module):
 
     def decode(self, z: torch.Tensor) -> torch.Tensor:
         """q_hat = decode(z), (..., m) -> (..., n)."""
-        return self.q_shift + self.q_scale * self.decoder(z)
+        out = self.decoder(z)
+        if self.cfg.manifold == "quadratic":
+            out = out + self.features(z) @ self.manifold.T
+        return self.q_shift + self.q_scale * out
+
+    # the quadratic features k(z) = [z_i z_j]_{i <= j} of the manifold and the damping law
+    def features(self, z: torch.Tensor) -> torch.Tensor:
+        """k(z), (..., m) -> (..., p)."""
+        return z[..., self._quad_rows] * z[..., self._quad_cols]
+
+    def features_tangent(self, z: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """(dk/dz) v, (..., m) each -> (..., p)."""
+        r, c = self._quad_rows, self._quad_cols
+        return z[..., r] * v[..., c] + v[..., r] * z[..., c]
+
+    def features_pullback(self, z: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """(dk/dz)^T g, (..., m), (..., p) -> (..., m)."""
+        r, c = self._quad_rows, self._quad_cols
+        out = torch.zeros_like(z)
+        return out.index_add(-1, r, g * z[..., c]).index_add(-1, c, g * z[..., r])
+
+    def damping_P(self) -> torch.Tensor:
+        """P = damping_scale * L L^T, (m+p, m+p); damping = "quadratic" only."""
+        L = torch.tril(self.damping_factor)
+        return self.damping_scale * (L @ L.T)
+
+    def quadratic_damping_force(self, z: torch.Tensor, zdot: torch.Tensor) -> torch.Tensor:
+        """G(z)^T P G(z) zdot, G = d[z; k(z)]/dz, (..., m) each -> (..., m)."""
+        m = self.cfg.m
+        y = torch.cat([zdot, self.features_tangent(z, zdot)], dim=-1) @ self.damping_P()
+        return y[..., :m] + self.features_pullback(z, y[..., m:])
 
     def V(self, z: torch.Tensor) -> torch.Tensor:
         """Potential energy, (..., m) -> (...)."""
@@ -184,6 +230,11 @@ def weight_arrays(model: LLNN) -> dict[str, np.ndarray]:
     out["normalization.kinetic_scale"] = model.kinetic_scale.double().numpy().copy()
     out["damping.alpha"] = model.alpha.detach().double().numpy().copy()
     out["damping.beta"] = model.beta.detach().double().numpy().copy()
+    if model.cfg.manifold == "quadratic":
+        out["decoder.manifold"] = model.manifold.double().numpy().copy()
+    if model.cfg.damping == "quadratic":
+        out["damping.factor"] = torch.tril(model.damping_factor).detach().double().numpy().copy()
+        out["normalization.damping_scale"] = model.damping_scale.double().numpy().copy()
     return out
 
 
@@ -230,4 +281,9 @@ def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
         )
         model.alpha_raw.fill_(_inv_softplus(float(arrays["damping.alpha"])))
         model.beta_raw.fill_(_inv_softplus(float(arrays["damping.beta"])))
+        if model.cfg.manifold == "quadratic":
+            model.manifold.copy_(torch.as_tensor(arrays["decoder.manifold"]))
+        if model.cfg.damping == "quadratic":
+            model.damping_factor.copy_(torch.as_tensor(arrays["damping.factor"]))
+            model.damping_scale.fill_(float(arrays["normalization.damping_scale"]))
     return model

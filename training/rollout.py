@@ -94,7 +94,12 @@ def substeps(model, dt: float, limit: int = 64) -> int:
     (eigenvalues of W^-1 H_V and W^-1 C), at most ``limit``; 1 if they are not finite."""
     with torch.no_grad():  # C = alpha W + beta K at z0 under both damping laws
         W, K = reference_matrices(model)
-        W, K, C = (x.double().numpy() for x in (W, K, reference_damping(model)))
+        C = reference_damping(model)
+        if model.cfg.damping == "quadratic":  # + G^T P G at z0, column by column
+            m = model.cfg.m
+            z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n)).expand(m, m)
+            C = C + model.quadratic_damping_force(z0, torch.eye(m, dtype=z0.dtype))
+        W, K, C = (x.double().numpy() for x in (W, K, C))
     try:
         stiff = np.linalg.eigvals(np.linalg.solve(W, K))
         damp = np.linalg.eigvals(np.linalg.solve(W, C))

@@ -170,6 +170,12 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
         model.kinetic_scale.fill_(energy_scale)
     model.encoder.requires_grad_(False)
     model.decoder.requires_grad_(False)
+    if model.cfg.manifold == "quadratic":  # Theta on the residual off the subspace: E Theta = 0
+        from llnn_sym.manifold import fit_quadratic_correction
+
+        z = x @ encoder.T
+        theta = fit_quadratic_correction(x - z @ decoder.T, z)
+        model.manifold.copy_(torch.as_tensor(theta))
     return dict(captured=basis.captured(), energy_scale=energy_scale)
 
 
@@ -209,7 +215,7 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         target = latent_input(model, z, f)
         as_np = lambda t: t.double().numpy()  # noqa: E731
         fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree,
-                             ridge=ridge)
+                             ridge=ridge, damping="quadratic" if cfg.damping == "quadratic" else "constant")
         es = float(model.energy_scale)
         eigenvalues = np.linalg.eigvalsh(0.5 * (fit["M"] + fit["M"].T))
         if not eigenvalues.max() > 0:
@@ -234,8 +240,16 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         last.bias.zero_()
         z0 = model.encode(q.new_zeros(1, cfg.n)).double().numpy()[0]
         K0 = polynomial_hessian(fit["tensors"], z0)
-        A = np.stack([fit["M"].ravel(), K0.ravel()], 1)
-        alpha, beta = np.maximum(np.linalg.lstsq(A, fit["D"].ravel(), rcond=None)[0], 1e-6)
+        if cfg.damping == "quadratic":  # all of the damping in P (its PSD part), Rayleigh ~ 0
+            alpha = beta = 1e-6
+            w, v = np.linalg.eigh(fit["P"])
+            ds = float(np.abs(w).max()) or 1.0
+            model.damping_scale.fill_(ds)
+            model.damping_factor.copy_(torch.as_tensor(
+                np.linalg.cholesky((v * (np.maximum(w, 0) / ds + 1e-8)) @ v.T)))
+        else:
+            A = np.stack([fit["M"].ravel(), K0.ravel()], 1)
+            alpha, beta = np.maximum(np.linalg.lstsq(A, fit["D"].ravel(), rcond=None)[0], 1e-6)
         model.alpha_raw.fill_(_inv_softplus(float(alpha)))
         model.beta_raw.fill_(_inv_softplus(float(beta)))
     return fit["residual"]
@@ -337,7 +351,7 @@ def train(
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
-    damping = [model.alpha_raw, model.beta_raw]
+    damping = [model.alpha_raw, model.beta_raw] + ([model.damping_factor] if cfg.model.damping == "quadratic" else [])
     networks = [p for p in model.parameters() if p.requires_grad and all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
                                  lr=tc.lr)
