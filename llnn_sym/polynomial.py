@@ -118,7 +118,8 @@ def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
 
 
 def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
-                   ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3) -> dict:
+                   ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3,
+                   balance: bool = False) -> dict:
     """Least-squares M (m, m), D (m, m) and T_1..T_degree of M zddot + D zdot + grad V_poly = force.
 
     With ``damping = "quadratic"`` the damping term is G(z)^T P G(z) zdot (llnn_sym.manifold,
@@ -138,6 +139,11 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     ridge : float
         Tikhonov weight on the potential's coefficients (columns scaled to unit norm first),
         0 for plain least squares; it keeps poorly excited directions of V from extrapolating.
+    damping : {"constant", "quadratic"}
+        The damping term (see above).
+    balance : bool
+        Divide the equation of coordinate i by the rms of force_i, so that every coordinate's
+        residual counts relative to its own force (else the stiff high modes dominate).
 
     Returns
     -------
@@ -159,6 +165,10 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
     A = np.concatenate([_symmetric_features(zddot), Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
     b = force.reshape(-1)
+    if balance:
+        rms = np.sqrt(np.mean(force**2, axis=0))
+        w = np.tile(1.0 / np.where(rms > 0, rms, 1.0), N)
+        A, b = A * w[:, None], b * w
     norms = np.linalg.norm(A, axis=0)
     norms[norms == 0] = 1.0
     k, kd = m * (m + 1) // 2, Fd.shape[2]

@@ -21,14 +21,15 @@ def random_lagrangian(m, rng):
     return [T[0]] + [symmetrize(t) for t in T[1:]], np.eye(m) + 0.1 * np.ones((m, m)), 0.05 * np.eye(m)
 
 
-def test_fit_recovers_an_exact_quartic_lagrangian():
+@pytest.mark.parametrize("balance", [False, True])
+def test_fit_recovers_an_exact_quartic_lagrangian(balance):
     rng = np.random.default_rng(0)
     tensors, M, D = random_lagrangian(3, rng)
     z = ca.SX.sym("z", 3)
     grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
     Z, Zd, Zdd = (rng.normal(size=(300, 3)) for _ in range(3))
     F = Zdd @ M + Zd @ D + np.array(grad.map(300)(Z.T)).T
-    fit = fit_lagrangian(Z, Zd, Zdd, F, 4)
+    fit = fit_lagrangian(Z, Zd, Zdd, F, 4, balance=balance)  # exact data: any row weights recover it
     assert fit["residual"] < 1e-12
     np.testing.assert_allclose(fit["M"], M, atol=1e-12)
     np.testing.assert_allclose(fit["D"], D, atol=1e-12)
@@ -98,3 +99,22 @@ def test_resume_refuses_to_change_how_the_model_was_set_up(tmp_path):
     resumed = train(RunConfig(model, train=TrainConfig(**{**base, "epochs": 3})), tmp_path, data,
                     resume=True, progress=False)
     assert resumed.metrics["epochs"] == 3
+
+
+def test_fit_recovers_an_exact_quadratic_feature_damping():
+    """damping = "quadratic": G(z)^T P G(z) zdot with G = d[z; k(z)]/dz, P recovered exactly."""
+    from llnn_sym.manifold import QuadraticDamping
+
+    rng = np.random.default_rng(1)
+    tensors, M, _ = random_lagrangian(2, rng)
+    A = rng.normal(size=(5, 5))
+    P = A @ A.T
+    z, zd = ca.SX.sym("z", 2), ca.SX.sym("zd", 2)
+    law = QuadraticDamping(np.zeros((2, 2)), P)
+    rhs = ca.Function("r", [z, zd], [ca.gradient(polynomial_expr(tensors, z), z) + law.force(None, z, zd)])
+    Z, Zd, Zdd = (rng.normal(size=(400, 2)) for _ in range(3))
+    F = Zdd @ M + np.array(rhs.map(400)(Z.T, Zd.T)).T
+    fit = fit_lagrangian(Z, Zd, Zdd, F, 4, damping="quadratic", damping_ridge=0.0)
+    assert fit["residual"] < 1e-11
+    np.testing.assert_allclose(fit["P"], P, atol=1e-9)
+    np.testing.assert_allclose(fit["M"], M, atol=1e-10)

@@ -136,6 +136,11 @@ class TrainConfig:
         and ``model.potential_degree`` >= 2.
     fit_ridge : float
         Tikhonov weight of that fit on the potential's coefficients (0: plain least squares).
+    fit_balance : bool
+        Weight each latent coordinate's equation of that fit by the inverse rms of its force,
+        so that the high modes' large stiffness forces do not dominate the residual (on the
+        beam it halves the held-out errors of the fitted start but for one case; see
+        benchmarks/RESULTS.md, "Quadratic manifolds").
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
@@ -173,6 +178,7 @@ class TrainConfig:
     selection: str = "active"
     init: str = "default"
     fit_ridge: float = 0.0
+    fit_balance: bool = False
     threads: int = 1
 
     def __post_init__(self):

@@ -183,7 +183,7 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
 
 
 def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
-                  f: torch.Tensor, ridge: float = 0.0) -> float:
+                  f: torch.Tensor, ridge: float = 0.0, balance: bool = False) -> float:
     """Start the model at the least-squares Lagrangian of its latent data.
 
     :func:`llnn_sym.polynomial.fit_lagrangian` fits W zddot + D zdot + grad V_poly(z) =
@@ -218,7 +218,8 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         target = latent_input(model, z, f)
         as_np = lambda t: t.double().numpy()  # noqa: E731
         fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree,
-                             ridge=ridge, damping="quadratic" if cfg.damping == "quadratic" else "constant")
+                             ridge=ridge, damping="quadratic" if cfg.damping == "quadratic" else "constant",
+                             balance=balance)
         es = float(model.energy_scale)
         eigenvalues = np.linalg.eigvalsh(0.5 * (fit["M"] + fit["M"].T))
         if not eigenvalues.max() > 0:
@@ -350,7 +351,7 @@ def train(
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n),
                             system_mass(cfg.data.system, n) if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
-        init_from_fit(model, *train_t, ridge=tc.fit_ridge)
+        init_from_fit(model, *train_t, ridge=tc.fit_ridge, balance=tc.fit_balance)
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
