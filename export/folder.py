@@ -3,8 +3,9 @@
     ROM_DIR/NAME.casadi        one per contract function (``llnn_sym.rom.CONTRACT``)
     ROM_DIR/model.safetensors  the run's weights, from which ``load_rom`` rebuilds the ROM
     ROM_DIR/rom.json           format version, n, m, alpha, beta, kinetic and damping variants,
-                               the [model] table, names, versions, sha256 of every file and
-                               of its own content, verification (``llnn_sym.rom_folder``)
+                               the [model] table, the run's data.system, names, versions,
+                               sha256 of every file and of its own content, verification
+                               (``llnn_sym.rom_folder``)
     ROM_DIR/c/                 rom.c, rom.h and librom.so
 
 Nothing is written unless every function agrees with the torch model, and the folder
@@ -39,7 +40,7 @@ from llnn_sym.rom import (
     rom_functions,
 )
 from llnn_sym.rom_folder import sealed
-from llnn_sym.specs import resolve_run_dir
+from llnn_sym.specs import recorded_system, resolve_run_dir
 
 from .codegen import CBuild, CompileError, generate_c, load_library
 from .verify import LIBRARY_RTOL, TORCH_RTOL, compare, evaluate_casadi, latent_samples, physical_samples
@@ -191,6 +192,7 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
         "energy_scale": system.params["energy_scale"],
         "kinetic_scale": system.params["kinetic_scale"],
         "model": config.to_dict(),
+        "system": recorded_system(run_dir),  # the run's data.system, data only ("" if none)
         "coordinate_names": list(system.coordinate_names),
         "physical_names": list(system.physical_names),
         "functions": {k: {"inputs": list(i), "outputs": list(o)} for k, (i, o) in CONTRACT.items()},

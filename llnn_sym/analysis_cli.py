@@ -48,6 +48,14 @@ def _load(spec):
     return load_model(spec)
 
 
+def _truth(args):
+    """``--truth``, checked against the system the SPEC's folder records (a mismatch is an error)."""
+    from .specs import recorded_system, truth_for
+
+    recorded = "" if args.spec.startswith("truth:") else recorded_system(args.spec)
+    return _load(f"truth:{truth_for(args.truth, recorded, args.spec, '--truth')}")
+
+
 def _vec(v) -> str:
     return "[" + ", ".join(f"{x:+.6f}" for x in np.ravel(v)) + "]"
 
@@ -126,7 +134,8 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default="cvodes", choices=["cvodes", "idas", "rk", "collocation"])
     parser.add_argument("--dt", type=float, default=0.01, help="output step of --case paper (default 0.01)")
     parser.add_argument("--truth", metavar="NAME",
-                        help="also simulate truth:NAME and print Algorithm 2's relative errors")
+                        help="also simulate truth:NAME (NAME may be FILE.py[:FACTORY], which runs that file) "
+                             "and print Algorithm 2's relative errors")
     parser.add_argument("--plot", metavar="FILE.png", help="plot q(t) and qdot(t)")
     parser.add_argument("--json", action="store_true", help="last line: t, y (and errors with --truth)")
 
@@ -166,7 +175,7 @@ def main_simulate(args) -> int:
     out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
     ref = None
     if args.truth:
-        ref = run(_load(f"truth:{args.truth}"))
+        ref = run(_truth(args))
         e_q, e_qd = relative_errors(traj, ref)
         print(f"relative errors vs truth:{args.truth} (Algorithm 2)")
         for i in range(system.n):
@@ -207,7 +216,8 @@ def _plot_response(traj, ref, system, path) -> None:
 # --------------------------------------------------------------------------- compare
 def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
     _add_model(parser)
-    parser.add_argument("--truth", required=True, metavar="NAME", help="the true system (two-dof, five-dof, ...)")
+    parser.add_argument("--truth", required=True, metavar="NAME",
+                        help="the true system (two-dof, five-dof, ..., or FILE.py[:FACTORY], which runs that file)")
     parser.add_argument("--out", type=Path, metavar="DIR",
                         help="write comparison.txt, comparison.json, energy_V.png, energy_T.png here")
     parser.add_argument("--force", type=float, nargs="+", default=[0.0], metavar="F",
@@ -218,7 +228,7 @@ def add_compare_arguments(parser: argparse.ArgumentParser) -> None:
 def main_compare(args) -> int:
     from .compare import compare, energy_grids, format_comparison, plot_energy_contours
 
-    rom, truth = _load(args.spec), _load(f"truth:{args.truth}")
+    rom, truth = _load(args.spec), _truth(args)
     result = compare(rom, truth, _force(truth, args.force), starts=args.starts)
     text = format_comparison(result)
     grids = energy_grids(rom, truth)

@@ -253,7 +253,8 @@ def get_scenario(name: str) -> Scenario:
 
 
 def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None, fallback: str = "hold",
-                 progress: bool = False, **settings) -> tuple[ClosedLoopResult, dict]:
+                 progress: bool = False, plant: str | None = None, q0=None, target_q=None,
+                 **settings) -> tuple[ClosedLoopResult, dict]:
     """Run a scenario with ``model`` as the MPC's prediction model on the scenario's TRUE plant.
 
     Parameters
@@ -266,6 +267,11 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
         Override the number of control periods.
     fallback, progress
         As in :func:`run_closed_loop`.
+    plant : str, optional
+        Another true plant (a built-in name or ``FILE.py[:FACTORY]``, which runs that file)
+        with the scenario's n; its weights, bounds and horizon are kept.
+    q0, target_q : (n,) array_like, optional
+        Override the scenario's initial and target displacements.
     **settings
         Overrides of the scenario's :class:`MPCSettings` fields.
 
@@ -277,22 +283,37 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
         the whole run, with the MPC and with no control under the same disturbance).
     """
     sc = get_scenario(name)
-    plant = get_system(sc.plant)
+    plant_name = plant or sc.plant
+    plant = get_system(plant_name)
     if model.n != plant.n:
-        raise UserError(f"scenario {name} controls {sc.plant} (n = {plant.n}); the model has n = {model.n}")
+        raise UserError(f"scenario {name} controls {plant_name} (n = {plant.n}); the model has n = {model.n}")
+    if plant.n != len(sc.q0):
+        raise UserError(f"scenario {name} is set up for n = {len(sc.q0)} DOFs, the plant {plant_name} has "
+                        f"n = {plant.n}")
+    q0, target_q = (sc_value if value is None else _vector(value, plant.n, label)
+                    for value, sc_value, label in ((q0, sc.q0, "q0"), (target_q, sc.target_q, "target")))
     unknown = sorted(set(settings) - {f.name for f in dataclasses.fields(MPCSettings)})
     if unknown:
         raise UserError(f"unknown MPC setting(s) {', '.join(unknown)}")
     opts = dataclasses.replace(sc.settings, **settings)
     B = actuation_matrix(plant, sc.input_matrix)
-    mpc = MPC(model, opts, sc.target_q, input_matrix=B)
-    result = run_closed_loop(mpc, plant, sc.q0, steps=steps or sc.steps, disturbance=sc.disturbance,
+    mpc = MPC(model, opts, target_q, input_matrix=B)
+    result = run_closed_loop(mpc, plant, q0, steps=steps or sc.steps, disturbance=sc.disturbance,
                              fallback=fallback, progress=progress)
     summary = dict(scenario=name, model=model.name, plant=plant.name, **result.summary())
+    if q0 is not sc.q0 or target_q is not sc.target_q:
+        summary.update(q0=list(map(float, q0)), target_q=list(map(float, target_q)))
     if sc.rms_dof is not None:
-        free = simulate(plant, t=result.t, y0=(sc.q0, np.zeros(plant.n)),
+        free = simulate(plant, t=result.t, y0=(q0, np.zeros(plant.n)),
                         u=lambda t: sc.disturbance.force(t, plant.n))
         summary["rms_dof"] = sc.rms_dof
         summary["rms_controlled"] = float(np.sqrt(np.mean(result.q[:, sc.rms_dof] ** 2)))
         summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free.q[:, sc.rms_dof] ** 2)))
     return result, summary
+
+
+def _vector(value, n: int, label: str) -> tuple:
+    v = np.asarray(value, float).ravel()
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise UserError(f"--{label}: expected {n} finite numbers, got {np.asarray(value).tolist()}")
+    return tuple(v)

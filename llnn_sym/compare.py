@@ -71,6 +71,21 @@ def paper_case(n: int, dt: float = 0.01, duration: float = 10.0) -> Case:
     raise UserError(f"--case paper: the paper has validation cases for n = 2 and n = 5, not n = {n}")
 
 
+#: the built-in systems whose validation case is the paper's (section 4)
+PAPER_CASES = {"two-dof": 2, "five-dof": 5, "duffing-5": 5}
+
+
+def validation_case(system: str, n: int, dt: float = 0.01, duration: float = 10.0) -> Case:
+    """The response a report validates on: the paper's case of ``two-dof`` and ``five-dof``
+    (:func:`paper_case`); for any other system (n DOFs) F_i = sin 2t + sin 4t on every DOF,
+    from rest."""
+    if system in PAPER_CASES:
+        return paper_case(PAPER_CASES[system], dt, duration)
+    t = time_grid(duration, dt, "--dt")
+    return Case(f"multi-sine {system}", t, lambda t_: np.full(n, np.sin(2 * t_) + np.sin(4 * t_)),
+                np.zeros(n), np.zeros(n), "F_i = sin 2t + sin 4t on every DOF, from rest")
+
+
 def relative_errors(traj: Trajectory, reference: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     """Algorithm 2, step 20: ||q_i - q_i^ref|| / ||q_i^ref|| and the same for qdot_i, each (n,)."""
     if traj.y.shape != reference.y.shape:

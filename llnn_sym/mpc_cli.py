@@ -1,8 +1,9 @@
 """``llnn mpc SPEC --scenario NAME``: closed-loop MPC of the TRUE plant with a model.
 
 SPEC names the prediction model (``truth:two-dof``, a run folder, ``pretrained:NAME``
-or an exported ROM folder); the plant is always the scenario's true system,
-integrated by cvodes. With ``--json`` the last line of output is one JSON object.
+or an exported ROM folder); the plant is always a true system, integrated by cvodes:
+the scenario's, or ``--plant NAME`` (a built-in name or a user file ``FILE.py[:FACTORY]``,
+which runs that file) with the scenario's weights and ``--q0`` / ``--target``. With ``--json`` the last line of output is one JSON object.
 """
 from __future__ import annotations
 
@@ -21,6 +22,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="prediction model: truth:NAME, a run folder, pretrained:NAME or a ROM folder")
     parser.add_argument("--scenario", required=True, choices=sorted(SCENARIOS),
                         help="control task (its plant is the true benchmark system)")
+    parser.add_argument("--plant", metavar="NAME",
+                        help="the true plant: a built-in name or FILE.py[:FACTORY] (runs that file), with the "
+                             "scenario's n; default: the scenario's plant, which must be the system a run or ROM "
+                             "folder SPEC records")
+    parser.add_argument("--q0", metavar="VALUES", help="initial displacement, comma-separated (default: the scenario's)")
+    parser.add_argument("--target", metavar="VALUES", help="target displacement, comma-separated (default: the scenario's)")
     parser.add_argument("--steps", type=int, help="control periods to run (default: the scenario's)")
     parser.add_argument("--horizon", type=int, help="shooting intervals N (default: the scenario's)")
     parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
@@ -52,6 +59,29 @@ def _overrides(args) -> dict:
     return out
 
 
+def _plant(args) -> str | None:
+    """``--plant``, or the scenario's plant checked against the system the SPEC's folder records."""
+    from .specs import recorded_system, truth_for
+
+    recorded = "" if args.spec.startswith("truth:") else recorded_system(args.spec)
+    if args.plant or recorded:
+        plant = truth_for(args.plant, recorded, args.spec, "--plant")
+        if not args.plant and plant != get_scenario(args.scenario).plant:
+            raise UserError(f"scenario {args.scenario} controls {get_scenario(args.scenario).plant}, but "
+                            f"{args.spec} was trained on {plant}: pass --plant {plant} (with --q0, --target)")
+        return plant
+    return None
+
+
+def _numbers(text: str | None, flag: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"{flag} {text!r}: expected comma-separated numbers, e.g. 0.1,0") from None
+
+
 def main(args) -> int:
     from .specs import load_model
 
@@ -61,7 +91,9 @@ def main(args) -> int:
         output_file(args.plot, "--plot")
     model = load_model(args.spec)
     result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,
-                                   progress=sys.stderr.isatty() and not args.no_progress, **_overrides(args))
+                                   progress=sys.stderr.isatty() and not args.no_progress, plant=_plant(args),
+                                   q0=_numbers(args.q0, "--q0"), target_q=_numbers(args.target, "--target"),
+                                   **_overrides(args))
     summary["spec"] = args.spec
     if args.plot:
         plot_closed_loop(result, args.scenario, args.plot)

@@ -3,9 +3,9 @@
 :func:`write_report` writes ``DIR/report.html`` and its PNG figures (matplotlib,
 Agg) next to it, linked relatively, so the folder can be moved or zipped:
 
-- responses on the paper's validation case, true vs predicted, per DOF (the
-  paper's Figs. 4-5 and 10-11), and Algorithm 2's relative errors next to the
-  paper's (:data:`PAPER_ERRORS`);
+- responses on the paper's validation case (other systems: a multi-sine on every DOF,
+  ``compare.validation_case``), true vs predicted, per DOF (the paper's Figs. 4-5 and
+  10-11), and Algorithm 2's relative errors next to the paper's (:data:`PAPER_ERRORS`);
 - equilibria matched in physical coordinates and the natural frequencies and
   damping ratios at the stable ones (:func:`llnn_sym.compare.compare`);
 - energy contours learned vs true (:func:`llnn_sym.compare.plot_energy_contours`,
@@ -30,19 +30,17 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from .compare import Case, compare, energy_grids, paper_case, plot_energy_contours, relative_errors
+from .compare import Case, compare, energy_grids, plot_energy_contours, relative_errors, validation_case
 from .errors import UserError
 from .integrate import Trajectory, simulate
 from .mechanics import MechanicalSystem
-from .specs import load_model, resolve_run_dir
+from .specs import load_model, recorded_system, resolve_run_dir, truth_for
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
 PAPER_ERRORS = {
     "two-dof": {"e_q": (0.012, 0.016), "e_qdot": (0.019, 0.020)},
     "five-dof": {"e_q": (0.12, 0.10, 0.079, 0.043, 0.023), "e_qdot": (0.21, 0.16, 0.094, 0.033, 0.018)},
 }
-#: the true system a ROM with n physical coordinates is compared with by default
-TRUTH_FOR_N = {2: "two-dof", 5: "five-dof"}
 REPORT_FILE = "report.html"
 _TRUE_COLOR, _ROM_COLOR = "#222222", "#e4572e"
 
@@ -68,15 +66,18 @@ class Validation:
     e_qdot: np.ndarray
 
 
-def validate_paper_case(model: MechanicalSystem, truth: MechanicalSystem, dt: float = 0.01) -> Validation:
-    """Simulate the paper's case (``compare.paper_case``) on both and compute the errors.
+def validate_paper_case(model: MechanicalSystem, truth: MechanicalSystem, dt: float = 0.01,
+                        truth_name: str | None = None) -> Validation:
+    """Simulate the validation case of the truth (``compare.validation_case``: the paper's case of
+    two-dof and five-dof, a multi-sine on every DOF otherwise) on both and compute the errors.
+    ``truth_name`` (default ``truth.name``) is the truth's system name or spec.
 
     Raises
     ------
     UserError
         If the model's integration fails (its learned dynamics blow up).
     """
-    case = paper_case(truth.n, dt)
+    case = validation_case(truth_name or truth.name, truth.n, dt)
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0))  # noqa: E731
     try:
         rom_traj = run(model)
@@ -331,7 +332,8 @@ def _errors_section(v: Validation, truth_name: str, figure: str) -> tuple[str, s
         note += " Ratios below 1 beat the paper."
     else:
         note += f" The paper reports no errors for {_e(truth_name)}."
-    body = (f'<section id="validation"><h2>Validation on the paper\'s case</h2><p class="note">{note}</p>'
+    title = "the paper's case" if paper else "a multi-sine case"
+    body = (f'<section id="validation"><h2>Validation on {title}</h2><p class="note">{note}</p>'
             f'{_table(head, rows)}<img src="{figure}" alt="responses"></section>')
     worst = max(float(np.max(v.e_q)), float(np.max(v.e_qdot)))
     sub = "max over DOFs of e_q, e_q̇"
@@ -509,7 +511,9 @@ def write_report(
     out_dir : str or Path
         Created if needed.
     truth : str, optional
-        The true system's name; default from n (:data:`TRUTH_FOR_N`).
+        The true system: a built-in name or ``FILE.py[:FACTORY]`` (runs that file); default
+        the system the run or ROM folder records (:func:`llnn_sym.specs.truth_for`; a recorded
+        user file must be named here), or NAME of a ``truth:NAME`` SPEC.
     mpc : (ClosedLoopResult, dict), str or Path, optional
         A closed loop to show: the pair ``llnn_sym.closed_loop.run_scenario``
         returns (plotted by ``llnn_sym.mpc_cli.plot_closed_loop``), or a file with the
@@ -528,17 +532,18 @@ def write_report(
         Newton starts for the equilibria and grid points per axis of the energy contours.
     """
     model = load_model(spec_or_system) if isinstance(spec_or_system, (str, Path)) else spec_or_system
-    truth_name = truth or TRUTH_FOR_N.get(model.n)
-    if truth_name is None:
-        raise UserError(f"{model.name} has n = {model.n} physical coordinates; give the true system "
-                        f"(--truth NAME), the defaults are {TRUTH_FOR_N}")
+    spec = str(spec_or_system) if isinstance(spec_or_system, (str, Path)) else None
+    if spec is not None and spec.startswith("truth:"):
+        truth = truth or spec.split(":", 1)[1]
+    truth_name = truth_for(truth, recorded_system(spec) if spec and not spec.startswith("truth:") else "",
+                           spec or model.name, "--truth")
     true_system = load_model(f"truth:{truth_name}")
     if true_system.n != model.n:
         raise UserError(f"--truth {truth_name} has n = {true_system.n}, the model has n = {model.n}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
 
-    v = validation or validate_paper_case(model, true_system)
+    v = validation or validate_paper_case(model, true_system, truth_name=truth_name)
     cmp = comparison or compare(model, true_system, starts=starts)
     grids = grids or energy_grids(model, true_system, resolution=resolution)
     plot_responses(v, out / "responses.png", PAPER_ERRORS.get(truth_name))
@@ -589,7 +594,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("spec", metavar="SPEC",
                         help="a run folder, pretrained:NAME, an exported ROM folder or truth:NAME")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="folder for report.html and PNGs")
-    parser.add_argument("--truth", metavar="NAME", help="true system (default: two-dof for n = 2, five-dof for n = 5)")
+    parser.add_argument("--truth", metavar="NAME",
+                        help="true system, a built-in name or FILE.py[:FACTORY] (runs that file); default: "
+                             "the system the run or ROM folder records (a user file must be named here)")
     parser.add_argument("--mpc", metavar="FILE.json",
                         help="output of `llnn mpc SPEC --scenario NAME --json [--plot P.png]` saved to a file")
     parser.add_argument("--starts", type=int, default=64, help="Newton starts for the equilibria (default 64)")

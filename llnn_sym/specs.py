@@ -1,16 +1,22 @@
 """Where a model comes from: the SPEC strings every command accepts.
 
 ``pretrained:NAME``  a trained run shipped inside the package (``llnn_sym/pretrained/NAME``)
-``truth:NAME``       a true benchmark system (``two-dof``, ``five-dof``, ``duffing-N``)
+``truth:NAME``       a true system: built-in (``two-dof``, ``five-dof``, ``duffing-N``, ...) or
+                     a user file ``truth:FILE.py[:FACTORY]`` (runs that file)
 ``PATH``             a run folder (``model.safetensors`` + ``config.toml``) or an exported
                      ROM folder (``rom.json``)
+
+:func:`truth_for` picks the true system a command compares a model with: the one the
+user names, else the one the model's run or ROM folder records, never one chosen by n.
 """
 from __future__ import annotations
 
+import json
+import tomllib
 from pathlib import Path
 
-
 from .errors import ModelFolderError, UserError
+from .systems.user import is_user_spec, resolve_spec
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 
@@ -75,3 +81,52 @@ def load_model(spec: str | Path, sym: str = "MX"):
     from . import rom  # the neural-network rebuild; imported only when a ROM is asked for
 
     return rom.load_rom(spec, sym)
+
+
+def recorded_system(spec: str | Path) -> str:
+    """The true system a run folder (its config's ``data.system``) or a ROM folder (rom.json's
+    ``system``) records, ``""`` if none; reads data only, never imports a user file."""
+    path = Path(str(spec))
+    try:
+        if not str(spec).startswith("pretrained:") and (path / "rom.json").is_file():
+            return str(json.loads((path / "rom.json").read_text()).get("system") or "")
+        doc = tomllib.loads((resolve_run_dir(spec) / "config.toml").read_text())
+    except (OSError, UnicodeDecodeError, ValueError):  # the loader reports a damaged folder
+        return ""
+    data = doc.get("data")
+    return str(data.get("system") or "") if isinstance(data, dict) else ""
+
+
+def truth_for(explicit: str | None, recorded: str, source: str, flag: str = "--system") -> str:
+    """The true system to compare a model from ``source`` with.
+
+    Parameters
+    ----------
+    explicit : str or None
+        What the user named (``flag``): a built-in name or ``FILE.py[:FACTORY]``, a relative
+        file taken from the working directory.
+    recorded : str
+        What the model's folder records (:func:`recorded_system`, ``""``: nothing).
+    source : str
+        The model's SPEC, for messages.
+
+    Raises
+    ------
+    UserError
+        Both given and different (naming both); neither given; or only a recorded user
+        file: a folder never runs code on its own, so that file must be named explicitly.
+    """
+    if explicit:
+        name = resolve_spec(explicit)
+        if recorded and recorded != name:
+            shown = explicit if name == explicit else f"{explicit} ({name})"
+            raise UserError(f"{flag} {shown} is not the system {source} was trained on, "
+                            f"{recorded}; pass {flag} {recorded} or omit it")
+        return name
+    if not recorded:
+        raise UserError(f"{source} records no true system (trained on a dataset without meta.system): "
+                        f"name it with {flag} NAME or {flag} FILE.py[:FACTORY]")
+    if is_user_spec(recorded):
+        raise UserError(f"{source} was trained on the user system {recorded}; running that file is "
+                        f"your decision: pass {flag} {recorded} to use it as the truth")
+    return recorded

@@ -16,7 +16,8 @@ import tomllib
 from pathlib import Path
 
 from llnn_sym.architecture import ModelConfig
-from llnn_sym.errors import ConfigError
+from llnn_sym.errors import ConfigError, UserError
+from llnn_sym.systems.user import is_user_spec, resolve_spec
 
 DTYPES = ("float32", "float64")
 SCHEDULERS = ("plateau", "cosine")
@@ -32,7 +33,12 @@ class DataConfig:
     """The ``[data]`` table: the dataset generated when no file is given, and the split.
 
     ``system``, ``series``, ``recipe``, ``noise`` and ``seed`` are the arguments of
-    :func:`training.datasets.generate`; ``validation_fraction`` of the series
+    :func:`training.datasets.generate`; a user system file (``FILE.py[:FACTORY]``) given
+    relative is taken relative to the config file's folder (``--set``: the working
+    directory) and stored absolute; empty (the default) means none given: training then needs
+    a dataset file, whose ``meta.system`` becomes the run's ``data.system`` (none: a run
+    without a known truth, which ``validate``, ``report`` and ``compare`` ask a ``--system``
+    for); ``validation_fraction`` of the series
     (chosen with ``seed``) is held out for validation, early stopping and the
     learning-rate schedule. ``smooth`` > 0 runs :func:`training.datasets.smooth`
     (a Savitzky-Golay filter of that many samples, odd) over every series of the
@@ -40,7 +46,7 @@ class DataConfig:
     measurements; 0 (the default) leaves the data as it is.
     """
 
-    system: str = "two-dof"
+    system: str = ""
     series: int = 50
     recipe: str = "paper"
     noise: float = 0.0
@@ -282,13 +288,28 @@ def load_config(path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
         raise ConfigError(f"cannot read config file {path}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    _resolve_system_file(doc, path.parent)
     for item in overrides:
         table, key, value = parse_override(item)
         target = doc.setdefault(table, {})
         if not isinstance(target, dict):
             raise ConfigError(f"--set {item!r}: {path} has {table} = {target!r}, not a [{table}] table")
         target[key] = value
+        if (table, key) == ("data", "system"):
+            _resolve_system_file(doc, Path.cwd())
     return config_from_dict(doc, source=str(path))
+
+
+def _resolve_system_file(doc: dict, base: Path) -> None:
+    """Make a user system file in ``[data] system`` absolute, a relative path taken from ``base``
+    (the config's folder; the working directory for ``--set``), so the run folder's copy of the
+    config names the same file."""
+    data = doc.get("data")
+    if isinstance(data, dict) and isinstance(data.get("system"), str) and is_user_spec(data["system"]):
+        try:
+            data["system"] = resolve_spec(data["system"], base)
+        except UserError as exc:
+            raise ConfigError(f"data.system: {exc}") from None
 
 
 def parse_override(item: str) -> tuple[str, str, object]:

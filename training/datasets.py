@@ -31,7 +31,8 @@ from tqdm.auto import tqdm
 
 from llnn_sym import __version__
 from llnn_sym.errors import DatasetError, UserError
-from llnn_sym.systems import get_system
+from llnn_sym.systems import get_system, is_user_spec
+from llnn_sym.systems.user import resolve_spec, spec_sha256
 
 from .modal_data import ModalRecipe, generate_modal
 
@@ -53,8 +54,8 @@ class Recipe:
     ----------
     series : int
         Default number of series S.
-    forced : tuple of int
-        Forced DOFs, 0-based; negative counts from the last DOF (-1 = last).
+    forced : tuple of int or None
+        Forced DOFs, 0-based; negative counts from the last DOF (-1 = last); None: every DOF.
     amplitude, omega : (float, float)
         Uniform ranges of F_i and omega_i (rad/s), drawn independently per series and forced DOF.
     source : str
@@ -62,13 +63,15 @@ class Recipe:
     """
 
     series: int
-    forced: tuple[int, ...]
+    forced: tuple[int, ...] | None
     amplitude: tuple[float, float]
     omega: tuple[float, float]
     source: str
 
     def forced_dofs(self, n: int) -> list[int]:
         """The forced DOFs (0-based) of an n-DOF system."""
+        if self.forced is None:
+            return list(range(n))
         dofs = sorted({d % n for d in self.forced if -n <= d < n})
         if len(dofs) != len(self.forced):
             raise UserError(
@@ -80,7 +83,8 @@ class Recipe:
 
 #: family -> recipe name -> Recipe (harmonic forcing from rest, RK4) or ModalRecipe (global
 #: modes, implicit; training/modal_data.py). ``five-dof`` is ``duffing-5``: the chain recipes
-#: apply to every ``duffing-N``; the beam recipes to ``beam-N`` and ``cantilever-N``.
+#: apply to every ``duffing-N``; the beam recipes to ``beam-N`` and ``cantilever-N``; the
+#: ``user`` recipes to user systems (``FILE.py[:FACTORY]``, any n).
 RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
     "two-dof": {
         "paper": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0), "section 3.2"),
@@ -107,12 +111,20 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
                             "ours: free motion from displacements in the span of the first "
                             "4 bending modes, 0.5 to 3 thicknesses"),
     },
+    "user": {
+        "paper": Recipe(50, None, (-5.0, 5.0), (0.0, 5.0),
+                        "the two-dof recipe of section 3.2 on every DOF"),
+        "noisy": Recipe(50, None, (-5.0, 5.0), (0.0, 5.0),
+                        "the user paper recipe, to which noise is added"),
+    },
 }
 #: The recipe ``generate`` uses when none is given, by family.
-DEFAULT_RECIPE = {"two-dof": "paper", "duffing-N": "paper", "beam-N": "modal"}
+DEFAULT_RECIPE = {"two-dof": "paper", "duffing-N": "paper", "beam-N": "modal", "user": "paper"}
 
 
 def _family(system_name: str) -> str:
+    if is_user_spec(system_name):
+        return "user"
     if system_name == "two-dof":
         return "two-dof"
     if system_name.startswith(("beam-", "cantilever-")):
@@ -256,8 +268,9 @@ def generate(
     Parameters
     ----------
     system : str
-        ``two-dof``, ``five-dof``, ``duffing-N``, ``beam-N`` or ``cantilever-N``
-        (see :func:`llnn_sym.get_system`).
+        ``two-dof``, ``five-dof``, ``duffing-N``, ``beam-N``, ``cantilever-N`` or a user
+        file ``FILE.py[:FACTORY]`` (see :func:`llnn_sym.get_system`; relative to the working
+        directory; the ``user`` recipes).
     series : int, optional
         Number of series S (default: the recipe's).
     recipe : str, optional
@@ -280,8 +293,9 @@ def generate(
     -------
     Dataset
     """
+    system = resolve_spec(system)
     sysm = _system(system)
-    recipe, rec = _recipe(sysm.name, recipe)
+    recipe, rec = _recipe(system if is_user_spec(system) else sysm.name, recipe)
     S = rec.series if series is None else int(series)
     if S < 1:
         raise UserError(f"--series must be at least 1, got {series}")
@@ -316,8 +330,7 @@ def generate(
 
     meta = dict(
         format="llnn-sym dataset",
-        system=sysm.name,
-        params=dict(sysm.params),
+        **system_meta(system, sysm),
         recipe=recipe,
         recipe_details=dict(
             forced_dofs=[d + 1 for d in dofs],
@@ -348,8 +361,7 @@ def _generate_global(sysm, recipe: str, rec: ModalRecipe, S: int, seed: int, dur
     t = out["t"]
     meta = dict(
         format="llnn-sym dataset",
-        system=sysm.name,
-        params=dict(sysm.params),
+        **system_meta(sysm.name, sysm),
         recipe=recipe,
         recipe_details=out["details"],
         seed=int(seed),
@@ -365,6 +377,16 @@ def _generate_global(sysm, recipe: str, rec: ModalRecipe, S: int, seed: int, dur
     zeros = np.zeros((S, sysm.n))
     return Dataset(t=np.tile(t, (S, 1)), q=out["q"], qdot=out["qdot"], qddot=out["qddot"],
                    f=out["f"], forcing_amplitude=zeros, forcing_omega=zeros, meta=meta)
+
+
+def system_meta(spec: str, sysm) -> dict:
+    """The meta fields naming a dataset's system: ``system`` (the name, or a user file's
+    absolute ``FILE.py:FACTORY``) and ``params``; for a user file also ``system_name``
+    (what its factory named it) and ``system_sha256`` (of the file)."""
+    if not is_user_spec(spec):
+        return dict(system=sysm.name, params=dict(sysm.params))
+    return dict(system=spec, system_name=sysm.name, system_sha256=spec_sha256(spec),
+                params=dict(sysm.params))
 
 
 def _system(name: str):

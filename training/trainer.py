@@ -65,16 +65,27 @@ EpochCallback = Callable[[int, LLNN], bool]
 def dataset_for(cfg: RunConfig, data: Dataset | None, progress: bool = True) -> Dataset:
     """The given dataset, checked against the config's system and model.n, or the config's
     default dataset (``training.datasets.generate`` with the ``[data]`` table); smoothed
-    when ``data.smooth`` is set."""
+    when ``data.smooth`` is set.
+
+    Raises
+    ------
+    ConfigError
+        No dataset and no ``data.system`` to generate one of; the dataset's ``meta.system``
+        and ``data.system`` both given and different; n differs from ``model.n``.
+    """
     d = cfg.data
     if data is None:
+        if not d.system:
+            raise ConfigError("no dataset (--data) and no data.system to generate one of: set "
+                              "[data] system (two-dof, five-dof, duffing-N, beam-N, cantilever-N or "
+                              "FILE.py[:FACTORY]) or pass --data FILE.npz")
         data = generate(d.system, series=d.series, recipe=d.recipe, noise=d.noise, seed=d.seed,
                         progress=progress)
     system = data.meta.get("system")
-    if system is not None and system != cfg.data.system:
+    if system and d.system and system != d.system:
         raise ConfigError(
-            f"the dataset is of system {system!r} but the config's data.system = "
-            f"{cfg.data.system!r} (used by validation); pass --set data.system={system}"
+            f"the dataset is of system {system!r} (its meta.system) but the config's data.system = "
+            f"{d.system!r}; pass --set data.system={system}, or another dataset"
         )
     if data.n != cfg.model.n:
         raise ConfigError(
@@ -316,6 +327,8 @@ def train(
         torch.set_num_threads(min(tc.threads, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                                   else os.cpu_count() or 1))
     data = dataset_for(cfg, data, progress)
+    if not cfg.data.system and data.meta.get("system"):  # the run's config records the data's system
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, system=data.meta["system"]))
     train_ds, val_ds = data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
     train_t, val_t = _flat(train_ds, dtype), _flat(val_ds, dtype)
 

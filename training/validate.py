@@ -27,6 +27,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.integrate import solve_ivp
 
+from llnn_sym.compare import PAPER_CASES
 from llnn_sym.compare import paper_case as symbolic_paper_case
 from llnn_sym.errors import SimulationError, UserError
 from llnn_sym.limits import finite, time_grid
@@ -80,7 +81,7 @@ def paper_case(system: str) -> Case:
     The force and initial state are those of :func:`llnn_sym.compare.paper_case`, the one
     definition both validation paths use.
     """
-    n = {"two-dof": 2, "five-dof": 5, "duffing-5": 5}.get(system)
+    n = PAPER_CASES.get(system)
     if n is None:
         raise UserError(f"there is no paper validation case for {system!r} (only two-dof and "
                         "five-dof); give a force and initial state (--force, --q0)")

@@ -5,6 +5,7 @@ import argparse
 import json
 
 from llnn_sym.errors import UserError
+from llnn_sym.specs import truth_for
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,7 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--qdot0", metavar="VALUES", help="initial velocity (default 0)")
     parser.add_argument("--t-end", type=float, default=10.0, help="simulated time [s] (default 10)")
     parser.add_argument("--dt", type=float, default=0.01, help="sampling step [s] (default 0.01)")
-    parser.add_argument("--system", help="true system to compare with (default: the run's data.system)")
+    parser.add_argument("--system", help="true system to compare with: a built-in name or FILE.py[:FACTORY] "
+                                         "(runs that file); default: the run's data.system, which must be "
+                                         "named here when it is a user file")
     parser.add_argument("--json", action="store_true",
                         help='print {"e_q": [...], "e_v": [...], "global_e_q": ..., ...} as the last line')
     parser.add_argument("--plot", metavar="FILE.png", help="plot true vs predicted q_i and qdot_i")
@@ -36,7 +39,7 @@ def main(args: argparse.Namespace) -> int:
     if args.plot:
         output_file(args.plot, "--plot")
     model, cfg = load_model(args.run_dir)
-    system = args.system or cfg.data.system
+    system = truth_for(args.system, cfg.data.system, args.run_dir)
     n = cfg.model.n
     case_name = args.case or ("custom" if args.force else "paper")
     if case_name == "paper":

@@ -5,6 +5,7 @@ from ..limits import MAX_CHAIN_DOFS
 from ..mechanics import MechanicalSystem
 from .beam import SUPPORTS, Beam
 from .benchmarks import SYSTEMS, duffing_chain
+from .user import is_user_spec, load_user_system
 
 #: Name prefix -> builder of a system with an integer size: ``duffing-N`` (N masses),
 #: ``beam-N`` (clamped-clamped, N elements) and ``cantilever-N`` (N elements).
@@ -16,17 +17,23 @@ SIZED = {
 
 
 def get_system(name: str, **params) -> MechanicalSystem:
-    """A built-in system by name.
+    """A system by name: built-in, or a user file.
 
-    ``two-dof``, ``five-dof``, ``duffing-N`` (a Duffing chain of N masses),
-    ``beam-N`` (a clamped-clamped von Karman beam of N elements, n = 3(N - 1) DOFs)
-    or ``cantilever-N`` (clamped-free, n = 3N). ``params`` go to the builder.
+    ``FILE.py`` or ``FILE.py:FACTORY`` (any name containing ``.py``) imports that file and
+    returns what its factory (default ``make``) returns (:mod:`llnn_sym.systems.user`: this
+    runs the user's code). Built-in names are ``two-dof``, ``five-dof``, ``duffing-N`` (a
+    Duffing chain of N masses), ``beam-N`` (a clamped-clamped von Karman beam of N elements,
+    n = 3(N - 1) DOFs) or ``cantilever-N`` (clamped-free, n = 3N). ``params`` go to the builder.
 
     Raises
     ------
     ValueError
         For an unknown name (the message lists the valid ones).
+    UserSystemError
+        For a user file that is missing, fails to import or has no valid factory.
     """
+    if is_user_spec(name):
+        return load_user_system(name, **params)
     if name in SYSTEMS:
         return SYSTEMS[name](**params)
     prefix, _, size = name.rpartition("-")
@@ -36,5 +43,5 @@ def get_system(name: str, **params) -> MechanicalSystem:
         return SIZED[prefix](int(size), **params)
     raise ValueError(
         f"unknown system {name!r}; expected one of {', '.join(SYSTEMS)}, "
-        + ", ".join(f"{p}-N" for p in SIZED)
+        + ", ".join(f"{p}-N" for p in SIZED) + ", or a user file FILE.py[:FACTORY]"
     )
