@@ -1,4 +1,4 @@
-"""``llnn data``: generate a benchmark dataset (paper section 3.2) as one .npz file."""
+"""``llnn data``: generate a dataset of a built-in or user system (paper section 3.2) as one .npz file."""
 from __future__ import annotations
 
 import argparse
@@ -8,8 +8,9 @@ from .datasets import RECIPES, generate
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("system", help="two-dof, five-dof, duffing-N (a chain of N masses), "
-                                       "beam-N (clamped-clamped von Karman beam of N elements) "
-                                       "or cantilever-N")
+                                       "beam-N (clamped-clamped von Karman beam of N elements), "
+                                       "cantilever-N, or a user system FILE.py[:FACTORY] (runs that "
+                                       "file; its factory, default make, returns a MechanicalSystem)")
     parser.add_argument("--out", required=True, metavar="FILE.npz", help="output file")
     parser.add_argument("--series", type=int, default=None,
                         help="number of series (default: the recipe's: two-dof 50, five-dof 70, "
@@ -22,7 +23,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="paper (default): section 3.2; noisy: section 4 (five-dof: forces on "
                              "masses 2 and 5, omega in [0, 12], 100 series); global (duffing-N): "
                              "loads on the first 4 modes, modal initial displacements; beams: "
-                             "modal (default), points, free (see the README's dataset table)")
+                             "modal (default), points, free; user systems: paper (every DOF forced as "
+                             "two-dof's), noisy (see the README's dataset table)")
     parser.add_argument("--seed", type=int, default=0, help="seed of forcing and noise (default 0)")
 
 
