@@ -123,6 +123,8 @@ def test_an_mpc_pair_without_a_scenario_is_refused(tmp_path, snap_through):
 
 def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert main(["report", str(run), "--out", str(tmp_path), "--truth", "five-dof"]) == 2
+    assert "--truth five-dof is not the system" in capsys.readouterr().err  # the run's is two-dof
+    assert main(["report", "truth:two-dof", "--out", str(tmp_path), "--truth", "five-dof"]) == 2
     assert "--truth five-dof has n = 5, the model has n = 2" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err

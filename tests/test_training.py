@@ -47,7 +47,8 @@ def test_tiny_run_writes_the_run_folder_and_the_loss_decreases(tmp_path, two_dof
                                result.model.q_shift.numpy(), rtol=0, atol=0)
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["epochs"] == 6 and metrics["best_epoch"] == int(np.argmin(val)) + 1
-    assert rf.read_config(tmp_path) == tiny_config(epochs=6)
+    cfg = tiny_config(epochs=6)  # no data.system: the run records the dataset's
+    assert rf.read_config(tmp_path) == dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, system="two-dof"))
     model, _ = rf.load_model(tmp_path)
     for k, v in arrays.items():
         np.testing.assert_array_equal(v, rf.read_weights(tmp_path)[k])
@@ -264,7 +265,8 @@ def test_dataset_model_dimension_mismatch_is_a_clear_error(tmp_path):
     with pytest.raises(ConfigError, match=r"n = 5 DOFs.*model.n = 2"):
         train(cfg, tmp_path, data, progress=False)
     with pytest.raises(ConfigError, match=r"system 'five-dof'.*data.system = 'two-dof'"):
-        train(tiny_config(), tmp_path, data, progress=False)
+        train(dataclasses.replace(tiny_config(), data=DataConfig(system="two-dof")), tmp_path, data,
+              progress=False)
 
 
 def test_resume_refuses_another_model(tmp_path, two_dof_data):

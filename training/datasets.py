@@ -113,9 +113,9 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
     },
     "user": {
         "paper": Recipe(50, None, (-5.0, 5.0), (0.0, 5.0),
-                        "the two-dof recipe of section 3.2 on every DOF"),
+                        "section 3.2's two-dof recipe, on every DOF"),
         "noisy": Recipe(50, None, (-5.0, 5.0), (0.0, 5.0),
-                        "the user paper recipe, to which noise is added"),
+                        "section 4.1: the user paper set, to which noise is added"),
     },
 }
 #: The recipe ``generate`` uses when none is given, by family.
