@@ -16,6 +16,7 @@ omega_i in [0, W = 5] rad/s, from rest. The held-out cases (10 s, dt = 0.01 s, e
                    alternating signs over the DOFs
 ``decay-same``     free decay from q0 = 1.5 q_scale (the run's per-DOF training std), at rest
 ``decay-opposed``  free decay from q0 = 1.5 q_scale with alternating signs
+``decay-large``    free decay from q0 = 2.5 q_scale (the example: theta0 = 0.45 rad)
 
 Goal: worst per-DOF e_q <= 1.5 % over the forced cases and <= 3 % over the free decays; natural
 frequencies and damping ratios of the linearization at the stable equilibrium nearest q = 0
@@ -60,6 +61,7 @@ def cases(n: int, q_scale: np.ndarray) -> dict[str, Case]:
     free = lambda t: rest  # noqa: E731
     out["decay-same"] = Case(free, 1.5 * q_scale, rest, T_END, DT, "decay-same")
     out["decay-opposed"] = Case(free, 1.5 * q_scale * sign, rest, T_END, DT, "decay-opposed")
+    out["decay-large"] = Case(free, 2.5 * q_scale, rest, T_END, DT, "decay-large")
     return out
 
 
