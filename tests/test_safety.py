@@ -26,7 +26,7 @@ from llnn_sym.folders import replacing_folder  # noqa: E402
 from llnn_sym.rom import file_sha256, write_random_run  # noqa: E402
 from llnn_sym.rom_folder import FORMAT_VERSION, content_sha256, load_compiled, sealed  # noqa: E402
 from training import run_folder as rf  # noqa: E402
-from training.config import RunConfig, TrainConfig  # noqa: E402
+from training.config import DataConfig, RunConfig, TrainConfig  # noqa: E402
 from training.datasets import generate, load_dataset  # noqa: E402
 from training.trainer import TrainingDiverged, train  # noqa: E402
 
@@ -61,7 +61,7 @@ def data_file(tmp_path_factory):
 
 def tiny_config(**train_keys) -> RunConfig:
     base = dict(epochs=2, batch_size=128, lr=1e-2, dtype="float64", checkpoint_every=2)
-    return RunConfig(ModelConfig(**TINY), train=TrainConfig(**{**base, **train_keys}))
+    return RunConfig(ModelConfig(**TINY), DataConfig(system="two-dof"), TrainConfig(**{**base, **train_keys}))
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def test_rom_folder_with_shell_jit_functions_runs_nothing(exported, rom, tmp_pat
         ["simulate", rom, "--case", "paper", "--method", "rk", "--json"],
         ["compare", rom, "--truth", "two-dof", "--starts", 4],
         ["mpc", rom, "--scenario", "snap-through", "--steps", 2, "--horizon", 3, "--no-progress"],
-        ["report", rom, "--out", tmp_path / "report", "--starts", 4, "--resolution", 5],
+        ["report", rom, "--truth", "two-dof", "--out", tmp_path / "report", "--starts", 4, "--resolution", 5],
     ]
     for args in commands:
         code, err = _llnn(args, capsys)
