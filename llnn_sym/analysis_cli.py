@@ -145,7 +145,7 @@ def _case_from_file(path: Path, n: int):
 
     try:
         data = np.load(path)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
         raise UserError(f"--case {path}: not a readable .npz file ({exc})") from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise UserError(f"--case {path}: a single array, not an .npz file of named arrays t, f, q0")

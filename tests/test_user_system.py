@@ -214,10 +214,10 @@ def test_the_worked_example_through_the_cli(tmp_path, capsys):
         ["simulate", rom, "--case", case, "--truth", system],
         ["compare", rom, "--truth", system, "--starts", "8"],
         ["report", f"truth:{system}", "--out", tmp_path / "report", "--starts", "8", "--resolution", "9"],
-        ["mpc", rom, "--plant", system, "--scenario", "snap-through", "--target", "0.05,0", "--q0", "0,0",
+        ["mpc", rom, "--plant", system, "--scenario", "snap-through", "--target", "0,0", "--q0", "0.2,0.4",
          "--steps", "2", "--json"],
-        ["mpc", f"truth:{system}", "--plant", system, "--scenario", "snap-through", "--target", "0.05,0",
-         "--q0", "0,0", "--steps", "2", "--json"],
+        ["mpc", f"truth:{system}", "--plant", system, "--scenario", "snap-through", "--target", "0,0",
+         "--q0", "0.2,0.4", "--steps", "2", "--json"],
     ]
     outputs = {}
     for args in steps:
@@ -230,6 +230,6 @@ def test_the_worked_example_through_the_cli(tmp_path, capsys):
     assert len(json.loads(outputs["validate"].splitlines()[-1])["e_q"]) == 2
     assert "cart-pendulum" in outputs["compare"] and (tmp_path / "report" / "report.html").is_file()
     summary = json.loads(outputs["mpc"].splitlines()[-1])
-    assert summary["plant"] == "cart-pendulum" and summary["target_q"] == [0.05, 0.0]
+    assert summary["plant"] == "cart-pendulum" and summary["q0"] == [0.2, 0.4]
     code, _, err = _llnn(["mpc", rom, "--scenario", "snap-through", "--plant", "two-dof", "--steps", "1"], capsys)
     assert code == 2 and "--plant two-dof is not the system" in err and spec in err
