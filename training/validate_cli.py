@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from llnn_sym.errors import UserError
+from llnn_sym.specs import truth_for
 
 #: how --force, --q0 and --qdot0 items are written (llnn_sym.inputs), for the help texts
 ITEMS = ("K=EXPR for DOF K (1-based; K1:K2=EXPR for a range), the other DOFs zero, repeatable; "
@@ -28,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--qdot0", metavar="ITEM", nargs="+", action="extend", help="initial velocity (default 0), as --q0")
     parser.add_argument("--t-end", type=float, default=10.0, help="simulated time [s] (default 10)")
     parser.add_argument("--dt", type=float, default=0.01, help="sampling step [s] (default 0.01)")
-    parser.add_argument("--system", help="true system to compare with (default: the run's data.system)")
+    parser.add_argument("--system", help="true system to compare with: a built-in name or FILE.py[:FACTORY] "
+                                         "(runs that file); default: the run's data.system, which must be "
+                                         "named here when it is a user file")
     parser.add_argument("--data", metavar="FILE.npz",
                         help="validate on recorded series instead of a truth model: the .npz format of "
                              "`llnn data` / `llnn train --data` (t, q, qdot, qddot, f); each series is "
@@ -75,7 +78,7 @@ def _validate_case(args, model, cfg):
 
     from .validate import Case, paper_case, validate
 
-    system = args.system or cfg.data.system
+    system = truth_for(args.system, cfg.data.system, args.run_dir)
     n = cfg.model.n
     case_name = args.case or ("custom" if args.force else "paper")
     if case_name == "paper":
