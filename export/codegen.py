@@ -1,9 +1,15 @@
 """C code of the ROM's functions: generation with CasADi, compilation, loading back.
 
-One translation unit ``NAME.c`` with header ``NAME.h`` holds every function under
+The translation unit ``NAME.c`` with header ``NAME.h`` holds every function under
 its contract name (``ode``, ``encode``, ...; CasADi's calling convention, see the
-header), compiled to the shared library ``libNAME.so`` that ``casadi.external``
-loads and C programs link.
+header). With ``derivatives``, each differentiated function F gets a second unit
+``NAME_F_derivatives.c`` (and ``.h``) with the derivative functions under the names
+``casadi.external`` looks up (:func:`derivative_functions`): ``jac_F``, ``fwd1_F``,
+``adj1_F`` and, at order 2, ``fwd1_adj1_F`` (forward over reverse, what ``hessian``
+and IPOPT's exact Hessian evaluate). The units are compiled side by side, one per
+core, and linked into the shared library ``libNAME.so`` that ``casadi.external``
+loads and C programs link; ``NAME.c`` alone still builds the functions without
+derivatives.
 
 The networks' cost is in CasADi's dense matrix product kernel
 ``casadi_mtimes_dense``, whose generic loops accumulate into memory through a
@@ -18,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from concurrent.futures import ThreadPoolExecutor
 import shlex
 import shutil
 import subprocess
@@ -108,13 +115,18 @@ class CBuild:
     Attributes
     ----------
     source, header : Path
+        The contract functions' translation unit and header.
     library : Path or None
         None when nothing was compiled (no compiler, or compilation not asked for).
     compiler : str or None
     command : str
-        The compile command that was run ('' if none).
+        The compile commands that were run ('' if none).
     message : str
         What happened, one line.
+    derivative_sources, derivative_headers : tuple of Path
+        The units of the derivative functions, one per differentiated function.
+    derivatives : dict of str to int
+        The highest derivative order in the library, per function.
     """
 
     source: Path
@@ -123,6 +135,9 @@ class CBuild:
     compiler: str | None
     command: str
     message: str
+    derivative_sources: tuple[Path, ...] = ()
+    derivative_headers: tuple[Path, ...] = ()
+    derivatives: dict = dataclasses.field(default_factory=dict)
 
 
 def find_compiler() -> str | None:
@@ -132,16 +147,47 @@ def find_compiler() -> str | None:
     return next((path for c in ("gcc", "cc", "clang") if (path := shutil.which(c))), None)
 
 
+def derivative_functions(f: ca.Function, order: int) -> list[ca.Function]:
+    """The derivatives of ``f`` that ``casadi.external`` finds by name, up to ``order``.
+
+    Order 1: ``jac_F`` (the full Jacobian), ``fwd1_F`` and ``adj1_F`` (one forward,
+    one reverse direction; CasADi maps them for more directions). Order 2 adds
+    ``fwd1_adj1_F``, the forward derivative of the reverse one: the second order
+    that ``casadi.hessian``, ``jacobian`` of a gradient and IPOPT's exact Hessian use.
+    """
+    if order not in (1, 2):
+        raise ValueError(f"derivative order {order!r}: expected 1 or 2")
+    adjoint = f.reverse(1)
+    return [f.jacobian(), f.forward(1), adjoint] + ([adjoint.forward(1)] if order == 2 else [])
+
+
+def _write_unit(functions, c_dir: Path, name: str, tune: bool) -> tuple[Path, Path]:
+    """``c_dir/NAME.c`` and ``NAME.h`` of ``functions`` (the dense kernel replaced with ``tune``)."""
+    cg = ca.CodeGenerator(f"{name}.c", {"with_header": True})
+    for f in functions:
+        cg.add(f)
+    cg.generate(str(c_dir) + os.sep)
+    source, header = c_dir / f"{name}.c", c_dir / f"{name}.h"
+    if tune:
+        text, _ = tune_dense_product(source.read_text())
+        source.write_text(text)
+    return source, header
+
+
 def generate_c(
     functions: Mapping[str, ca.Function],
     c_dir: Path,
     name: str = "rom",
     compile: bool = True,
     tune: bool = True,
+    derivatives: Mapping[str, int] | None = None,
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
 
     With ``tune``, the dense product kernel is replaced (see the module docstring).
+    ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
+    library carries for them (:func:`derivative_functions`), each in its own unit
+    ``NAME_F_derivatives.c``.
 
     Raises
     ------
@@ -150,31 +196,65 @@ def generate_c(
     """
     c_dir = Path(c_dir)
     c_dir.mkdir(parents=True, exist_ok=True)
-    cg = ca.CodeGenerator(f"{name}.c", {"with_header": True})
-    for f in functions.values():
-        cg.add(f)
-    cg.generate(str(c_dir) + os.sep)
-    source, header = c_dir / f"{name}.c", c_dir / f"{name}.h"
-    if tune:
-        text, _ = tune_dense_product(source.read_text())
-        source.write_text(text)
+    derivatives = dict(derivatives or {})
+    unknown = sorted(set(derivatives) - set(functions))
+    if unknown:
+        raise ValueError(f"derivatives of {', '.join(unknown)} asked for, but no such function is generated")
+    source, header = _write_unit(functions.values(), c_dir, name, tune)
+    units = [_write_unit(derivative_functions(functions[f], order), c_dir, f"{name}_{f}_derivatives", tune)
+             for f, order in derivatives.items()]
+    parts = dict(derivative_sources=tuple(s for s, _ in units), derivative_headers=tuple(h for _, h in units),
+                 derivatives=derivatives)
     if not compile:
-        return CBuild(source, header, None, None, "", "C sources written; compilation skipped")
+        return CBuild(source, header, None, None, "", "C sources written; compilation skipped", **parts)
     compiler = find_compiler()
     if compiler is None:
         return CBuild(
             source, header, None, None, "",
-            "no C compiler found (set CC, or install gcc); C sources written, library not compiled",
+            "no C compiler found (set CC, or install gcc); C sources written, library not compiled", **parts,
         )
     library = c_dir / f"lib{name}.so"
-    # the default flags are x86-minded; a compiler that rejects them gets a portable -O2
-    attempts = [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [DEFAULT_CFLAGS, PORTABLE_CFLAGS]
-    for flags in attempts:
-        cmd = [compiler, *shlex.split(flags), "-fPIC", "-shared", source.name, "-o", library.name, "-lm"]
-        run = subprocess.run(cmd, cwd=c_dir, capture_output=True, text=True)
-        if run.returncode == 0:
-            return CBuild(source, header, library, compiler, shlex.join(cmd), f"compiled {library.name}")
-    raise CompileError(f"compiling {source} failed ({shlex.join(cmd)}):\n{run.stderr[-4000:]}")
+    command = compile_library(compiler, [source, *parts["derivative_sources"]], library)
+    return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
+
+
+def compile_flags() -> list[str]:
+    """The flag sets to try, in order: ``$CFLAGS`` alone if set, else the default then the portable one."""
+    return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [DEFAULT_CFLAGS, PORTABLE_CFLAGS]
+
+
+def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
+    """Compile C ``sources`` (in ``library``'s folder) to the shared ``library``; the commands run.
+
+    Each source is compiled to an object file by its own compiler process, as many at
+    a time as there are cores, then linked; the objects are removed. The flag sets
+    (default :func:`compile_flags`) are tried in order until one compiles every source.
+
+    Raises
+    ------
+    CompileError
+        With the compiler's error output, if every flag set fails.
+    """
+    folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
+    objects = [folder / f"{Path(s).stem}.o" for s in sources]
+    for flags in flag_sets or compile_flags():
+        commands = [[compiler, *shlex.split(flags), "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
+                    for s, o in zip(sources, objects)]
+        with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
+            runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),
+                                 commands))
+        failed = next((r for r in runs if r.returncode != 0), None)
+        if failed is None:
+            link = [compiler, *shlex.split(flags), "-shared", *(o.name for o in objects), "-o", Path(library).name, "-lm"]
+            failed = subprocess.run(link, cwd=folder, capture_output=True, text=True)
+            if failed.returncode == 0:
+                for o in objects:
+                    o.unlink()
+                return "; ".join(shlex.join(c) for c in [*commands, link])
+        for o in objects:
+            o.unlink(missing_ok=True)
+    raise CompileError(f"compiling {', '.join(str(s) for s in sources)} failed ({shlex.join(failed.args)}):\n"
+                       f"{failed.stderr[-4000:]}")
 
 
 def load_library(library: Path, names) -> dict[str, ca.Function]:

@@ -5,7 +5,7 @@
     ROM_DIR/rom.json           format version, n, m, alpha, beta, kinetic and damping variants,
                                the [model] table, names, versions, sha256 of every file and
                                of its own content, verification (``llnn_sym.rom_folder``)
-    ROM_DIR/c/                 rom.c, rom.h and librom.so
+    ROM_DIR/c/                 rom.c, rom.h, the derivative units rom_F_derivatives.c/.h, librom.so
 
 Nothing is written unless every function agrees with the torch model, and the folder
 is written as a whole (``llnn_sym.folders.replacing_folder``): a failure at any stage
@@ -30,6 +30,7 @@ from llnn_sym.errors import UserError
 from llnn_sym.folders import check_writable_folder, replacing_folder
 from llnn_sym.rom import (
     CONTRACT,
+    DERIVATIVES,
     ROM_FILE,
     WEIGHTS_FILE,
     file_sha256,
@@ -38,11 +39,11 @@ from llnn_sym.rom import (
     rom_from_arrays,
     rom_functions,
 )
-from llnn_sym.rom_folder import sealed
+from llnn_sym.rom_folder import derivative_differences, sample_arguments, sealed
 from llnn_sym.specs import resolve_run_dir
 
 from .codegen import CBuild, CompileError, generate_c, load_library
-from .verify import LIBRARY_RTOL, TORCH_RTOL, compare, evaluate_casadi, latent_samples, physical_samples
+from .verify import LIBRARY_RTOL, TORCH_RTOL, VerificationError, compare, evaluate_casadi, latent_samples, physical_samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +76,7 @@ def export_rom(
     *,
     dataset=None,
     c: bool = True,
+    derivatives: bool = True,
     samples: int = 64,
     seed: int = 0,
     torch_rtol: float = TORCH_RTOL,
@@ -94,6 +96,9 @@ def export_rom(
         Samples for the verification; default: the normalization's range.
     c : bool
         Generate, compile and check C code.
+    derivatives : bool
+        Put the derivative functions of :data:`llnn_sym.rom.DERIVATIVES` into the
+        library (``casadi.external`` of it is then differentiable; most of the compile time).
     samples : int
         Number of verification samples.
 
@@ -138,7 +143,7 @@ def export_rom(
             if c:
                 tic = time.perf_counter()
                 try:
-                    build = generate_c(functions, tmp / "c")
+                    build = generate_c(functions, tmp / "c", derivatives=DERIVATIVES if derivatives else None)
                 except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
                     raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "
                                        + str(exc).replace(f"{tmp}{os.sep}", "")) from None
@@ -148,6 +153,7 @@ def export_rom(
                     loaded = load_library(build.library, functions)
                     symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
                     library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
+                    library_difference.update(_checked_derivatives(loaded, functions, system, samples, library_rtol))
                 seconds["library_check"] = _lap(stages, tic)
 
             meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
@@ -155,9 +161,22 @@ def export_rom(
             meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build)}
             (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
         if build is not None:  # the paths of the folder's final place
-            build = dataclasses.replace(build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library")
-                                                   if (p := getattr(build, k)) is not None})
+            build = dataclasses.replace(
+            build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library") if (p := getattr(build, k))},
+            **{k: tuple(rom_dir / "c" / p.name for p in getattr(build, k))
+               for k in ("derivative_sources", "derivative_headers")})
         return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
+
+
+def _checked_derivatives(loaded, functions, system, samples: int, rtol: float) -> dict[str, float]:
+    """The library's derivative functions against CasADi's (``derivative_differences``); raise beyond rtol."""
+    report = derivative_differences(loaded, functions, sample_arguments(system, samples))
+    bad = {k: v for k, v in report.items() if not v <= rtol}
+    if bad:
+        raise VerificationError("compiled C vs CasADi: derivative function(s) "
+                                + ", ".join(f"{k} differ by {v:.3g}" for k, v in bad.items())
+                                + f" (relative), more than {rtol:g}")
+    return report
 
 
 def _lap(bar, tic: float) -> float:
@@ -169,6 +188,7 @@ def _written(rom_dir: Path, build: CBuild | None) -> list[Path]:
     files = [rom_dir / WEIGHTS_FILE, *(rom_dir / f"{name}.casadi" for name in CONTRACT)]
     if build is not None:
         files += [p for p in (build.source, build.header, build.library) if p is not None]
+        files += [*build.derivative_sources, *build.derivative_headers]
     return files
 
 
@@ -212,6 +232,9 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
             "source": build.source.name,
             "header": build.header.name,
             "library": None if build.library is None else build.library.name,
+            "derivative_sources": [p.name for p in build.derivative_sources],
+            "derivative_headers": [p.name for p in build.derivative_headers],
+            "derivatives": build.derivatives,
             "compiler": build.compiler,
             "command": build.command,
             "message": build.message,

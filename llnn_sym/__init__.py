@@ -5,7 +5,8 @@ Importable without torch. The public API:
 - :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`
 - benchmark systems: :func:`two_dof`, :func:`five_dof`, :func:`duffing_chain`, :func:`get_system`
 - learned ROMs: :func:`rom_from_arrays`, :func:`rom_from_run`, :func:`load_rom`, :func:`rom_functions`,
-  :func:`load_compiled` (an exported folder's C library, checked)
+  :func:`load_compiled` (an exported folder's C library, checked), :func:`compiled_system`
+  (the ROM whose functions are that library's, differentiable)
 - integration: :func:`simulate`, :class:`Trajectory`, :func:`discretize` (equilibria,
   linearization and comparison live in ``llnn_sym.equilibria``, ``llnn_sym.linearize``
   and ``llnn_sym.compare``, which import python-control and scipy)
@@ -15,7 +16,7 @@ Importable without torch. The public API:
 from .errors import ConfigError, DatasetError, ModelFolderError, UserError
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .rom import load_rom, rom_from_arrays, rom_from_run, rom_functions
-from .rom_folder import load_compiled
+from .rom_folder import compiled_system, load_compiled
 from .integrate import Trajectory, discretize, simulate
 from .systems import duffing_chain, five_dof, get_system, two_dof
 
@@ -31,6 +32,7 @@ __all__ = [
     "Trajectory",
     "UserError",
     "__version__",
+    "compiled_system",
     "discretize",
     "duffing_chain",
     "five_dof",

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.train_cli", "train an L-LNN from a config and a dataset"),
     "validate": ("training.validate_cli", "Algorithm 2: simulate a trained model against the truth"),
     "export": ("export.cli", "rebuild a trained model as CasADi functions and C code"),
+    "fmu": ("export.cli", "an FMI 3.0 model-exchange FMU of a ROM (for fmpy, Modelica tools, Simulink)"),
     "equilibria": ("llnn_sym.analysis_cli", "find and classify equilibria"),
     "linearize": ("llnn_sym.analysis_cli", "linearize at an equilibrium (python-control)"),
     "simulate": ("llnn_sym.analysis_cli", "integrate a model under a force"),

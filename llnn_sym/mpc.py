@@ -33,9 +33,13 @@ Two methods solve it:
                     solver reported (CasADi's ``qrqp`` reports success on these
                     QPs while violating state bounds by 0.1, casadi issue 3141).
 
-``codegen="c"`` generates C for the functions the method evaluates (IPOPT's NLP
-functions, or the RTI's QP data), compiles it with gcc and loads the shared
-library, so the same problem runs from compiled code.
+``codegen="c"`` runs the model from compiled code. A model whose functions are
+an exported ROM's differentiable library (:func:`llnn_sym.rom_folder.compiled_system`,
+``params["library"]``) is used as it is: CasADi differentiates its ``ode`` and
+``output`` through the library's own derivative functions, and nothing is
+generated or compiled. Any other model gets C generated for the functions the
+method evaluates (IPOPT's NLP functions, or the RTI's QP data), compiled with gcc
+and loaded as a shared library.
 """
 from __future__ import annotations
 
@@ -125,7 +129,9 @@ class MPCSettings:
         least-squares cost (no second derivatives of the model: much cheaper per
         iteration for a network ROM); or IPOPT's L-BFGS.
     codegen : {"none", "c"}
-        ``"c"``: solve from gcc-compiled generated C of the NLP functions.
+        ``"c"``: solve from compiled code: the model's own differentiable library
+        if it has one (``compiled_system``), else gcc-compiled generated C of the
+        NLP functions.
     model_sym : {None, "SX", "MX"}
         Symbol type the model is rebuilt in for the prediction; None keeps the
         model's own (SX for the true systems, MX for network ROMs, whose SX
@@ -350,7 +356,7 @@ class MPC:
         if s.warm_start == "primal-dual":
             opts["ipopt"].update(warm_start_init_point="yes", warm_start_bound_push=1e-6,
                                  warm_start_mult_bound_push=1e-6, mu_init=1e-4)
-        if s.codegen == "c":
+        if s.codegen == "c" and not self._library_model:
             # Unexpanded, the generated C calls the period map F (and its derivatives)
             # in loops: far less code to compile than the unrolled SX problem.
             opts["expand"] = False
@@ -375,7 +381,7 @@ class MPC:
                            ["w", "p"], ["H", "grad", "g", "A"])
         if self.settings.expand:
             data = data.expand()
-        if self.settings.codegen == "c":
+        if self.settings.codegen == "c" and not self._library_model:
             data = ca.external(data.name(), self._compile({data.name(): data}))
         # H is positive definite when every cost coordinate is weighted; with a zero weight
         # it is only semidefinite, which DAQP solves by proximal-point iterations
@@ -383,6 +389,11 @@ class MPC:
         qp = ca.conic("rti_qp", QP_SOLVER, {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
                       {"error_on_fail": False, "daqp": {"eps_prox": prox}})
         return data, qp, ca.Function("residual", [w, p], [r])
+
+    @property
+    def _library_model(self) -> bool:
+        """Whether the prediction model's functions are a compiled differentiable library."""
+        return "library" in self._predict.params
 
     def _compile(self, functions: dict) -> str:
         """Compile ``functions`` to a shared library in a folder that lives with the MPC; its path."""

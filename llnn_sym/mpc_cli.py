@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
 from .errors import UserError
@@ -28,7 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="'ipopt' to convergence or 'rti', one Gauss-Newton SQP step per period "
                              "(default: the scenario's; rti implies --hessian gauss-newton)")
     parser.add_argument("--hessian", choices=HESSIANS, help="Hessian (default: the scenario's)")
-    parser.add_argument("--codegen", choices=CODEGEN, help="'c': solve from gcc-compiled generated C")
+    parser.add_argument("--codegen", choices=CODEGEN,
+                        help="'c': solve from compiled code: a ROM folder's differentiable c/librom.so, "
+                             "else gcc-compiled generated C of the NLP")
     parser.add_argument("--expand", action="store_true", help="expand the whole NLP to SX (small models)")
     parser.add_argument("--max-iter", type=int, dest="max_iter", help="IPOPT iterations per solve (rti: SQP steps of a cold start)")
     parser.add_argument("--fallback", choices=FALLBACKS, default="hold",
@@ -53,13 +56,18 @@ def _overrides(args) -> dict:
 
 
 def main(args) -> int:
+    from .rom import ROM_FILE
+    from .rom_folder import compiled_system
     from .specs import load_model
 
     if args.steps is not None and args.steps < 1:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
     if args.plot:
         output_file(args.plot, "--plot")
-    model = load_model(args.spec)
+    if args.codegen == "c" and (Path(args.spec) / ROM_FILE).is_file():
+        model = compiled_system(args.spec)  # the folder's differentiable librom.so: nothing to compile
+    else:
+        model = load_model(args.spec)
     result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,
                                    progress=sys.stderr.isatty() and not args.no_progress, **_overrides(args))
     summary["spec"] = args.spec

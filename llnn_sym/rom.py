@@ -60,6 +60,11 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "output": (("x",), ("y",)),
 }
 
+#: derivative orders of the exported C library (``export.codegen.derivative_functions``):
+#: first order of everything a simulation, an estimator or an optimizer differentiates,
+#: second order where an MPC's exact Hessian needs it (the dynamics and the decoded output)
+DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_q": 1, "lift": 1}
+
 ROM_FILE = "rom.json"
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.toml"
@@ -296,24 +301,27 @@ def _renamed(f: ca.Function, name: str) -> ca.Function:
     return ca.Function(name, args, out, list(ins), list(outs), {"cse": True})
 
 
+#: the :class:`~llnn_sym.mechanics.MechanicalSystem` attribute of each contract function
+ATTRIBUTES: dict[str, str] = {
+    "encode": "encode_function",
+    "decode": "decode_function",
+    "kinetic": "kinetic_function",
+    "potential": "potential_function",
+    "mass": "mass_function",
+    "stiffness": "stiffness_function",
+    "damping": "damping_function",
+    "latent_force": "force_function",
+    "force_q": "physical_force",
+    "ode": "ode",
+    "ode_implicit": "ode_implicit",
+    "lift": "lift",
+    "output": "output",
+}
+
+
 def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:
     """The ROM's functions under the exported folder's names (:data:`CONTRACT`)."""
-    source = {
-        "encode": system.encode_function,
-        "decode": system.decode_function,
-        "kinetic": system.kinetic_function,
-        "potential": system.potential_function,
-        "mass": system.mass_function,
-        "stiffness": system.stiffness_function,
-        "damping": system.damping_function,
-        "latent_force": system.force_function,
-        "force_q": system.physical_force,
-        "ode": system.ode,
-        "ode_implicit": system.ode_implicit,
-        "lift": system.lift,
-        "output": system.output,
-    }
-    return {name: _renamed(f, name) for name, f in source.items()}
+    return {name: _renamed(getattr(system, attribute), name) for name, attribute in ATTRIBUTES.items()}
 
 
 # --------------------------------------------------------------------------- loading

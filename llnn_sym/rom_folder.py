@@ -3,7 +3,7 @@
     ROM_DIR/rom.json           metadata, the [model] table, sha256 of every file and of itself
     ROM_DIR/model.safetensors  the weights (a copy of the run's)
     ROM_DIR/NAME.casadi        the contract functions, for other tools (``casadi.Function.load``)
-    ROM_DIR/c/                 rom.c, rom.h and librom.so
+    ROM_DIR/c/                 rom.c, rom.h, the derivative units rom_F_derivatives.c/.h, librom.so
 
 :func:`load_rom_folder` rebuilds the system from data only: the weights and the
 ``model`` table of rom.json through :func:`llnn_sym.rom.rom_from_arrays`, the code
@@ -19,8 +19,9 @@ they describe: they catch damage and edits, not a forger, which is why nothing t
 folder carries is executed.
 
 The compiled library is checked only by what uses it, :func:`load_compiled`: by its
-sha256, or, for a library rebuilt from ``c/rom.c`` (another machine, other flags), by
-comparing every function with the rebuilt CasADi functions on sample states.
+sha256, or, for a library rebuilt from ``c/rom*.c`` (another machine, other flags), by
+comparing every function, and every derivative function it carries, with the rebuilt
+CasADi functions on sample states.
 """
 from __future__ import annotations
 
@@ -35,7 +36,7 @@ import numpy as np
 from .architecture import ModelConfig
 from .errors import ModelFolderError
 from .mechanics import MechanicalSystem
-from .rom import CONTRACT, ROM_FILE, WEIGHTS_FILE, file_sha256, read_weights, rom_from_arrays, rom_functions
+from .rom import ATTRIBUTES, CONTRACT, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256, read_weights, rom_from_arrays, rom_functions
 
 #: rom.json's ``format`` and the ``format_version`` this code writes and reads
 FORMAT, FORMAT_VERSION = "llnn-sym rom", 2
@@ -106,6 +107,7 @@ def required_files(meta: dict) -> list[str]:
     """The files a folder of this rom.json must hold: weights, contract functions, C sources."""
     c = meta.get("c") or {}
     sources = [f"c/{c[k]}" for k in ("source", "header") if c.get(k)]
+    sources += [f"c/{name}" for k in ("derivative_sources", "derivative_headers") for name in c.get(k) or ()]
     return [WEIGHTS_FILE, *(f"{name}.casadi" for name in CONTRACT), *sources]
 
 
@@ -187,9 +189,12 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     """The contract functions of ``ROM_DIR/c/librom.so`` (``casadi.external``), checked.
 
     A library with the sha256 of rom.json is the one export verified; any other (rebuilt
-    by the user from ``c/rom.c``) is accepted if every function agrees with the rebuilt
+    by the user from ``c/rom*.c``) is accepted if every function, and every derivative
+    function of :data:`llnn_sym.rom.DERIVATIVES` it carries, agrees with the rebuilt
     CasADi functions within ``rtol`` (relative to the largest reference entry) on
     ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts).
+    Functions whose derivatives the library carries can be differentiated
+    (``jacobian``, ``hessian``, IPOPT) to the order it was built with.
     Loading a library runs its code: load only libraries you built or trust.
 
     Raises
@@ -202,7 +207,7 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     meta = read_rom_json(rom_dir)
     relative = library_path(meta)
     if relative is None or not (rom_dir / relative).is_file():
-        raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom.c "
+        raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom*.c "
                                "(see the README) or export with a C compiler")
     path = (rom_dir / relative).resolve()
     try:
@@ -213,19 +218,101 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     if file_sha256(path) == meta["files"].get(relative):
         return compiled
     reference = rom_functions(system)
-    for name, args in _sample_arguments(system, samples).items():
-        want = np.array(reference[name].map(samples)(*args))
-        got = np.array(compiled[name].map(samples)(*args))
-        worst = float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-300))
+    arguments = sample_arguments(system, samples)
+    differences = {name: _relative(compiled[name], reference[name], args) for name, args in arguments.items()}
+    differences.update(derivative_differences(compiled, reference, arguments))
+    for name, worst in differences.items():
         if not worst <= rtol:
             raise ModelFolderError(
                 f"{path} is not the export's library (sha256 differs) and its function {name} differs "
                 f"from the CasADi rebuild by {worst:.1e} relative (more than {rtol:g}); rebuild it from "
-                f"{rom_dir / 'c'}/rom.c")
+                f"{rom_dir / 'c'}/rom*.c")
     return compiled
 
 
-def _sample_arguments(system: MechanicalSystem, count: int, seed: int = 0) -> dict[str, list[np.ndarray]]:
+def compiled_system(rom_dir: str | Path) -> MechanicalSystem:
+    """The ROM of a folder whose functions are its compiled library's, derivatives included.
+
+    :func:`load_rom_folder`'s system with every contract function replaced by
+    :func:`load_compiled`'s (``system.ode`` is ``casadi.external('ode', librom.so)``,
+    and so on); ``params["library"]`` names the library. CasADi differentiates them
+    through the library's own derivative functions (:data:`llnn_sym.rom.DERIVATIVES`),
+    so an NLP built on this system evaluates the model and its derivatives in
+    compiled code with nothing to generate or compile (``llnn mpc ROM_DIR --codegen c``).
+
+    Raises
+    ------
+    ModelFolderError
+        No library, one that disagrees with the CasADi functions, or one without the
+        derivatives of :data:`llnn_sym.rom.DERIVATIVES`.
+    """
+    rom_dir = Path(rom_dir)
+    compiled = load_compiled(rom_dir)
+    path = (rom_dir / library_path(read_rom_json(rom_dir))).resolve()
+    for name, order in DERIVATIVES.items():
+        try:
+            adjoint = compiled[name].reverse(1)
+            if order == 2:
+                adjoint.forward(1)
+        except RuntimeError:
+            raise ModelFolderError(
+                f"{path} carries no derivatives of {name} (exported with --no-derivatives, or rebuilt from "
+                "rom.c alone); export again, or rebuild it from all of c/rom*.c") from None
+    system = load_rom_folder(rom_dir)
+    system = dataclasses.replace(system, params={**system.params, "library": str(path)})
+    for name, f in compiled.items():  # fills the cached properties (functools.cached_property)
+        vars(system)[ATTRIBUTES[name]] = f
+    return system
+
+
+def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str, ca.Function],
+                           arguments: dict[str, list[np.ndarray]], seed: int = 0) -> dict[str, float]:
+    """Relative difference of each derivative function a library carries to CasADi's own.
+
+    For every function F of :data:`llnn_sym.rom.DERIVATIVES`: ``jac_F``, ``fwd1_F``,
+    ``adj1_F`` and, where its order is 2, ``fwd1_adj1_F``, evaluated on the primal
+    ``arguments[F]`` (each (size, count)), their outputs, and random seeds. A
+    derivative the library does not carry (a library rebuilt from ``rom.c`` alone) is
+    skipped, and so are the higher ones.
+
+    Returns
+    -------
+    dict of str to float
+        Keyed by the derivative function's name.
+    """
+    rng, out = np.random.default_rng(seed), {}
+    for name, order in DERIVATIVES.items():
+        try:
+            pairs = [(compiled[name].jacobian(), reference[name].jacobian()),
+                     (compiled[name].forward(1), reference[name].forward(1)),
+                     (compiled[name].reverse(1), reference[name].reverse(1))]
+            if order == 2:
+                pairs.append((pairs[2][0].forward(1), pairs[2][1].forward(1)))
+        except RuntimeError:  # "Derivatives cannot be calculated": the library has none of F's
+            continue
+        primal, count = arguments[name], arguments[name][0].shape[1]
+        values = _outputs(reference[name].map(count)(*primal))
+        for got, want in pairs:  # inputs: the primal ones, their outputs, then seeds (all vectors)
+            seeds = [rng.normal(size=(want.numel_in(i), count)) for i in range(len(primal) + len(values), want.n_in())]
+            out[got.name()] = _relative(got, want, [*primal, *values, *seeds])
+    return out
+
+
+def _relative(got: ca.Function, want: ca.Function, args: list[np.ndarray]) -> float:
+    """max |got - want| / max |want| over all outputs of ``map(count)`` on ``args`` (each (size, count))."""
+    count = args[0].shape[1]
+    g, w = _outputs(got.map(count)(*args)), _outputs(want.map(count)(*args))
+    diff = max(float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(g, w))
+    scale = max(float(np.max(np.abs(b), initial=0.0)) for b in w)
+    return diff / max(scale, 1e-300)
+
+
+def _outputs(result) -> list[np.ndarray]:
+    """A casadi call's result (one DM, or a tuple of them) as a list of arrays."""
+    return [np.array(r, float) for r in (result if isinstance(result, (list, tuple)) else [result])]
+
+
+def sample_arguments(system: MechanicalSystem, count: int, seed: int = 0) -> dict[str, list[np.ndarray]]:
     """Inputs of every contract function, each (size, count): physical states of the
     training range and their images under the ROM's own lift and ode."""
     rng = np.random.default_rng(seed)

@@ -54,7 +54,7 @@ def exported(tmp_path_factory):
                                      ("mlp", "mlp", "hessian", False),
                                      ("reference", "structured", "reference", False)):
         run = make_run(root / f"run-{key}", kinetic, damping=damping)
-        out[key] = (run, export_rom(run, root / f"rom-{key}", c=c, samples=16, progress=False))
+        out[key] = (run, export_rom(run, root / f"rom-{key}", c=c, derivatives=False, samples=16, progress=False))
     return out
 
 

@@ -79,7 +79,7 @@ def exported(tmp_path_factory):
     """A random two-dof run and its ROM folder (with the compiled library if a compiler exists)."""
     root = tmp_path_factory.mktemp("exported")
     run = write_random_run(root / "run", ModelConfig(**TINY), seed=3)
-    export_rom(run, root / "rom", c=find_compiler() is not None, samples=4, progress=False)
+    export_rom(run, root / "rom", c=find_compiler() is not None, derivatives=False, samples=4, progress=False)
     return run, root / "rom"
 
 

@@ -1,0 +1,125 @@
+"""``llnn fmu``: the FMI 3.0 model-exchange FMU of pretrained:two-dof, through fmpy.
+
+One FMU per module (compiling it is the slow part). fmpy applies an input at the
+communication points and holds it in between, so the FMU and ``llnn simulate`` are
+compared on the paper case's force sampled every 0.01 s and held (an .npz case).
+"""
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+fmpy = pytest.importorskip("fmpy")
+from fmpy.validation import validate_fmu  # noqa: E402
+
+from export.codegen import find_compiler  # noqa: E402
+from llnn_sym.cli import main as llnn  # noqa: E402
+from llnn_sym.compare import paper_case  # noqa: E402
+from llnn_sym.rom import load_rom  # noqa: E402
+
+pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
+SPEC, Q0 = "pretrained:two-dof", (0.3, 0.4)
+OUTPUTS = ["q[1]", "q[2]", "qdot[1]", "qdot[2]"]
+
+
+@pytest.fixture(scope="module")
+def fmu(tmp_path_factory):
+    path = tmp_path_factory.mktemp("fmu") / "two_dof.fmu"
+    assert llnn(["fmu", SPEC, "--out", str(path), "--q0", *map(str, Q0)]) == 0
+    return path
+
+
+@pytest.fixture(scope="module")
+def held_case(tmp_path_factory):
+    """The paper case with its force sampled every 0.01 s: (t (N,), f (N, 2), path of the .npz)."""
+    case = paper_case(2, 0.01)
+    f = np.array([np.asarray(case.force(tk), float).ravel() for tk in case.t])
+    path = tmp_path_factory.mktemp("case") / "paper_held.npz"
+    np.savez(path, t=case.t, f=f, q0=case.q0, qdot0=case.qdot0)
+    return case.t, f, path
+
+
+def _input_table(t, f):
+    return np.array(list(zip(t, *f.T)), dtype=[("time", float), ("u[1]", float), ("u[2]", float)])
+
+
+def test_the_fmu_passes_validation_and_names_its_variables_as_fmi_does(fmu):
+    assert validate_fmu(str(fmu)) == []
+    md = fmpy.read_model_description(str(fmu))
+    assert md.fmiVersion == "3.0" and md.modelExchange is not None and md.coSimulation is None
+    assert md.modelExchange.providesDirectionalDerivatives
+    by_name = {v.name: v for v in md.modelVariables}
+    assert [v.name for v in md.modelVariables if v.causality == "input"] == ["u[1]", "u[2]"]
+    assert [o.variable.name for o in md.outputs] == OUTPUTS
+    rom = load_rom(SPEC)
+    states = [s.variable for s in md.derivatives]
+    names = [f"z[{i + 1}]" for i in range(rom.m)] + [f"zdot[{i + 1}]" for i in range(rom.m)]
+    assert [s.derivative.name for s in states] == names
+    assert [s.name for s in states] == [f"der({n})" for n in names]
+    x0 = np.array(rom.lift(Q0, np.zeros(2)), float).ravel()  # start: the lift of the physical initial state
+    np.testing.assert_allclose([float(by_name[n].start) for n in names], x0, rtol=1e-15)
+    assert all(by_name[n].initial == "exact" for n in names)
+
+
+def test_the_fmu_simulates_the_paper_case_as_llnn_simulate_does(fmu, held_case):
+    t, f, path = held_case
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert llnn(["simulate", SPEC, "--case", str(path), "--json"]) == 0
+    want = np.array(json.loads(out.getvalue().strip().splitlines()[-1])["y"])
+    res = fmpy.simulate_fmu(str(fmu), stop_time=t[-1], output_interval=0.01, input=_input_table(t, f),
+                            relative_tolerance=1e-10, output=OUTPUTS)
+    np.testing.assert_allclose(res["time"], t, atol=1e-12)
+    got = np.column_stack([res[name] for name in OUTPUTS])
+    relative = np.linalg.norm(got - want, axis=0) / np.linalg.norm(want, axis=0)
+    assert np.all(relative <= 1e-6), relative
+
+
+_BLOCKED_RUN = """
+import importlib.abc, json, sys
+class Blocked(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("casadi", "torch", "llnn_sym"):
+            raise ImportError(f"{name} is blocked in this process")
+sys.meta_path.insert(0, Blocked())
+for name in ("casadi", "torch"):
+    try:
+        __import__(name)
+    except ImportError:
+        pass
+    else:
+        raise SystemExit(f"{name} could be imported")
+import fmpy
+res = fmpy.simulate_fmu(sys.argv[1], stop_time=2.0, output_interval=0.5, output=%r)
+assert not any(m.split(".")[0] in ("casadi", "torch") for m in sys.modules)
+print(json.dumps({k: res[k].tolist() for k in res.dtype.names}))
+""" % OUTPUTS
+
+
+def test_the_fmu_runs_where_neither_casadi_nor_torch_can_be_imported(fmu, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    run = subprocess.run([sys.executable, "-c", _BLOCKED_RUN, str(fmu)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    want = fmpy.simulate_fmu(str(fmu), stop_time=2.0, output_interval=0.5, output=OUTPUTS)
+    for name in OUTPUTS:
+        np.testing.assert_array_equal(got[name], want[name])
+    assert abs(got["q[1]"][0] - Q0[0]) < 0.05  # starts near the physical initial state (the lift, decoded)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["truth:two-dof"], "is a true system"),
+    ([SPEC, "--q0", "1", "2", "3"], "q0 needs 2 numbers"),
+    ([SPEC, "--inputs", "3"], "inputs: distinct physical DOFs 1..2"),
+])
+def test_bad_fmu_requests_are_one_line_errors(args, message, tmp_path, capsys):
+    assert llnn(["fmu", *args, "--out", str(tmp_path / "x.fmu")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.fmu").exists()
