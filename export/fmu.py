@@ -170,7 +170,7 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
         files = dae.export_fmu({"no_warning": True, "with_serialization": False})
         model_c = Path(f"{ident}.c")
         model_c.write_text(tune_dense_product(model_c.read_text())[0])
-        _clean_description(Path("modelDescription.xml"), system, dofs)
+        _clean_description(Path("modelDescription.xml"), system, dofs, start)
         seconds["sources"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
@@ -221,14 +221,18 @@ def _dae(system: MechanicalSystem, ident: str, q0, qdot0, dofs) -> tuple[ca.DaeB
     return dae, dict(zip(state_names, x0.tolist()))
 
 
-def _clean_description(path: Path, system: MechanicalSystem, dofs) -> None:
-    """Drop DaeBuilder's helper variables from modelDescription.xml and describe the model."""
+def _clean_description(path: Path, system: MechanicalSystem, dofs, start: dict) -> None:
+    """Fix up CasADi's modelDescription.xml: drop DaeBuilder's helper variables, write the
+    states' start values to the last bit (CasADi prints 6 digits; the binary has them
+    exactly), and describe the model."""
     tree = ET.parse(path)
     root = tree.getroot()
     variables = root.find("ModelVariables")
     for var in list(variables):
         if _HELPER.match(var.get("name", "")):
             variables.remove(var)
+        elif var.get("name") in start:
+            var.set("start", repr(start[var.get("name")]))
     root.set("description", f"L-LNN reduced-order model {system.name} (n = {system.n} physical DOFs, "
                             f"m = {system.m} latent, inputs on DOFs {dofs}); llnn-sym {llnn_sym.__version__}")
     tree.write(path, encoding="UTF-8", xml_declaration=True)

@@ -124,6 +124,8 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="`paper` (the paper's validation case for n = 2 or 5) or an .npz with "
                              "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval")
     parser.add_argument("--method", default="cvodes", choices=["cvodes", "idas", "rk", "collocation"])
+    parser.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance of cvodes/idas (default 1e-8)")
+    parser.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance of cvodes/idas (default 1e-10)")
     parser.add_argument("--dt", type=float, default=0.01, help="output step of --case paper (default 0.01)")
     parser.add_argument("--truth", metavar="NAME",
                         help="also simulate truth:NAME and print Algorithm 2's relative errors")
@@ -159,7 +161,10 @@ def main_simulate(args) -> int:
         output_file(args.plot, "--plot")
     system = _load(args.spec)
     case = paper_case(system.n, args.dt) if args.case == "paper" else _case_from_file(Path(args.case), system.n)
-    run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method)  # noqa: E731
+    if not (0 < args.rtol < 1 and 0 < args.atol < 1):
+        raise UserError(f"--rtol and --atol must be in (0, 1), got {args.rtol:g} and {args.atol:g}")
+    run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method,  # noqa: E731
+                             rtol=args.rtol, atol=args.atol)
     traj = run(system)
     print(f"{system.name}: {case.name}, {case.t.size} samples to t = {case.t[-1]:g}, {args.method}")
     print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")

@@ -272,8 +272,8 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
     For every function F of :data:`llnn_sym.rom.DERIVATIVES`: ``jac_F``, ``fwd1_F``,
     ``adj1_F`` and, where its order is 2, ``fwd1_adj1_F``, evaluated on the primal
     ``arguments[F]`` (each (size, count)), their outputs, and random seeds. A
-    derivative the library does not carry (a library rebuilt from ``rom.c`` alone) is
-    skipped, and so are the higher ones.
+    derivative CasADi cannot form from the library (one rebuilt from ``rom.c`` alone)
+    is skipped.
 
     Returns
     -------
@@ -282,20 +282,23 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
     """
     rng, out = np.random.default_rng(seed), {}
     for name, order in DERIVATIVES.items():
-        try:
-            pairs = [(compiled[name].jacobian(), reference[name].jacobian()),
-                     (compiled[name].forward(1), reference[name].forward(1)),
-                     (compiled[name].reverse(1), reference[name].reverse(1))]
-            if order == 2:
-                pairs.append((pairs[2][0].forward(1), pairs[2][1].forward(1)))
-        except RuntimeError:  # "Derivatives cannot be calculated": the library has none of F's
-            continue
         primal, count = arguments[name], arguments[name][0].shape[1]
         values = _outputs(reference[name].map(count)(*primal))
-        for got, want in pairs:  # inputs: the primal ones, their outputs, then seeds (all vectors)
+        for derive in _DERIVATIVES[:4 if order == 2 else 3]:
+            try:
+                got = derive(compiled[name])
+            except RuntimeError:  # "Derivatives cannot be calculated": not in the library
+                continue
+            want = derive(reference[name])
+            # inputs: the primal ones, their outputs, then seeds (all vectors)
             seeds = [rng.normal(size=(want.numel_in(i), count)) for i in range(len(primal) + len(values), want.n_in())]
             out[got.name()] = _relative(got, want, [*primal, *values, *seeds])
     return out
+
+
+#: jac_F, fwd1_F, adj1_F and fwd1_adj1_F of a function F (``export.codegen.derivative_functions``)
+_DERIVATIVES = (lambda f: f.jacobian(), lambda f: f.forward(1), lambda f: f.reverse(1),
+                lambda f: f.reverse(1).forward(1))
 
 
 def _relative(got: ca.Function, want: ca.Function, args: list[np.ndarray]) -> float:

@@ -1,7 +1,7 @@
 """The exported C library carries derivative functions: ``casadi.external`` of it is differentiable.
 
-One export with derivatives per module (its compile is the slow part); the rebuilt
-libraries below compile ``rom.c`` alone at -O1.
+One export with derivatives per module, compiled at -O0 (its compile is the slow
+part); the rebuilt libraries below compile ``rom.c`` alone, also at -O0.
 """
 import dataclasses
 import json
@@ -26,7 +26,9 @@ TINY = dict(encoder_width=5, decoder_width=5, potential_depth=2, potential_width
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("differentiable")
     run = write_random_run(root / "run", ModelConfig(n=3, m=2, **TINY), seed=4)
-    result = export_rom(run, root / "rom", samples=8, progress=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CFLAGS", "-O0")  # what is tested is the derivatives, not their speed: gcc 15x faster
+        result = export_rom(run, root / "rom", samples=8, progress=False)
     return run, result
 
 
@@ -71,7 +73,7 @@ def test_a_rebuilt_library_has_its_derivatives_checked(exported, tmp_path):
     rom = tmp_path / "rom"
     shutil.copytree(exported[1].rom_dir, rom)
     c, lib = rom / "c", rom / "c" / "librom.so"
-    compile_library(find_compiler(), [c / "rom.c"], lib, ["-O1"])  # rom.c alone: no derivatives
+    compile_library(find_compiler(), [c / "rom.c"], lib, ["-O0"])  # rom.c alone: no derivatives
     assert set(load_compiled(rom)) == set(CONTRACT)  # accepted: its functions agree
     with pytest.raises(ModelFolderError, match="carries no derivatives of ode"):
         compiled_system(rom)
@@ -80,7 +82,7 @@ def test_a_rebuilt_library_has_its_derivatives_checked(exported, tmp_path):
     cg = ca.CodeGenerator("wrong.c")
     cg.add(ca.Function("jac_ode", args, [2 * o for o in jac.call(args)], jac.name_in(), jac.name_out()))
     cg.generate(str(c) + "/")
-    compile_library(find_compiler(), [c / "rom.c", c / "wrong.c"], lib, ["-O1"])
+    compile_library(find_compiler(), [c / "rom.c", c / "wrong.c"], lib, ["-O0"])
     with pytest.raises(ModelFolderError, match=r"its function jac_ode differs from the CasADi rebuild"):
         load_compiled(rom)
 

@@ -1,8 +1,10 @@
 """``llnn fmu``: the FMI 3.0 model-exchange FMU of pretrained:two-dof, through fmpy.
 
-One FMU per module (compiling it is the slow part). fmpy applies an input at the
+One FMU per module, compiled at -O0 (compiling is the slow part). fmpy applies an input at the
 communication points and holds it in between, so the FMU and ``llnn simulate`` are
-compared on the paper case's force sampled every 0.01 s and held (an .npz case).
+compared on the paper case (10 s, q0 = (0.3, 0.4)) with its force sampled every 0.05 s
+and held (an .npz case), both integrated tightly (rtol 1e-11 and 1e-12): at ``llnn
+simulate``'s default rtol 1e-8 its own integration error is ~5e-6 in this norm.
 """
 import contextlib
 import io
@@ -10,6 +12,8 @@ import json
 import os
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
+import zipfile
 
 import numpy as np
 import pytest
@@ -30,29 +34,38 @@ OUTPUTS = ["q[1]", "q[2]", "qdot[1]", "qdot[2]"]
 @pytest.fixture(scope="module")
 def fmu(tmp_path_factory):
     path = tmp_path_factory.mktemp("fmu") / "two_dof.fmu"
-    assert llnn(["fmu", SPEC, "--out", str(path), "--q0", *map(str, Q0)]) == 0
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("CFLAGS", "-O0")  # the same numbers as the shipped -O3 (no fast-math), a fraction of the gcc time
+        assert llnn(["fmu", SPEC, "--out", str(path), "--q0", *map(str, Q0)]) == 0
     return path
 
 
 @pytest.fixture(scope="module")
 def held_case(tmp_path_factory):
-    """The paper case with its force sampled every 0.01 s: (t (N,), f (N, 2), path of the .npz)."""
-    case = paper_case(2, 0.01)
+    """The paper case with its force sampled every 0.05 s: (t (N,), f (N, 2), path of the .npz)."""
+    case = paper_case(2, 0.05)
     f = np.array([np.asarray(case.force(tk), float).ravel() for tk in case.t])
     path = tmp_path_factory.mktemp("case") / "paper_held.npz"
     np.savez(path, t=case.t, f=f, q0=case.q0, qdot0=case.qdot0)
     return case.t, f, path
 
 
-def _input_table(t, f):
-    return np.array(list(zip(t, *f.T)), dtype=[("time", float), ("u[1]", float), ("u[2]", float)])
+def _held_input(t, f):
+    """fmpy's input table of f (N, 2) held on [t_k, t_k+1): a step at every t_k (a repeated time
+    stamp, which fmpy treats as an input event and restarts CVode at)."""
+    times = np.repeat(t, 2)[1:-1]  # t0, t1, t1, t2, t2, ..., t_N
+    values = np.repeat(f[:-1], 2, axis=0)  # f0, f0, f1, f1, ...
+    return np.array(list(zip(times, *values.T)), dtype=[("time", float), ("u[1]", float), ("u[2]", float)])
 
 
 def test_the_fmu_passes_validation_and_names_its_variables_as_fmi_does(fmu):
     assert validate_fmu(str(fmu)) == []
     md = fmpy.read_model_description(str(fmu))
     assert md.fmiVersion == "3.0" and md.modelExchange is not None and md.coSimulation is None
-    assert md.modelExchange.providesDirectionalDerivatives
+    with zipfile.ZipFile(fmu) as archive:  # the FMI 3.0 attributes, as written
+        me = ET.fromstring(archive.read("modelDescription.xml")).find("ModelExchange")
+        assert {"binaries/x86_64-linux/two_dof.so", "sources/two_dof.c"} <= set(archive.namelist())
+    assert me.get("providesDirectionalDerivatives") == me.get("providesAdjointDerivatives") == "true"
     by_name = {v.name: v for v in md.modelVariables}
     assert [v.name for v in md.modelVariables if v.causality == "input"] == ["u[1]", "u[2]"]
     assert [o.variable.name for o in md.outputs] == OUTPUTS
@@ -70,10 +83,10 @@ def test_the_fmu_simulates_the_paper_case_as_llnn_simulate_does(fmu, held_case):
     t, f, path = held_case
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        assert llnn(["simulate", SPEC, "--case", str(path), "--json"]) == 0
+        assert llnn(["simulate", SPEC, "--case", str(path), "--rtol", "1e-11", "--atol", "1e-13", "--json"]) == 0
     want = np.array(json.loads(out.getvalue().strip().splitlines()[-1])["y"])
-    res = fmpy.simulate_fmu(str(fmu), stop_time=t[-1], output_interval=0.01, input=_input_table(t, f),
-                            relative_tolerance=1e-10, output=OUTPUTS)
+    res = fmpy.simulate_fmu(str(fmu), stop_time=t[-1], output_interval=0.05, input=_held_input(t, f),
+                            relative_tolerance=1e-12, record_events=False, output=OUTPUTS)
     np.testing.assert_allclose(res["time"], t, atol=1e-12)
     got = np.column_stack([res[name] for name in OUTPUTS])
     relative = np.linalg.norm(got - want, axis=0) / np.linalg.norm(want, axis=0)

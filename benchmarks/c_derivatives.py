@@ -1,0 +1,90 @@
+"""What the derivative functions cost in the exported C library, and what they buy.
+
+    python benchmarks/c_derivatives.py [--run pretrained:two-dof] [--json]
+
+Exports the run twice (with and without the derivative units), measuring the wall
+time of code generation + compilation and the compiler's CPU time (user + system of
+the child processes, which a loaded machine inflates less than wall time), and the
+size of the sources and of the library. Then times, per call from Python, the
+Jacobian and the Hessian (of a fixed linear combination of ``ode``'s outputs)
+through ``casadi.external`` of the library against the same derivatives of the
+CasADi functions on CasADi's virtual machine, and checks they agree.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+
+def best_time(f, number: int, repeat: int = 5) -> float:
+    """Best of ``repeat`` means over ``number`` calls, in seconds."""
+    best = np.inf
+    for _ in range(repeat):
+        tic = time.perf_counter()
+        for _ in range(number):
+            f()
+        best = min(best, (time.perf_counter() - tic) / number)
+    return best
+
+
+def children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", default="pretrained:two-dof", help="run folder or pretrained:NAME")
+    parser.add_argument("--json", action="store_true", help="print one JSON line last")
+    args = parser.parse_args(argv)
+
+    from export.folder import export_rom
+    from llnn_sym.rom_folder import load_compiled, load_rom_folder
+
+    tmp = Path(tempfile.mkdtemp(prefix="llnn-c-derivatives-"))
+    report = {"run": args.run, "cflags": os.environ.get("CFLAGS", "default"), "cores": os.cpu_count(),
+              "load_average": os.getloadavg()[0]}
+    for label, derivatives in (("with_derivatives", True), ("without_derivatives", False)):
+        cpu, tic = children_cpu(), time.perf_counter()
+        result = export_rom(args.run, tmp / label, derivatives=derivatives, progress=False)
+        report[label] = {
+            "codegen_compile_wall_s": round(result.seconds["codegen_compile"], 1),
+            "compiler_cpu_s": round(children_cpu() - cpu, 1),
+            "export_wall_s": round(time.perf_counter() - tic, 1),
+            "c_source_mb": round(sum(p.stat().st_size for p in (tmp / label / "c").glob("*.c")) / 1e6, 2),
+            "library_mb": round(result.c.library.stat().st_size / 1e6, 2),
+            "command": result.c.command.split("; ")[0],
+        }
+    rom = tmp / "with_derivatives"
+    system, compiled = load_rom_folder(rom), load_compiled(rom)
+    x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)
+    w = ca.DM(np.linspace(1.0, 2.0, 2 * system.m))
+    point = (np.array(system.lift(system.params["q_shift"], np.zeros(system.n))).ravel(), np.ones(system.n))
+    timings = {}
+    for label, ode in (("c", compiled["ode"]), ("casadi_vm", system.ode)):
+        jac = ca.Function("jac", [x, u], [ca.jacobian(ode(x, u), ca.vertcat(x, u))])
+        hess = ca.Function("hess", [x, u], [ca.hessian(ca.dot(w, ode(x, u)), ca.vertcat(x, u))[0]])
+        timings[label] = {"jacobian": (jac, np.array(jac(*point))), "hessian": (hess, np.array(hess(*point)))}
+    for kind in ("jacobian", "hessian"):
+        got, want = timings["c"][kind][1], timings["casadi_vm"][kind][1]
+        report[f"{kind}_relative_difference"] = float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
+        for label in ("c", "casadi_vm"):
+            f = timings[label][kind][0]
+            report[f"{kind}_{label}_us"] = round(1e6 * best_time(lambda: f(*point), 200), 1)
+    for key, value in report.items():
+        print(f"{key:32s} {value}")
+    if args.json:
+        print(json.dumps(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
