@@ -8,7 +8,8 @@ the child processes, which a loaded machine inflates less than wall time), and t
 size of the sources and of the library. Then times, per call from Python, the
 Jacobian and the Hessian (of a fixed linear combination of ``ode``'s outputs)
 through ``casadi.external`` of the library against the same derivatives of the
-CasADi functions on CasADi's virtual machine, and checks they agree.
+CasADi functions on CasADi's virtual machine (per-call CPU time of this thread), and
+checks they agree.
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import argparse
 import json
 import os
 import resource
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,16 +25,10 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
 
-def best_time(f, number: int, repeat: int = 5) -> float:
-    """Best of ``repeat`` means over ``number`` calls, in seconds."""
-    best = np.inf
-    for _ in range(repeat):
-        tic = time.perf_counter()
-        for _ in range(number):
-            f()
-        best = min(best, (time.perf_counter() - tic) / number)
-    return best
+from export_speed import best_time  # noqa: E402  (this thread's CPU time: immune to other load)
 
 
 def children_cpu() -> float:

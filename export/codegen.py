@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from concurrent.futures import ThreadPoolExecutor
 import shlex
 import shutil
 import subprocess
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import casadi as ca
@@ -218,9 +218,11 @@ def generate_c(
     return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
 
 
-def compile_flags() -> list[str]:
-    """The flag sets to try, in order: ``$CFLAGS`` alone if set, else the default then the portable one."""
-    return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [DEFAULT_CFLAGS, PORTABLE_CFLAGS]
+def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:
+    """The flag sets to try, in order: ``$CFLAGS`` alone if set, else ``default`` then
+    :data:`PORTABLE_CFLAGS` (the default flags are x86-minded; a compiler that rejects
+    them gets a portable -O2)."""
+    return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [default, PORTABLE_CFLAGS]
 
 
 def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
@@ -233,7 +235,7 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
     Raises
     ------
     CompileError
-        With the compiler's error output, if every flag set fails.
+        With the failing command and the compiler's error output, if every flag set fails.
     """
     folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
     objects = [folder / f"{Path(s).stem}.o" for s in sources]
@@ -243,18 +245,17 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
         with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
             runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),
                                  commands))
-        failed = next((r for r in runs if r.returncode != 0), None)
+        failed = next(((f"compiling {s}", r) for s, r in zip(sources, runs) if r.returncode != 0), None)
         if failed is None:
             link = [compiler, *shlex.split(flags), "-shared", *(o.name for o in objects), "-o", Path(library).name, "-lm"]
-            failed = subprocess.run(link, cwd=folder, capture_output=True, text=True)
-            if failed.returncode == 0:
-                for o in objects:
-                    o.unlink()
-                return "; ".join(shlex.join(c) for c in [*commands, link])
+            run = subprocess.run(link, cwd=folder, capture_output=True, text=True)
+            failed = None if run.returncode == 0 else (f"linking {library}", run)
         for o in objects:
             o.unlink(missing_ok=True)
-    raise CompileError(f"compiling {', '.join(str(s) for s in sources)} failed ({shlex.join(failed.args)}):\n"
-                       f"{failed.stderr[-4000:]}")
+        if failed is None:
+            return "; ".join(shlex.join(c) for c in [*commands, link])
+    what, run = failed
+    raise CompileError(f"{what} failed ({shlex.join(run.args)}):\n{run.stderr[-4000:]}")
 
 
 def load_library(library: Path, names) -> dict[str, ca.Function]:

@@ -42,10 +42,11 @@ import numpy as np
 
 import llnn_sym
 from llnn_sym.errors import UserError
+from llnn_sym.limits import finite
 from llnn_sym.mechanics import MechanicalSystem
 from llnn_sym.rom import rom_functions
 
-from .codegen import PORTABLE_CFLAGS, compile_library, find_compiler, tune_dense_product
+from .codegen import compile_flags, compile_library, find_compiler, tune_dense_product
 
 #: flags of the FMU's binary: optimized, but for any processor of the platform (an FMU is shipped);
 #: ``$CFLAGS`` overrides them, a compiler that rejects them gets ``-O2``
@@ -156,7 +157,7 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
     dofs = list(range(1, n + 1)) if inputs is None else list(inputs)
     if not dofs or any(not 1 <= k <= n for k in dofs) or len(set(dofs)) != len(dofs):
         raise UserError(f"inputs: distinct physical DOFs 1..{n}, got {dofs}")
-    out = Path(out)
+    out = Path(out).absolute()  # the build below runs in another current folder
     if out.is_dir() or not out.parent.is_dir():
         raise UserError(f"--out {out}: expected a file name in an existing folder")
     compiler = find_compiler()
@@ -166,6 +167,7 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
     ident = model_identifier(system.name)
     seconds, tic = {}, time.perf_counter()
     dae, start = _dae(system, ident, q0, qdot0, dofs)
+    # export_fmu writes into the current folder: a private temporary one
     with tempfile.TemporaryDirectory(prefix="llnn-fmu-") as tmp, contextlib.chdir(tmp):
         files = dae.export_fmu({"no_warning": True, "with_serialization": False})
         model_c = Path(f"{ident}.c")
@@ -174,26 +176,27 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
         seconds["sources"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
-        flags = [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [FMU_CFLAGS, PORTABLE_CFLAGS]
         sources = [Path(local) for local in files if local.endswith(".c")]
         binary = Path(f"{ident}{suffix}")
-        command = compile_library(compiler, sources, Path(tmp) / binary, flags, include_dirs=[headers])
+        command = compile_library(compiler, sources, Path(tmp) / binary, compile_flags(FMU_CFLAGS), [headers])
         seconds["compile"] = time.perf_counter() - tic
 
         tic = time.perf_counter()
         partial = out.with_name(f".{out.name}.partial")
-        with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as archive:
-            for local, member in files.items():
-                archive.write(local, os.path.normpath(member))
-            archive.write(binary, f"binaries/{plat}/{binary}")
-        os.replace(partial, out)
+        try:
+            with zipfile.ZipFile(partial, "w", zipfile.ZIP_DEFLATED) as archive:
+                for local, member in files.items():
+                    archive.write(local, os.path.normpath(member))
+                archive.write(binary, f"binaries/{plat}/{binary}")
+            os.replace(partial, out)
+        finally:
+            partial.unlink(missing_ok=True)
         seconds["pack"] = time.perf_counter() - tic
     return FmuBuild(out, ident, plat, command, start, seconds)
 
 
 def _vector(value, size: int, what: str) -> np.ndarray:
-    from llnn_sym.limits import finite
-
+    """``value`` (default zero) as a finite (size,) array, or a UserError naming ``what``."""
     arr = np.zeros(size) if value is None else finite(value, what).ravel()
     if arr.shape != (size,):
         raise UserError(f"{what} needs {size} numbers (one per physical DOF), got {arr.size}")

@@ -37,23 +37,27 @@ def _points(system, count=3):
 
 
 def test_jacobians_and_hessians_of_the_external_functions_agree_with_casadi(exported):
+    """jacobian of every differentiated function, and hessian of a random combination of the
+    outputs of those with second order, through the library vs CasADi's own, to 1e-12."""
     run, result = exported
     system = rom_from_run(run)
     reference, compiled = rom_functions(system), load_compiled(result.rom_dir)
-    rng = np.random.default_rng(0)
+    points, rng = _points(system), np.random.default_rng(0)
     for name, order in DERIVATIVES.items():
         ins = [ca.MX.sym(i, reference[name].size_in(k)) for k, i in enumerate(CONTRACT[name][0])]
-        w = ca.DM(rng.normal(size=reference[name].size_out(0)))
-        z = ca.vertcat(*ins)
-        derivatives = lambda f: ca.Function("d", ins, [ca.jacobian(f(*ins), z)]  # noqa: E731
-                                            + ([ca.hessian(ca.dot(w, f(*ins)), z)[0]] if order == 2 else []))
+        z, w = ca.vertcat(*ins), ca.DM(rng.normal(size=reference[name].size_out(0)))
+
+        def derivatives(f):
+            out = [ca.jacobian(f(*ins), z)] + ([ca.hessian(ca.dot(w, f(*ins)), z)[0]] if order == 2 else [])
+            return ca.Function("d", ins, out)
+
         got, want = derivatives(compiled[name]), derivatives(reference[name])
-        for k in range(3):
-            args = [a[:, k] for a in _points(system)[name]]
-            for g, r in zip(got(*args) if order == 2 else [got(*args)], want(*args) if order == 2 else [want(*args)]):
+        for k in range(points[name][0].shape[1]):
+            args = [a[:, k] for a in points[name]]
+            for g, r in zip(got.call(args), want.call(args)):
                 g, r = np.array(g), np.array(r)
                 assert np.max(np.abs(g - r)) <= 1e-12 * np.max(np.abs(r)), name
-    # the library's own Jacobian function (jac_ode) is what Function.jacobian() of the external is
+    # Function.jacobian() of the external is the library's own jac_ode
     assert compiled["ode"].jacobian().name() == "jac_ode" and compiled["ode"].jacobian().is_a("External")
 
 

@@ -33,11 +33,12 @@ OUTPUTS = ["q[1]", "q[2]", "qdot[1]", "qdot[2]"]
 
 @pytest.fixture(scope="module")
 def fmu(tmp_path_factory):
-    path = tmp_path_factory.mktemp("fmu") / "two_dof.fmu"
+    folder = tmp_path_factory.mktemp("fmu")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("CFLAGS", "-O0")  # the same numbers as the shipped -O3 (no fast-math), a fraction of the gcc time
-        assert llnn(["fmu", SPEC, "--out", str(path), "--q0", *map(str, Q0)]) == 0
-    return path
+        mp.chdir(folder)  # --out relative to the current folder
+        assert llnn(["fmu", SPEC, "--out", "two_dof.fmu", "--q0", *map(str, Q0)]) == 0
+    return folder / "two_dof.fmu"
 
 
 @pytest.fixture(scope="module")
