@@ -59,6 +59,7 @@ def main(argv=None) -> dict:
             "library_mb": round(result.c.library.stat().st_size / 1e6, 2),
             "command": result.c.command.split("; ")[0],
         }
+        print(label, report[label], flush=True)
     rom = tmp / "with_derivatives"
     system, compiled = load_rom_folder(rom), load_compiled(rom)
     x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)
@@ -66,8 +67,8 @@ def main(argv=None) -> dict:
     point = (np.array(system.lift(system.params["q_shift"], np.zeros(system.n))).ravel(), np.ones(system.n))
     timings = {}
     for label, ode in (("c", compiled["ode"]), ("casadi_vm", system.ode)):
-        jac = ca.Function("jac", [x, u], [ca.jacobian(ode(x, u), ca.vertcat(x, u))])
-        hess = ca.Function("hess", [x, u], [ca.hessian(ca.dot(w, ode(x, u)), ca.vertcat(x, u))[0]])
+        jac = ca.Function("jacobian_ode", [x, u], [ca.jacobian(ode(x, u), ca.vertcat(x, u))])
+        hess = ca.Function("hessian_ode", [x, u], [ca.hessian(ca.dot(w, ode(x, u)), ca.vertcat(x, u))[0]])
         timings[label] = {"jacobian": (jac, np.array(jac(*point))), "hessian": (hess, np.array(hess(*point)))}
     for kind in ("jacobian", "hessian"):
         got, want = timings["c"][kind][1], timings["casadi_vm"][kind][1]

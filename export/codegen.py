@@ -4,7 +4,7 @@ The translation unit ``NAME.c`` with header ``NAME.h`` holds every function unde
 its contract name (``ode``, ``encode``, ...; CasADi's calling convention, see the
 header). With ``derivatives``, each differentiated function F gets a second unit
 ``NAME_F_derivatives.c`` (and ``.h``) with the derivative functions under the names
-``casadi.external`` looks up (:func:`derivative_functions`): ``jac_F``, ``fwd1_F``,
+``casadi.external`` looks up (:func:`llnn_sym.rom.derivative_functions`): ``jac_F``, ``fwd1_F``,
 ``adj1_F`` and, at order 2, ``fwd1_adj1_F`` (forward over reverse, what ``hessian``
 and IPOPT's exact Hessian evaluate). The units are compiled side by side, one per
 core, and linked into the shared library ``libNAME.so`` that ``casadi.external``
@@ -34,6 +34,7 @@ from pathlib import Path
 import casadi as ca
 
 from llnn_sym.errors import UserError
+from llnn_sym.rom import derivative_functions
 
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
 DEFAULT_CFLAGS = "-O3 -march=native -mprefer-vector-width=512 -fopenmp-simd"
@@ -147,20 +148,6 @@ def find_compiler() -> str | None:
     return next((path for c in ("gcc", "cc", "clang") if (path := shutil.which(c))), None)
 
 
-def derivative_functions(f: ca.Function, order: int) -> list[ca.Function]:
-    """The derivatives of ``f`` that ``casadi.external`` finds by name, up to ``order``.
-
-    Order 1: ``jac_F`` (the full Jacobian), ``fwd1_F`` and ``adj1_F`` (one forward,
-    one reverse direction; CasADi maps them for more directions). Order 2 adds
-    ``fwd1_adj1_F``, the forward derivative of the reverse one: the second order
-    that ``casadi.hessian``, ``jacobian`` of a gradient and IPOPT's exact Hessian use.
-    """
-    if order not in (1, 2):
-        raise ValueError(f"derivative order {order!r}: expected 1 or 2")
-    adjoint = f.reverse(1)
-    return [f.jacobian(), f.forward(1), adjoint] + ([adjoint.forward(1)] if order == 2 else [])
-
-
 def _write_unit(functions, c_dir: Path, name: str, tune: bool) -> tuple[Path, Path]:
     """``c_dir/NAME.c`` and ``NAME.h`` of ``functions`` (the dense kernel replaced with ``tune``)."""
     cg = ca.CodeGenerator(f"{name}.c", {"with_header": True})
@@ -186,7 +173,7 @@ def generate_c(
 
     With ``tune``, the dense product kernel is replaced (see the module docstring).
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
-    library carries for them (:func:`derivative_functions`), each in its own unit
+    library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
     ``NAME_F_derivatives.c``.
 
     Raises
@@ -247,7 +234,8 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
                                  commands))
         failed = next(((f"compiling {s}", r) for s, r in zip(sources, runs) if r.returncode != 0), None)
         if failed is None:
-            link = [compiler, *shlex.split(flags), "-shared", *(o.name for o in objects), "-o", Path(library).name, "-lm"]
+            link = [compiler, *shlex.split(flags), "-shared", *(o.name for o in objects),
+                    "-o", Path(library).name, "-lm"]
             run = subprocess.run(link, cwd=folder, capture_output=True, text=True)
             failed = None if run.returncode == 0 else (f"linking {library}", run)
         for o in objects:

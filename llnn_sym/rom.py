@@ -60,10 +60,14 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "output": (("x",), ("y",)),
 }
 
-#: derivative orders of the exported C library (``export.codegen.derivative_functions``):
+#: derivative orders of the exported C library (:func:`derivative_functions`):
 #: first order of everything a simulation, an estimator or an optimizer differentiates,
 #: second order where an MPC's exact Hessian needs it (the dynamics and the decoded output)
 DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_q": 1, "lift": 1}
+#: (order, how it is made from F) of each derivative function of a function F, under the names
+#: ``casadi.external`` looks up: ``jac_F``, ``fwd1_F``, ``adj1_F``, ``fwd1_adj1_F``
+DERIVATIVE_MAKERS = ((1, lambda f: f.jacobian()), (1, lambda f: f.forward(1)), (1, lambda f: f.reverse(1)),
+                     (2, lambda f: f.reverse(1).forward(1)))
 
 ROM_FILE = "rom.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -317,6 +321,19 @@ ATTRIBUTES: dict[str, str] = {
     "lift": "lift",
     "output": "output",
 }
+
+
+def derivative_functions(f: ca.Function, order: int) -> list[ca.Function]:
+    """The derivatives of ``f`` that ``casadi.external`` finds by name, up to ``order``.
+
+    Order 1: ``jac_F`` (the full Jacobian), ``fwd1_F`` and ``adj1_F`` (one forward,
+    one reverse direction; CasADi maps them for more directions). Order 2 adds
+    ``fwd1_adj1_F``, the forward derivative of the reverse one: the second order
+    that ``casadi.hessian``, ``jacobian`` of a gradient and IPOPT's exact Hessian use.
+    """
+    if order not in (1, 2):
+        raise ValueError(f"derivative order {order!r}: expected 1 or 2")
+    return [make(f) for level, make in DERIVATIVE_MAKERS if level <= order]
 
 
 def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:

@@ -36,7 +36,8 @@ import numpy as np
 from .architecture import ModelConfig
 from .errors import ModelFolderError
 from .mechanics import MechanicalSystem
-from .rom import ATTRIBUTES, CONTRACT, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256, read_weights, rom_from_arrays, rom_functions
+from .rom import (ATTRIBUTES, CONTRACT, DERIVATIVE_MAKERS, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256,
+                  read_weights, rom_from_arrays, rom_functions)
 
 #: rom.json's ``format`` and the ``format_version`` this code writes and reads
 FORMAT, FORMAT_VERSION = "llnn-sym rom", 2
@@ -284,7 +285,7 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
     for name, order in DERIVATIVES.items():
         primal, count = arguments[name], arguments[name][0].shape[1]
         values = _outputs(reference[name].map(count)(*primal))
-        for derive in _DERIVATIVES[:4 if order == 2 else 3]:
+        for derive in (make for level, make in DERIVATIVE_MAKERS if level <= order):
             try:
                 got = derive(compiled[name])
             except RuntimeError:  # "Derivatives cannot be calculated": not in the library
@@ -294,11 +295,6 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
             seeds = [rng.normal(size=(want.numel_in(i), count)) for i in range(len(primal) + len(values), want.n_in())]
             out[got.name()] = _relative(got, want, [*primal, *values, *seeds])
     return out
-
-
-#: jac_F, fwd1_F, adj1_F and fwd1_adj1_F of a function F (``export.codegen.derivative_functions``)
-_DERIVATIVES = (lambda f: f.jacobian(), lambda f: f.forward(1), lambda f: f.reverse(1),
-                lambda f: f.reverse(1).forward(1))
 
 
 def _relative(got: ca.Function, want: ca.Function, args: list[np.ndarray]) -> float:
