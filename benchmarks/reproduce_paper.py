@@ -2,6 +2,7 @@
 
     python benchmarks/reproduce_paper.py --out DIR [--runs-dir DIR] [--seeds 0,1,2]
         [--experiments two-dof,two-dof-noisy,five-dof,five-dof-noisy] [--quick]
+        [--workers K | --ray ADDRESS]
     python benchmarks/reproduce_paper.py --out DIR --evaluate pretrained:two-dof,pretrained:five-dof
 
 Each experiment is the shipped config (``training/configs/two_dof.toml`` or
@@ -33,21 +34,24 @@ decimals when every error differs by less than 0.005.
 
 Outputs in ``--out``: ``table.md`` (also printed), ``results.json`` and one
 response plot per run, ``EXPERIMENT-sSEED.png`` (``training.validate.plot``).
-Run folders go to ``--runs-dir`` (default ``OUT/runs``) as ``EXPERIMENT-sSEED``;
-a folder whose metrics.json has a stop reason (a finished run) and whose
-config.toml is the experiment's is reused without training (one of another
-config is refused), and an unfinished one with a checkpoint is resumed, so an
-interrupted reproduction can be rerun with the same command.
+Run folders go to ``--runs-dir`` (default ``OUT/runs``) as ``EXPERIMENT-sSEED``. The
+trainings are one sweep (``training.sweep``, as ``llnn sweep``): each run one job of one
+CPU, ``--workers`` local processes at once (default one per core) or Ray tasks
+(``--ray ADDRESS``); the evaluations follow, in this process. A folder whose metrics.json
+has a stop reason (a finished run) and whose config.toml is the experiment's is reused
+without training (one of another config is refused before any training starts), and an
+unfinished one with a checkpoint is resumed, so an interrupted reproduction can be rerun
+with the same command.
 
 ``--evaluate SPECS`` skips training and evaluates existing run folders or
 ``pretrained:NAME`` models (experiment from their ``data.system`` and ``data.noise``).
 
-Cost: the full reproduction is 12 trainings, one at a time on one torch thread:
+Cost: the full reproduction is 12 trainings of one torch thread each:
 ~14 min each for two-dof (the shipped 400-epoch run took 869 s; the noisy experiment's
 200 epochs half that) and ~12-20 min for five-dof (the shipped 600-epoch run took 993 s;
-the noisy recipe's 300 epochs on 100 series ~14 min), 2-3 hours on a free core
-and **several hours on this shared 2-core machine**; the validations add ~10 s
-per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
+the noisy recipe's 300 epochs on 100 series ~14 min), 2-3 hours of CPU, on 2 free cores
+about half that in wall time (``--workers 2``; benchmarks/RESULTS.md, "Sweeps"); the
+validations add ~10 s per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
 the whole pipeline, a few seconds per run; its numbers mean nothing.
 """
 from __future__ import annotations
@@ -123,6 +127,13 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--runs-dir", help="run folders, reused or resumed (default OUT/runs)")
     parser.add_argument("--quick", action="store_true",
                         help="smoke test: 2 epochs on 5 series, 2 s paper case (numbers meaningless)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                        help="an extra override of every run, e.g. train.epochs=20 (a shortened reproduction)")
+    parser.add_argument("--workers", type=int, metavar="K",
+                        help="trainings at once on local processes (default: one per core)")
+    parser.add_argument("--ray", metavar="ADDRESS",
+                        help="train on Ray instead, one task of one CPU per run: auto, HOST:PORT, "
+                             "ray://HOST:10001 or local (see `llnn sweep`)")
     parser.add_argument("--evaluate", metavar="SPECS",
                         help="no training: evaluate these comma-separated run folders / pretrained:NAME")
     return parser
@@ -149,18 +160,18 @@ def _run(args) -> int:
             raise UserError(f"--seeds {args.seeds!r}: expected comma-separated integers") from None
         runs_dir = Path(args.runs_dir) if args.runs_dir else out / "runs"
         jobs = [(EXPERIMENTS[n], s, runs_dir / f"{n}-s{s}") for n in names for s in seeds]
+        statuses = _train_all(jobs, args)
     runs = []
-    bar = tqdm(jobs, desc="reproduce", unit="run", dynamic_ncols=True)
+    bar = tqdm(jobs, desc="evaluate", unit="run", dynamic_ncols=True)
     for exp, seed, target in bar:
         bar.set_postfix_str(str(target if exp is None else target.name))
+        model, cfg = _load(target)  # the saved (selected) weights in float64, as `llnn validate` sees them
         if exp is None:
-            model, cfg, trained = *_load(target), "evaluated"
-            exp = _experiment_of(cfg)
+            exp, status = _experiment_of(cfg), "evaluated"
             seed, label = cfg.train.seed, Path(str(target).replace("pretrained:", "pretrained-")).name
         else:
-            model, cfg, trained = _trained(exp, seed, target, args.quick)
-            label = target.name
-        runs.append(dict(experiment=exp.name, seed=seed, run=str(target), status=trained,
+            status, label = statuses[target.name], target.name
+        runs.append(dict(experiment=exp.name, seed=seed, run=str(target), status=status,
                          **_evaluate(model, exp.system, out / f"{label}.png", args.quick),
                          **_train_summary(target)))
     bar.close()
@@ -191,34 +202,29 @@ def _experiment_of(cfg) -> Experiment:
                     f"(expected one of {', '.join(sorted({e.system for e in EXPERIMENTS.values()}))})")
 
 
-def experiment_config(exp: Experiment, seed: int, quick: bool = False):
-    """The resolved :class:`training.config.RunConfig` of one run."""
+def experiment_config(exp: Experiment, seed: int, quick: bool = False, extra: tuple[str, ...] = ()):
+    """The resolved :class:`training.config.RunConfig` of one run (``extra``: ``--set`` overrides)."""
     from training.config import load_config
 
-    overrides = [*exp.overrides, f"train.seed={seed}", *(QUICK_OVERRIDES if quick else ())]
+    overrides = [*exp.overrides, f"train.seed={seed}", *(QUICK_OVERRIDES if quick else ()), *extra]
     return load_config(exp.config, overrides)
 
 
-def _trained(exp: Experiment, seed: int, run_dir: Path, quick: bool):
-    """(model, cfg, status): a finished run folder reused, else trained (resumed if possible)."""
-    from training.run_folder import METRICS, RESUME, read_config
-    from training.trainer import train
+def _train_all(jobs, args) -> dict[str, str]:
+    """Train every (experiment, seed, run folder) job as one sweep run (``training.sweep``):
+    side by side on ``--workers`` local processes or Ray tasks (``--ray``); a finished run
+    folder is reused, a partial one resumed. Returns each run's status by folder name."""
+    from llnn_sym.errors import UserError
+    from training.sweep import SweepRun, run_sweep
 
-    cfg = experiment_config(exp, seed, quick)
-    metrics = run_dir / METRICS
-    if metrics.is_file() and json.loads(metrics.read_text()).get("stop_reason"):
-        if read_config(run_dir).to_dict() != cfg.to_dict():
-            from llnn_sym.errors import UserError
-
-            raise UserError(f"{run_dir} holds a finished run of another config than experiment "
-                            f"{exp.name} seed {seed} (a shipped config changed?); move it away or "
-                            "use another --runs-dir")
-        model, _ = _load(run_dir)
-        return model, cfg, "reused"
-    resume = (run_dir / RESUME).is_file()
-    train(cfg, run_dir, resume=resume, progress=False)
-    model, _ = _load(run_dir)  # the saved (selected) weights in float64, as `llnn validate` sees them
-    return model, cfg, "resumed" if resume else "trained"
+    runs = [SweepRun(target.name, str(target.absolute()), experiment_config(exp, seed, args.quick, tuple(args.overrides)),
+                     point=dict(experiment=exp.name, seed=seed)) for exp, seed, target in jobs]
+    rows = run_sweep(runs, workers=args.workers, ray=args.ray)
+    failed = [f"{row['run']} ({row['error']})" for row in rows if row["status"] == "failed"]
+    if failed:
+        raise UserError(f"training failed: {'; '.join(failed)}; the other run folders are kept and "
+                        "reused by the same command")
+    return {row["run"]: row["status"] for row in rows}
 
 
 def _evaluate(model, system: str, plot_path: Path, quick: bool) -> dict:

@@ -17,6 +17,7 @@ from .errors import UserError
 COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("training.data_cli", "generate a benchmark dataset (.npz)"),
     "train": ("training.train_cli", "train an L-LNN from a config and a dataset"),
+    "sweep": ("training.sweep_cli", "train one config over a grid of overrides, runs side by side (Ray or processes)"),
     "validate": ("training.validate_cli", "Algorithm 2: simulate a trained model against the truth"),
     "export": ("export.cli", "rebuild a trained model as CasADi functions and C code"),
     "equilibria": ("llnn_sym.analysis_cli", "find and classify equilibria"),

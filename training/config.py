@@ -264,8 +264,10 @@ def config_from_dict(doc: dict, source: str = "config") -> RunConfig:
     return RunConfig(model=model, **parts)
 
 
-def load_config(path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
-    """Read a config TOML file and apply ``table.key=value`` overrides.
+def load_config(path, overrides: list[str] | tuple[str, ...] = (), values: dict | None = None) -> RunConfig:
+    """Read a config TOML file and apply ``table.key=value`` overrides, then ``values``.
+
+    ``values`` are parsed values by ``"table.key"`` (a sweep's grid point, ``--grid``).
 
     Raises
     ------
@@ -282,26 +284,43 @@ def load_config(path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
         raise ConfigError(f"cannot read config file {path}: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from None
-    for item in overrides:
-        table, key, value = parse_override(item)
+    settings = [(*parse_override(item), f"--set {item!r}") for item in overrides]
+    settings += [(*name.split(".", 1), value, f"--grid {name}") for name, value in (values or {}).items()]
+    for table, key, value, origin in settings:
         target = doc.setdefault(table, {})
         if not isinstance(target, dict):
-            raise ConfigError(f"--set {item!r}: {path} has {table} = {target!r}, not a [{table}] table")
+            raise ConfigError(f"{origin}: {path} has {table} = {target!r}, not a [{table}] table")
         target[key] = value
     return config_from_dict(doc, source=str(path))
 
 
 def parse_override(item: str) -> tuple[str, str, object]:
     """``"train.lr=1e-3"`` -> ``("train", "lr", 0.001)``; a non-TOML value is a string."""
+    table, key, raw = split_assignment(item, "--set", "VALUE, e.g. train.lr=1e-3")
+    return table, key, parse_value(raw)
+
+
+def split_assignment(item: str, flag: str, expected: str) -> tuple[str, str, str]:
+    """``"train.lr=1e-3"`` -> ``("train", "lr", "1e-3")``.
+
+    Raises
+    ------
+    ConfigError
+        No ``=`` or no table before the key: ``"{flag} {item!r}: expected TABLE.KEY={expected}"``.
+    """
     if "=" not in item or "." not in item.split("=", 1)[0]:
-        raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. train.lr=1e-3")
+        raise ConfigError(f"{flag} {item!r}: expected TABLE.KEY={expected}")
     lhs, raw = item.split("=", 1)
     table, key = (part.strip() for part in lhs.strip().split(".", 1))
+    return table, key, raw.strip()
+
+
+def parse_value(raw: str):
+    """The TOML value of ``raw`` (``1e-3``, ``true``, ``"x"``), or ``raw`` itself as a string."""
     try:
-        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return table, key, value
+        return raw
 
 
 # --------------------------------------------------------------------------- helpers
