@@ -60,6 +60,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -219,7 +220,9 @@ def _train_all(jobs, args) -> dict[str, str]:
 
     runs = [SweepRun(target.name, str(target.absolute()), experiment_config(exp, seed, args.quick, tuple(args.overrides)),
                      point=dict(experiment=exp.name, seed=seed)) for exp, seed, target in jobs]
+    start = time.perf_counter()
     rows = run_sweep(runs, workers=args.workers, ray=args.ray)
+    print(f"{len(runs)} training run(s) done in {time.perf_counter() - start:.0f} s")
     failed = [f"{row['run']} ({row['error']})" for row in rows if row["status"] == "failed"]
     if failed:
         raise UserError(f"training failed: {'; '.join(failed)}; the other run folders are kept and "
