@@ -49,9 +49,9 @@ with the same command.
 Cost: the full reproduction is 12 trainings of one torch thread each:
 ~14 min each for two-dof (the shipped 400-epoch run took 869 s; the noisy experiment's
 200 epochs half that) and ~12-20 min for five-dof (the shipped 600-epoch run took 993 s;
-the noisy recipe's 300 epochs on 100 series ~14 min), 2-3 hours of CPU, on 2 free cores
-about half that in wall time (``--workers 2``; benchmarks/RESULTS.md, "Sweeps"); the
-validations add ~10 s per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
+the noisy recipe's 300 epochs on 100 series ~14 min), 2-3 hours of CPU; with a free core per worker the
+wall time is about that divided by ``--workers`` (benchmarks/RESULTS.md, "Sweeps", for what a
+shared machine gives); the validations add ~10 s per run. ``--quick`` (2 epochs on 5 series, a 2 s paper case) is a smoke test of
 the whole pipeline, a few seconds per run; its numbers mean nothing.
 """
 from __future__ import annotations
