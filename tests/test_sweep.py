@@ -99,6 +99,8 @@ def test_bad_keys_and_values_are_one_line_errors_before_anything_starts(setup, t
         assert cli.main(["sweep", str(config), *[f"--grid={g}" for g in grid], "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and key in err and err.startswith("llnn sweep: error:")
+    assert cli.main(["sweep", str(config), "--grid", "train.seed=0,1", "--out", str(out), "--workers", "0"]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="both in --set and in --grid"):
         plan(config, ["train.seed=0,1"], out, overrides=["train.seed=3"])
     assert not out.exists()

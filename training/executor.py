@@ -36,6 +36,12 @@ def available_cores() -> int:
     return os.cpu_count() or 1
 
 
+def check_workers(workers: int | None) -> None:
+    """Raise :class:`UserError` unless ``workers`` is None or at least 1."""
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+
+
 def map_jobs(fn: Callable, items: Sequence, *, workers: int | None = None, ray: str | None = None,
              on_done: DoneCallback | None = None) -> list:
     """``[fn(item) for item in items]``, the calls run side by side.
@@ -57,8 +63,7 @@ def map_jobs(fn: Callable, items: Sequence, *, workers: int | None = None, ray: 
     UserError
         ``workers`` < 1, or Ray cannot connect to ``ray``.
     """
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers must be at least 1, got {workers}")
+    check_workers(workers)
     items = list(items)
     on_done = on_done or (lambda index, result: None)
     if ray is not None:

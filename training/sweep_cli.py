@@ -26,9 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .executor import available_cores
+    from .executor import available_cores, check_workers
     from .sweep import best_run, format_table, plan, run_sweep, write_results
 
+    check_workers(args.workers)
     runs = plan(args.config, args.grid, args.out, args.overrides, args.data)
     where = (f"Ray ({args.ray})" if args.ray else
              f"{min(args.workers or available_cores(), len(runs))} local process(es)")
