@@ -172,3 +172,13 @@ def test_validation_losses_of_different_lambdas_name_no_best_run(setup, tmp_path
     failed = rows(seeds, (2.0, None))
     failed[0]["status"] = "failed"
     assert best_run(seeds, failed) == (None, "no run has a finite validation score")
+
+
+def test_without_ray_installed_ray_jobs_run_locally_with_a_warning(monkeypatch, capsys):
+    import sys
+
+    from training.executor import map_jobs
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    assert map_jobs(abs, [-1, 2, -3], workers=1, ray="auto") == [1, 2, 3]
+    assert "--ray needs Ray" in capsys.readouterr().err
