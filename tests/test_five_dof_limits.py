@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -13,10 +11,7 @@ from llnn_sym.integrate import simulate
 from llnn_sym.mechanics import RayleighDamping
 from llnn_sym.systems import chain_matrix, get_system
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "five_dof_limits.py"
-_spec = importlib.util.spec_from_file_location("five_dof_limits", _SCRIPT)
-limits = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(limits)
+import five_dof_limits as limits  # noqa: E402 -- benchmarks/ is on the path (tests/conftest.py)
 
 CASE = paper_case(5, duration=4.0)
 K = chain_matrix(5, 1.0)

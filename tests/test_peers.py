@@ -3,27 +3,14 @@ missing peers are rows, not crashes."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import sys
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault(name, module)
-    spec.loader.exec_module(module)
-    return module
-
-
-peers = _load("peers")
+import peers  # noqa: E402 -- benchmarks/ is on the path (tests/conftest.py)
 
 
 def short_paper_case(system: str, t_end: float = 1.0):

@@ -1,10 +1,7 @@
 """benchmarks/reach.py and its parts: the JSON schema, the baselines and the held-out cases."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,19 +10,9 @@ from scipy.integrate import solve_ivp
 from llnn_sym.linearize import linearize
 from llnn_sym.systems import chain_matrix, get_system
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault(name, module)
-    spec.loader.exec_module(module)
-    return module
-
-
-reach = _load("reach")
-baselines, held_out = sys.modules["baselines"], sys.modules["held_out"]
+import baselines  # noqa: E402 -- benchmarks/ is on the path (tests/conftest.py)
+import held_out  # noqa: E402
+import reach  # noqa: E402
 CASE_KEYS = {"global_e_q", "worst_active_e_q", "global_e_qdot", "worst_active_e_qdot", "simulate_s"}
 
 

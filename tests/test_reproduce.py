@@ -1,20 +1,13 @@
 """benchmarks/reproduce_paper.py end to end with --quick: one experiment, one seed, then reuse."""
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
 pytest.importorskip("torch")
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "reproduce_paper.py"
-_spec = importlib.util.spec_from_file_location("reproduce_paper", _SCRIPT)
-reproduce = importlib.util.module_from_spec(_spec)
-sys.modules["reproduce_paper"] = reproduce  # dataclasses look their module up there
-_spec.loader.exec_module(reproduce)
+import reproduce_paper as reproduce  # noqa: E402 -- benchmarks/ is on the path (tests/conftest.py)
 
 
 def test_quick_two_dof_table_json_and_reuse(tmp_path, capsys):
