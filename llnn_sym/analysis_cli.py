@@ -61,8 +61,18 @@ def _truth(args):
     return _load(f"truth:{truth_for(args.truth, recorded, args.spec, '--truth')}")
 
 
+#: vectors longer than this print as a summary (the whole vector is in --json)
+SHOWN = 10
+
+
 def _vec(v) -> str:
-    return "[" + ", ".join(f"{x:+.6f}" for x in np.ravel(v)) + "]"
+    """``[+0.100000, ...]``; above SHOWN entries the first few, the largest |entry| and its index."""
+    v = np.ravel(v)
+    if v.size <= SHOWN:
+        return "[" + ", ".join(f"{x:+.6f}" for x in v) + "]"
+    k = int(np.argmax(np.abs(v)))
+    return (f"[{', '.join(f'{x:+.6f}' for x in v[:4])}, ... ({v.size} entries; largest "
+            f"|entry| {abs(v[k]):.6g} at {k + 1})]")
 
 
 # --------------------------------------------------------------------------- equilibria
@@ -116,7 +126,10 @@ def main_linearize(args) -> int:
     ss, point = linearize(system, eq.x, eq.u, B)
     md = modes(ss)
     print(f"{system.name} linearized at equilibrium {args.at} ({eq.stability}), q = {_vec(eq.q)}")
-    print(ss)
+    if max(ss.nstates, ss.ninputs, ss.noutputs) <= 2 * SHOWN:
+        print(ss)
+    else:
+        print(f"state-space model: {ss.nstates} states, {ss.ninputs} inputs, {ss.noutputs} outputs (--json has it)")
     print(f"{'wn':>10} {'zeta':>10}  pole")
     for w, z, p in zip(md.wn, md.zeta, md.poles):
         print(f"{w:10.6f} {z:10.6f}  {p:.6f}")
