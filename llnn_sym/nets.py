@@ -84,7 +84,16 @@ class MLP:
         return [(ca.MX(ca.DM(w)).T, ca.MX(ca.DM(b)).T) for w, b in zip(self.weights, self.biases)]
 
     def __call__(self, x: Expr) -> Expr:
+        """The outputs (out, B) of the inputs x (in, B): one state (B = 1) as row vectors times
+        W^T, several as W times the (in, B) matrix (each layer one matrix-matrix product)."""
         act = ACTIVATIONS[self.activation]
+        if x.shape[1] > 1:
+            h = x
+            for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+                h = ca.mtimes(type(x)(ca.DM(w)), h) + type(x)(ca.DM(b))  # b broadcast over the columns
+                if i < len(self.weights) - 1:
+                    h = act(h)
+            return h
         if isinstance(x, ca.MX):
             layers = self._mx_layers
         else:

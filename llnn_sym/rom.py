@@ -100,10 +100,16 @@ def _vector(arrays: Mapping[str, np.ndarray], key: str, size: int) -> np.ndarray
     return _array(arrays, key, (size,))
 
 
-def _cholesky_factor(out, m: int):
-    """Lower-triangular L from the m(m+1)/2 outputs, tril order, diagonal through softplus."""
+def cholesky_entries(out, m: int) -> dict:
+    """L's nonzero entries {(r, c): expr} from the m(m+1)/2 output rows, tril order, diagonal
+    through softplus; for outputs (m(m+1)/2, B) of B states each entry is a (1, B) row."""
     rows, cols = np.tril_indices(m)
-    entries = {(r, c): (softplus(out[k]) if r == c else out[k]) for k, (r, c) in enumerate(zip(rows, cols))}
+    return {(r, c): (softplus(out[k, :]) if r == c else out[k, :]) for k, (r, c) in enumerate(zip(rows, cols))}
+
+
+def _cholesky_factor(out, m: int):
+    """Lower-triangular L from the m(m+1)/2 outputs (:func:`cholesky_entries`)."""
+    entries = cholesky_entries(out, m)
     zero = type(out)(1, 1)  # a structural zero
     return ca.vertcat(*[ca.horzcat(*[entries.get((r, c), zero) for c in range(m)]) for r in range(m)])
 
@@ -295,14 +301,15 @@ def rom_from_run(run_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
 
 
 # --------------------------------------------------------------------------- contract
-def _renamed(f: ca.Function, name: str) -> ca.Function:
-    """``f`` inlined under the contract's names, transposes of constant weights folded.
+def renamed(f: ca.Function, name: str, signature=None) -> ca.Function:
+    """``f`` inlined under the contract's names (or ``signature`` = (input names, output
+    names)), transposes of constant weights folded.
 
     Reverse-mode derivatives of ``h W^T`` need W, which MX would transpose at run
     time on every evaluation; here each transpose of a constant becomes the
     transposed constant.
     """
-    ins, outs = CONTRACT[name]
+    ins, outs = CONTRACT[name] if signature is None else signature
     if not f.is_a("MXFunction"):
         args = f.sx_in()
         return ca.Function(name, args, f.call(args, True, False), list(ins), list(outs))
@@ -351,7 +358,7 @@ def derivative_functions(f: ca.Function, order: int) -> list[ca.Function]:
 
 def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:
     """The ROM's functions under the exported folder's names (:data:`CONTRACT`)."""
-    return {name: _renamed(getattr(system, attribute), name) for name, attribute in ATTRIBUTES.items()}
+    return {name: renamed(getattr(system, attribute), name) for name, attribute in ATTRIBUTES.items()}
 
 
 # --------------------------------------------------------------------------- loading

@@ -1,0 +1,158 @@
+"""Batched ROM functions: ``ode``, its Jacobian and an RK4 step on B states at once.
+
+    ode_batch(x (2m, B), u (n, B)) -> xdot (2m, B)                  column j = ode(x_j, u_j)
+    ode_jacobian_batch(x, u) -> dxdot_dx (2m, 2m B), dxdot_du (2m, n B)
+                                 columns 2m j .. 2m j + 2m - 1 (n j .. n j + n - 1) are the
+                                 Jacobian of ode at state j with respect to x_j (u_j)
+    rk4_step_batch(x, u, dt (1, 1)) -> x_next (2m, B)               one classical RK4 step of
+                                 length dt, u held constant (``integrate.discretize``'s "rk4")
+
+B is fixed when the functions are built (``llnn export --batch B``). The networks act on
+(width, B) matrices, so every layer is one matrix-matrix product and each weight is read
+once per batch and sweep instead of once per state (``casadi.Function.map`` of the
+one-state ``ode`` re-reads them for every state). The physics is the one of
+:class:`~llnn_sym.mechanics.MechanicalSystem` (``_bias_expr``, ``_generalized_input``,
+the damping laws), evaluated on :class:`_Columns`: the same interface with energies summed
+over the columns (the states are independent, so the gradient of the sum is the gradient
+of each state's energy) and the mass matrix as m x m entries, each a (1, B) row. The
+m x m mass solves are a Cholesky factorization and two triangular substitutions written
+out entry by entry, each operation vectorized over the B columns.
+
+Supported: the structured kinetic energy, ``hessian`` and ``reference`` damping, the
+linear manifold and no polynomial potential (``model.potential_degree = 0``);
+:func:`batch_unsupported` names what else a model uses.
+"""
+from __future__ import annotations
+
+import casadi as ca
+
+from .architecture import ModelConfig
+from .mechanics import _INNER, ConstantDamping, MechanicalSystem, RayleighDamping
+from .nets import mlp_from_arrays
+from .rom import cholesky_entries, renamed, rom_from_arrays
+
+#: name -> (input names, output names) of the batched functions of an exported ROM folder
+BATCH_CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "ode_batch": (("x", "u"), ("xdot",)),
+    "ode_jacobian_batch": (("x", "u"), ("dxdot_dx", "dxdot_du")),
+    "rk4_step_batch": (("x", "u", "dt"), ("x_next",)),
+}
+#: the batch size ``llnn export`` builds them for unless told otherwise
+DEFAULT_BATCH = 256
+
+
+def batch_unsupported(config: ModelConfig) -> str | None:
+    """Why the batched functions cannot be built for ``config`` (None if they can)."""
+    reasons = [text for bad, text in (
+        (config.kinetic != "structured", f"model.kinetic = {config.kinetic!r} (only 'structured')"),
+        (config.damping not in ("hessian", "reference"),
+         f"model.damping = {config.damping!r} (only 'hessian' and 'reference')"),
+        (config.manifold != "linear", f"model.manifold = {config.manifold!r} (only 'linear')"),
+        (config.potential_degree != 0, f"model.potential_degree = {config.potential_degree} (only 0)"),
+    ) if bad]
+    return None if not reasons else "batched functions not supported for " + ", ".join(reasons)
+
+
+class _Columns:
+    """The part of the :class:`MechanicalSystem` interface that ``_bias_expr``,
+    ``_generalized_input`` and the damping laws use, for B states as the columns of
+    Z (m, B); ``mass`` is M(Z) as m x m entries, each (1, B)."""
+
+    _bias_expr = MechanicalSystem._bias_expr
+    _generalized_input = MechanicalSystem._generalized_input
+
+    def __init__(self, system: MechanicalSystem, mass: list[list]):
+        self.system, self.mass = system, mass
+        self.decoder, self.damping = system.decoder, system.damping
+
+    def potential(self, Z):
+        """Sum over the columns of V (1, B)."""
+        return ca.sum2(self.system.potential(Z))
+
+    def _mass_times(self, Z, Zdot, V):
+        """M(z_j) v_j for every column j, (m, B)."""
+        m = len(self.mass)
+        return ca.vertcat(*[sum(self.mass[i][k] * V[k, :] for k in range(m)) for i in range(m)])
+
+    def _kinetic_expr(self, Z, Zdot):
+        """Sum over the columns of 1/2 zdot_j^T M(z_j) zdot_j."""
+        return 0.5 * ca.sum2(ca.sum1(Zdot * self._mass_times(Z, Zdot, Zdot)))
+
+
+def structured_mass_entries(kinetic_net, m: int, kinetic_scale: float, epsilon: float):
+    """``Z -> M(Z)`` as m x m entries (1, B): kinetic_scale (L L^T + epsilon I), L from the network."""
+
+    def entries(Z):
+        L = cholesky_entries(kinetic_net(Z), m)
+        return [[kinetic_scale * (sum(L[i, k] * L[j, k] for k in range(min(i, j) + 1))
+                                  + (epsilon if i == j else 0)) for j in range(m)] for i in range(m)]
+
+    return entries
+
+
+def cholesky_solve(M: list[list], b):
+    """M_j^-1 b_j for every column j: M given as m x m entries (1, B), symmetric positive definite."""
+    m = len(M)
+    L, inv = {}, []
+    for j in range(m):
+        inv.append(1 / ca.sqrt(M[j][j] - sum(L[j, k] * L[j, k] for k in range(j))))
+        L[j, j] = 1 / inv[j]
+        for i in range(j + 1, m):
+            L[i, j] = (M[i][j] - sum(L[i, k] * L[j, k] for k in range(j))) * inv[j]
+    y = []
+    for i in range(m):  # L y = b
+        y.append((b[i, :] - sum(L[i, k] * y[k] for k in range(i))) * inv[i])
+    a = [None] * m
+    for i in reversed(range(m)):  # L^T a = y
+        a[i] = (y[i] - sum(L[k, i] * a[k] for k in range(i + 1, m))) * inv[i]
+    return ca.vertcat(*a)
+
+
+def batched_functions(config: ModelConfig, arrays, batch: int) -> dict[str, ca.Function]:
+    """The functions of :data:`BATCH_CONTRACT` for ``batch`` states, as MX functions.
+
+    Raises
+    ------
+    ValueError
+        If ``batch`` < 1 or :func:`batch_unsupported` names a reason.
+    """
+    reason = batch_unsupported(config)
+    if reason is not None:
+        raise ValueError(reason)
+    if batch < 1:
+        raise ValueError(f"batch size {batch}: expected >= 1")
+    system = rom_from_arrays(config, arrays, "MX")
+    assert isinstance(system.damping, (ConstantDamping, RayleighDamping))
+    m, n, p = system.m, system.n, system.params
+    kinetic = mlp_from_arrays(arrays, "kinetic", config.layer_sizes("kinetic"), config.activation)
+    mass = structured_mass_entries(kinetic, m, p["kinetic_scale"], p["mass_epsilon"])
+
+    Z, Zd, U = ca.MX.sym("z", m, batch), ca.MX.sym("zdot", m, batch), ca.MX.sym("u", n, batch)
+    columns = _Columns(system, mass(Z))
+    rhs = columns._generalized_input(Z, U) - columns._bias_expr(Z, Zd)
+    inner = ca.Function("ode_batch_qv", [Z, Zd, U], [ca.vertcat(Zd, cholesky_solve(columns.mass, rhs))], _INNER)
+    X, U = ca.MX.sym("x", 2 * m, batch), ca.MX.sym("u", n, batch)
+    ode = renamed(ca.Function("ode_batch", [X, U], [inner(X[:m, :], X[m:, :], U)]),
+                  "ode_batch", BATCH_CONTRACT["ode_batch"])
+
+    # one forward direction per input row, seeded in every column: row k of the state
+    directions = 2 * m + n
+    seeds_x = ca.horzcat(*[ca.DM.eye(2 * m + n)[:2 * m, [k] * batch] for k in range(directions)])
+    seeds_u = ca.horzcat(*[ca.DM.eye(2 * m + n)[2 * m:, [k] * batch] for k in range(directions)])
+    xdot = ode(X, U)
+    tangents = ode.forward(directions)(X, U, xdot, seeds_x, seeds_u)  # (2m, directions B)
+    per_direction = ca.horzsplit(tangents, batch)
+    by_state = lambda ds: ca.reshape(ca.vertcat(*ds), 2 * m, len(ds) * batch)  # noqa: E731
+    jacobian = renamed(ca.Function("ode_jacobian_batch", [X, U],
+                                   [by_state(per_direction[:2 * m]), by_state(per_direction[2 * m:])]),
+                       "ode_jacobian_batch", BATCH_CONTRACT["ode_jacobian_batch"])
+
+    dt = ca.MX.sym("dt")
+    k1 = ode(X, U)
+    k2 = ode(X + dt / 2 * k1, U)
+    k3 = ode(X + dt / 2 * k2, U)
+    k4 = ode(X + dt * k3, U)
+    rk4 = ca.Function("rk4_step_batch", [X, U, dt], [X + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)],
+                      list(BATCH_CONTRACT["rk4_step_batch"][0]), list(BATCH_CONTRACT["rk4_step_batch"][1]),
+                      {"cse": True})
+    return {"ode_batch": ode, "ode_jacobian_batch": jacobian, "rk4_step_batch": rk4}
