@@ -1,10 +1,12 @@
-"""``llnn export RUN_DIR --out ROM_DIR [--no-c] [--no-derivatives] [--data FILE.npz]``."""
+"""``llnn export RUN_DIR --out ROM_DIR [--no-c] [--no-derivatives] [--data FILE.npz] [--batch B]``."""
 from __future__ import annotations
 
 import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from llnn_sym.batched import DEFAULT_BATCH
+
     parser.add_argument("run", metavar="RUN_DIR", help="a run folder or pretrained:NAME")
     parser.add_argument("--out", required=True, metavar="ROM_DIR", help="the ROM folder to write")
     parser.add_argument("--no-c", action="store_true", help="skip C code generation and compilation")
@@ -14,6 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", metavar="FILE.npz",
                         help="verify on rows of this dataset (default: the normalization's range)")
     parser.add_argument("--samples", type=int, default=64, help="verification samples (default 64)")
+    parser.add_argument("--batch", type=int, default=DEFAULT_BATCH, metavar="B",
+                        help=f"batch size of the batched functions ode_batch, ode_jacobian_batch, rk4_step_batch "
+                             "(B states per call as matrix columns; default {DEFAULT_BATCH}; 0: none)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -26,15 +31,19 @@ def main(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise UserError(f"--samples must be >= 1, got {args.samples}")
+    if args.batch < 0:
+        raise UserError(f"--batch must be >= 0 (0: no batched functions), got {args.batch}")
     dataset = None
     if args.data:
         from training.datasets import load_dataset
 
         dataset = load_dataset(args.data, n=read_model_config(resolve_run_dir(args.run)).n)
     result = export_rom(args.run, args.out, dataset=dataset, c=not args.no_c,
-                        derivatives=not args.no_derivatives, samples=args.samples)
+                        derivatives=not args.no_derivatives, samples=args.samples, batch=args.batch)
     print(f"wrote {result.rom_dir}: {len(result.torch_difference)} functions, max relative"
           f" difference to torch {max(result.torch_difference.values()):.1e}")
+    if result.batch_note:
+        print(f"batched functions: {result.batch_note}")
     if result.c is not None:
         print(f"C: {result.c.message}")
         if result.library_difference:

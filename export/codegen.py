@@ -83,11 +83,38 @@ _KERNEL_BODY = """  casadi_int i, j, k;
       z[i] += s;
     }
   } else {
-    for (i=0; i<ncol_y; ++i) {
+    /* matrix times matrix (a network layer on a batch of states): blocks of 16 rows x 4 columns
+       of z accumulate in registers while x's 16-row panel stays in L1 */
+    casadi_int j0 = 0, c;
+    for (; j0+16<=nrow_x; j0+=16) {
+      for (i=0; i<ncol_y; i+=4) {
+        casadi_int nc = ncol_y-i < 4 ? ncol_y-i : 4;
+        const casadi_real *y0 = y + i*ncol_x;
+        const casadi_real *y1 = nc > 1 ? y0 + ncol_x : y0, *y2 = nc > 2 ? y0 + 2*ncol_x : y0;
+        const casadi_real *y3 = nc > 3 ? y0 + 3*ncol_x : y0;
+        casadi_real s0[16] = {0}, s1[16] = {0}, s2[16] = {0}, s3[16] = {0};
+        for (k=0; k<ncol_x; ++k) {
+          const casadi_real *xk = x + k*nrow_x + j0, a0 = y0[k], a1 = y1[k], a2 = y2[k], a3 = y3[k];
+          _Pragma("omp simd")
+          for (j=0; j<16; ++j) {
+            s0[j] += xk[j] * a0;
+            s1[j] += xk[j] * a1;
+            s2[j] += xk[j] * a2;
+            s3[j] += xk[j] * a3;
+          }
+        }
+        for (c=0; c<nc; ++c) {
+          casadi_real *zc = z + j0 + (i+c)*nrow_x;
+          const casadi_real *sc = c == 0 ? s0 : c == 1 ? s1 : c == 2 ? s2 : s3;
+          for (j=0; j<16; ++j) zc[j] += sc[j];
+        }
+      }
+    }
+    for (i=0; i<ncol_y; ++i) {  /* the rows left over */
       casadi_real *zi = z + i*nrow_x;
       for (k=0; k<ncol_x; ++k) {
         const casadi_real *xk = x + k*nrow_x, a = y[k + i*ncol_x];
-        for (j=0; j<nrow_x; ++j) zi[j] += xk[j] * a;
+        for (j=j0; j<nrow_x; ++j) zi[j] += xk[j] * a;
       }
     }
   }
@@ -126,6 +153,8 @@ class CBuild:
         What happened, one line.
     derivative_sources, derivative_headers : tuple of Path
         The units of the derivative functions, one per differentiated function.
+    batch_source, batch_header : Path or None
+        The unit ``NAME_batch.c`` of the batched functions (``llnn_sym.batched``), if any.
     derivatives : dict of str to int
         The highest derivative order in the library, per function.
     """
@@ -139,6 +168,8 @@ class CBuild:
     derivative_sources: tuple[Path, ...] = ()
     derivative_headers: tuple[Path, ...] = ()
     derivatives: dict = dataclasses.field(default_factory=dict)
+    batch_source: Path | None = None
+    batch_header: Path | None = None
 
 
 def find_compiler() -> str | None:
@@ -168,13 +199,15 @@ def generate_c(
     compile: bool = True,
     tune: bool = True,
     derivatives: Mapping[str, int] | None = None,
+    batched: Mapping[str, ca.Function] | None = None,
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
 
     With ``tune``, the dense product kernel is replaced (see the module docstring).
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
     library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
-    ``NAME_F_derivatives.c``.
+    ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
+    ``NAME_batch.c`` of the same library.
 
     Raises
     ------
@@ -192,6 +225,8 @@ def generate_c(
              for f, order in derivatives.items()]
     parts = dict(derivative_sources=tuple(s for s, _ in units), derivative_headers=tuple(h for _, h in units),
                  derivatives=derivatives)
+    if batched:
+        parts["batch_source"], parts["batch_header"] = _write_unit(batched.values(), c_dir, f"{name}_batch", tune)
     if not compile:
         return CBuild(source, header, None, None, "", "C sources written; compilation skipped", **parts)
     compiler = find_compiler()
@@ -201,7 +236,8 @@ def generate_c(
             "no C compiler found (set CC, or install gcc); C sources written, library not compiled", **parts,
         )
     library = c_dir / f"lib{name}.so"
-    command = compile_library(compiler, [source, *parts["derivative_sources"]], library)
+    batch_unit = [parts["batch_source"]] if batched else []
+    command = compile_library(compiler, [source, *parts["derivative_sources"], *batch_unit], library)
     return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
 
 

@@ -7,6 +7,9 @@
                                sha256 of every file and of its own content, verification
                                (``llnn_sym.rom_folder``)
     ROM_DIR/c/                 rom.c, rom.h, the derivative units rom_F_derivatives.c/.h, librom.so
+    ROM_DIR/NAME_batch.casadi  the batched functions (``llnn_sym.batched``) for ``batch`` states,
+                               also in c/rom_batch.c/.h and librom.so (skipped, with the reason in
+                               rom.json's ``batch``, for model variants they do not support)
 
 Nothing is written unless every function agrees with the torch model, and the folder
 is written as a whole (``llnn_sym.folders.replacing_folder``): a failure at any stage
@@ -27,6 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import llnn_sym
+from llnn_sym.batched import BATCH_CONTRACT, DEFAULT_BATCH, batch_differences, batch_unsupported, batched_functions
 from llnn_sym.errors import UserError
 from llnn_sym.folders import check_writable_folder, replacing_folder
 from llnn_sym.rom import (
@@ -44,7 +48,7 @@ from llnn_sym.rom_folder import derivative_differences, sample_arguments, sealed
 from llnn_sym.specs import recorded_system, resolve_run_dir
 
 from .codegen import CBuild, CompileError, generate_c, load_library
-from .verify import LIBRARY_RTOL, TORCH_RTOL, VerificationError, compare, evaluate_casadi, latent_samples, physical_samples
+from .verify import BATCH_RTOL, LIBRARY_RTOL, TORCH_RTOL, VerificationError, compare, evaluate_casadi, latent_samples, physical_samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +66,8 @@ class ExportResult:
         None with ``c=False``.
     seconds : dict of str to float
         Wall time of each stage: rebuild, verify, save, codegen_compile, library_check.
+    batch_note : str
+        Why no batched functions were written ('' if they were).
     """
 
     rom_dir: Path
@@ -69,6 +75,7 @@ class ExportResult:
     library_difference: dict
     c: CBuild | None
     seconds: dict
+    batch_note: str = ""
 
 
 def export_rom(
@@ -82,6 +89,7 @@ def export_rom(
     seed: int = 0,
     torch_rtol: float = TORCH_RTOL,
     library_rtol: float = LIBRARY_RTOL,
+    batch: int | None = DEFAULT_BATCH,
     progress: bool = True,
 ) -> ExportResult:
     """Rebuild a trained run as CasADi functions, verify them, save them and their C code.
@@ -102,6 +110,11 @@ def export_rom(
         library (``casadi.external`` of it is then differentiable; most of the compile time).
     samples : int
         Number of verification samples.
+    batch : int or None
+        Batch size B of the batched functions (``ode_batch``, ``ode_jacobian_batch``,
+        ``rk4_step_batch``; :mod:`llnn_sym.batched`); None or 0: none. Verified against the
+        one-state ``ode`` to :data:`BATCH_RTOL` (CasADi and compiled); skipped for model
+        variants they do not support (the reason goes into rom.json's ``batch``).
 
     Raises
     ------
@@ -123,19 +136,23 @@ def export_rom(
         config, arrays = read_model_config(run_dir), read_weights(run_dir, weights)
         system = rom_from_arrays(config, arrays, "MX", name=run_dir.name)
         functions = rom_functions(system)
+        unsupported = batch_unsupported(config) if batch else "no batched functions asked for (batch 0)"
+        batched = {} if unsupported else batched_functions(config, arrays, batch)
         seconds["rebuild"] = _lap(stages, tic)
 
         tic = time.perf_counter()
         reference = TorchReference(torch_model(config, arrays))
-        batch = latent_samples(reference.evaluate, *physical_samples(arrays, samples, seed, dataset))
+        verify_samples = latent_samples(reference.evaluate, *physical_samples(arrays, samples, seed, dataset))
         flat = lambda name, args: reference.evaluate(name, *args).reshape(args[0].shape[0], -1)  # noqa: E731
-        torch_difference = compare(functions, flat, batch, torch_rtol, "CasADi rebuild vs torch")
+        torch_difference = compare(functions, flat, verify_samples, torch_rtol, "CasADi rebuild vs torch")
+        states = sample_arguments(system, samples, seed)["ode"]
+        batch_difference = _checked_batch(batched, functions["ode"], states, "CasADi")
         seconds["verify"] = _lap(stages, tic)
 
-        owned = {ROM_FILE, WEIGHTS_FILE, "c", *(f"{name}.casadi" for name in functions)}
+        owned = {ROM_FILE, WEIGHTS_FILE, "c", *(f"{name}.casadi" for name in [*functions, *BATCH_CONTRACT])}
         with replacing_folder(rom_dir, owned.__contains__, "ROM folder") as tmp:
             tic = time.perf_counter()
-            for name, f in functions.items():
+            for name, f in {**functions, **batched}.items():
                 f.save(str(tmp / f"{name}.casadi"))
             (tmp / WEIGHTS_FILE).write_bytes(weights)
             seconds["save"] = _lap(stages, tic)
@@ -144,7 +161,8 @@ def export_rom(
             if c:
                 tic = time.perf_counter()
                 try:
-                    build = generate_c(functions, tmp / "c", derivatives=DERIVATIVES if derivatives else None)
+                    build = generate_c(functions, tmp / "c", derivatives=DERIVATIVES if derivatives else None,
+                                       batched=batched)
                 except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
                     raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "
                                        + str(exc).replace(f"{tmp}{os.sep}", "")) from None
@@ -153,20 +171,27 @@ def export_rom(
                 if build.library is not None:
                     loaded = load_library(build.library, functions)
                     symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
-                    library_difference = compare(loaded, symbolic, batch, library_rtol, "compiled C vs CasADi")
+                    library_difference = compare(loaded, symbolic, verify_samples, library_rtol, "compiled C vs CasADi")
                     library_difference.update(_checked_derivatives(loaded, functions, system, samples, library_rtol))
+                    library_difference.update(_checked_batch(load_library(build.library, batched), functions["ode"],
+                                                             states, "compiled C"))
                 seconds["library_check"] = _lap(stages, tic)
 
             meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
+            meta["batch"] = ({"size": None, "reason": unsupported} if unsupported else
+                             {"size": batch, "functions": {k: {"inputs": list(i), "outputs": list(o)}
+                                                           for k, (i, o) in BATCH_CONTRACT.items()},
+                              "max_relative_difference_to_one_state_ode": batch_difference})
             meta["weights_sha256"] = hashlib.sha256(weights).hexdigest()
-            meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build)}
+            meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build, batched)}
             (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
         if build is not None:  # the paths of the folder's final place
             build = dataclasses.replace(
-            build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library") if (p := getattr(build, k))},
+            build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library", "batch_source", "batch_header")
+                      if (p := getattr(build, k))},
             **{k: tuple(rom_dir / "c" / p.name for p in getattr(build, k))
                for k in ("derivative_sources", "derivative_headers")})
-        return ExportResult(rom_dir, torch_difference, library_difference, build, seconds)
+        return ExportResult(rom_dir, torch_difference, library_difference, build, seconds, unsupported or "")
 
 
 def _checked_derivatives(loaded, functions, system, samples: int, rtol: float) -> dict[str, float]:
@@ -180,15 +205,28 @@ def _checked_derivatives(loaded, functions, system, samples: int, rtol: float) -
     return report
 
 
+def _checked_batch(batched, ode, states, what: str) -> dict[str, float]:
+    """The batched functions against the one-state ``ode`` (:func:`batch_differences`) on the
+    sample states (x, u); raise beyond :data:`BATCH_RTOL`."""
+    report = batch_differences(batched, ode, *states) if batched else {}
+    bad = {k: v for k, v in report.items() if not v <= BATCH_RTOL}
+    if bad:
+        raise VerificationError(f"{what} batched functions vs the one-state ode: "
+                                + ", ".join(f"{k} differs by {v:.3g}" for k, v in bad.items())
+                                + f" (relative), more than {BATCH_RTOL:g}")
+    return report
+
+
 def _lap(bar, tic: float) -> float:
     bar.update()
     return time.perf_counter() - tic
 
 
-def _written(rom_dir: Path, build: CBuild | None) -> list[Path]:
-    files = [rom_dir / WEIGHTS_FILE, *(rom_dir / f"{name}.casadi" for name in CONTRACT)]
+def _written(rom_dir: Path, build: CBuild | None, batched) -> list[Path]:
+    files = [rom_dir / WEIGHTS_FILE, *(rom_dir / f"{name}.casadi" for name in [*CONTRACT, *batched])]
     if build is not None:
-        files += [p for p in (build.source, build.header, build.library) if p is not None]
+        files += [p for p in (build.source, build.header, build.library, build.batch_source, build.batch_header)
+                  if p is not None]
         files += [*build.derivative_sources, *build.derivative_headers]
     return files
 
@@ -237,6 +275,8 @@ def _metadata(system, config, run_dir, torch_difference, library_difference, bui
             "derivative_sources": [p.name for p in build.derivative_sources],
             "derivative_headers": [p.name for p in build.derivative_headers],
             "derivatives": build.derivatives,
+            **({"batch_source": build.batch_source.name, "batch_header": build.batch_header.name}
+               if build.batch_source is not None else {}),
             "compiler": build.compiler,
             "command": build.command,
             "message": build.message,

@@ -22,6 +22,8 @@ from llnn_sym.rom import CONTRACT
 #: default tolerances: CasADi vs torch (float64), compiled C vs CasADi
 TORCH_RTOL = 1e-9
 LIBRARY_RTOL = 1e-12
+#: the batched functions (llnn_sym.batched) must agree with the one-state ode to this (relative)
+BATCH_RTOL = 1e-12
 
 
 class VerificationError(UserError):

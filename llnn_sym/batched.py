@@ -25,6 +25,7 @@ linear manifold and no polynomial potential (``model.potential_degree = 0``);
 from __future__ import annotations
 
 import casadi as ca
+import numpy as np
 
 from .architecture import ModelConfig
 from .mechanics import _INNER, ConstantDamping, MechanicalSystem, RayleighDamping
@@ -156,3 +157,45 @@ def batched_functions(config: ModelConfig, arrays, batch: int) -> dict[str, ca.F
                       list(BATCH_CONTRACT["rk4_step_batch"][0]), list(BATCH_CONTRACT["rk4_step_batch"][1]),
                       {"cse": True})
     return {"ode_batch": ode, "ode_jacobian_batch": jacobian, "rk4_step_batch": rk4}
+
+
+def batch_arguments(x, u, batch: int, dt: float = 0.01) -> dict[str, list]:
+    """The inputs of each batched function from states x (2m, count) and forces u (n, count),
+    their columns repeated or cut to ``batch``."""
+    take = np.arange(batch) % x.shape[1]
+    xb, ub = np.asarray(x, float)[:, take], np.asarray(u, float)[:, take]
+    return {"ode_batch": [xb, ub], "ode_jacobian_batch": [xb, ub], "rk4_step_batch": [xb, ub, np.array([[dt]])]}
+
+
+def one_state_reference(ode: ca.Function, name: str, args: list) -> list:
+    """What the batched function ``name`` must return on ``args``, from the one-state ``ode``
+    (each column on its own: the Jacobians by ``ode.jacobian()``, RK4 written out)."""
+    x, u = args[0], args[1]
+    count, f = x.shape[1], ode.map(x.shape[1])
+    if name == "ode_batch":
+        return [np.array(f(x, u), float)]
+    if name == "ode_jacobian_batch":
+        jac = ode.jacobian().map(count)
+        dx, du = (np.array(j, float) for j in jac(x, u, f(x, u)))
+        return [dx, du]
+    h = float(args[2][0, 0])
+    k1 = np.array(f(x, u))
+    k2 = np.array(f(x + h / 2 * k1, u))
+    k3 = np.array(f(x + h / 2 * k2, u))
+    k4 = np.array(f(x + h * k3, u))
+    return [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)]
+
+
+def batch_differences(batched: dict[str, ca.Function], ode: ca.Function, x, u) -> dict[str, float]:
+    """max |batched - one-state| / max |one-state| of every batched function, on the states
+    x (2m, count) and forces u (n, count) (repeated or cut to the batch size)."""
+    batch = batched["ode_batch"].size2_in(0)
+    out = {}
+    for name, args in batch_arguments(x, u, batch).items():
+        got = batched[name](*args)
+        got = [np.array(g, float) for g in (got if isinstance(got, (list, tuple)) else [got])]
+        want = one_state_reference(ode, name, args)
+        scale = max(float(np.max(np.abs(w))) for w in want)
+        diff = max(float(np.max(np.abs(g - w))) if np.all(np.isfinite(g)) else np.inf for g, w in zip(got, want))
+        out[name] = diff / max(scale, 1e-300)
+    return out

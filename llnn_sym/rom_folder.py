@@ -34,6 +34,7 @@ import casadi as ca
 import numpy as np
 
 from .architecture import ModelConfig
+from .batched import BATCH_CONTRACT, batch_differences
 from .errors import ModelFolderError
 from .mechanics import MechanicalSystem
 from .rom import (ATTRIBUTES, CONTRACT, DERIVATIVE_MAKERS, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256,
@@ -104,12 +105,21 @@ def library_path(meta: dict) -> str | None:
     return f"c/{c['library']}" if c.get("library") else None
 
 
+def batch_size(meta: dict) -> int | None:
+    """The batch size of the folder's batched functions (``llnn_sym.batched``), None if it has none."""
+    size = (meta.get("batch") or {}).get("size")
+    if size is not None and (not isinstance(size, int) or isinstance(size, bool) or size < 1):
+        raise ModelFolderError(f"{ROM_FILE}: batch.size = {size!r}; expected a positive integer or null")
+    return size
+
+
 def required_files(meta: dict) -> list[str]:
-    """The files a folder of this rom.json must hold: weights, contract functions, C sources."""
+    """The files a folder of this rom.json must hold: weights, contract and batched functions, C sources."""
     c = meta.get("c") or {}
-    sources = [f"c/{c[k]}" for k in ("source", "header") if c.get(k)]
+    batched = list(BATCH_CONTRACT) if batch_size(meta) else []
+    sources = [f"c/{c[k]}" for k in ("source", "header", "batch_source", "batch_header") if c.get(k)]
     sources += [f"c/{name}" for k in ("derivative_sources", "derivative_headers") for name in c.get(k) or ()]
-    return [WEIGHTS_FILE, *(f"{name}.casadi" for name in CONTRACT), *sources]
+    return [WEIGHTS_FILE, *(f"{name}.casadi" for name in [*CONTRACT, *batched]), *sources]
 
 
 def check_files(rom_dir: Path, meta: dict) -> None:
@@ -193,7 +203,9 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     by the user from ``c/rom*.c``) is accepted if every function, and every derivative
     function of :data:`llnn_sym.rom.DERIVATIVES` it carries, agrees with the rebuilt
     CasADi functions within ``rtol`` (relative to the largest reference entry) on
-    ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts).
+    ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts), and so
+    do its batched functions (rom.json's ``batch``) against the rebuilt one-state ``ode``.
+    The returned dict holds the batched functions too (``ode_batch``, ...), if the folder has them.
     Functions whose derivatives the library carries can be differentiated
     (``jacobian``, ``hessian``, IPOPT) to the order it was built with.
     Loading a library runs its code: load only libraries you built or trust.
@@ -211,8 +223,9 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
         raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom*.c "
                                "(see the README) or export with a C compiler")
     path = (rom_dir / relative).resolve()
+    batch = batch_size(meta)
     try:
-        compiled = {name: ca.external(name, str(path)) for name in CONTRACT}
+        compiled = {name: ca.external(name, str(path)) for name in [*CONTRACT, *(BATCH_CONTRACT if batch else ())]}
     except RuntimeError as exc:
         raise ModelFolderError(f"{path} is not a loadable library of the ROM's functions: "
                                f"{str(exc).strip().splitlines()[-1]}") from None
@@ -222,6 +235,9 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     arguments = sample_arguments(system, samples)
     differences = {name: _relative(compiled[name], reference[name], args) for name, args in arguments.items()}
     differences.update(derivative_differences(compiled, reference, arguments))
+    if batch:
+        differences.update(batch_differences({k: compiled[k] for k in BATCH_CONTRACT}, reference["ode"],
+                                             *arguments["ode"]))
     for name, worst in differences.items():
         if not worst <= rtol:
             raise ModelFolderError(
@@ -261,8 +277,8 @@ def compiled_system(rom_dir: str | Path) -> MechanicalSystem:
                 "rom.c alone); export again, or rebuild it from all of c/rom*.c") from None
     system = load_rom_folder(rom_dir)
     system = dataclasses.replace(system, params={**system.params, "library": str(path)})
-    for name, f in compiled.items():  # fills the cached properties (functools.cached_property)
-        vars(system)[ATTRIBUTES[name]] = f
+    for name in CONTRACT:  # fills the cached properties (functools.cached_property)
+        vars(system)[ATTRIBUTES[name]] = compiled[name]
     return system
 
 
