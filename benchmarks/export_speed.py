@@ -1,6 +1,6 @@
 """How fast the exported ROM is: ``ode`` through torch, the CasADi VM and compiled C.
 
-    python benchmarks/export_speed.py [--run RUN_DIR] [--json]
+    python benchmarks/export_speed.py [--run RUN_DIR] [--batch B] [--json]
 
 For the shipped two-dof networks (``pretrained:two-dof``; a randomly initialized
 model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
@@ -16,13 +16,18 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
   codegen + compile + library check) and the size of the C sources;
 * the FLOPs of one ``ode`` evaluation, counted from its instructions (matrix
   products 2 n m k, every other operation one per element), and the rate (d)
-  achieves.
+  achieves;
+* (e) the batched ``ode_batch`` of the library (exported with ``--batch``, default
+  1024 states per call, networks as matrix-matrix products) per state, against the
+  torch fast path evaluating the same states as one batch, and its FLOP rate
+  (FLOPs of ``ode_batch`` counted the same way).
 
 Per-call times are the calling thread's CPU time (``time.thread_time``, best of
 5), single-threaded on both sides (``torch.set_num_threads(1)``; one state per
 call gains nothing from threads), so other load on a shared machine does not
 inflate them; the export time is wall time. With ``--json`` the last line is one
-JSON object (``ode_call_speedup_vs_torch`` = (a) / (c), ``export_compile_s``, ...).
+JSON object (``ode_call_speedup_vs_torch`` = (a) / (c), ``export_compile_s``,
+``batched_speedup_vs_torch`` = torch batch / (e), ``batched_gflops``, ...).
 """
 from __future__ import annotations
 
@@ -95,25 +100,75 @@ def torch_ode_callables(run_dir: Path):
     u = torch.tensor([[0.5, -0.3]], dtype=torch.float64)
     reference = TorchReference(model)
     out = [("autograd reference", lambda: reference._ode(x[0], u[0]))]
+    fast = torch_fast_ode(model)
+    if fast is None:
+        return out
+    with torch.no_grad():
+        np.testing.assert_allclose(fast(x, u).numpy()[0], reference._ode(x[0], u[0]).numpy(), rtol=1e-10)
+    return [("training.loss fast path", lambda: fast(x, u))] + out
+
+
+def torch_fast_ode(model):
+    """``(x (S, 2m), u (S, n)) -> xdot (S, 2m)`` through the trainer's hand-written derivatives
+    (``training.loss``), S states as one batch; None without the training package."""
+    import torch
+
     try:
         from training.loss import latent_force, latent_input, latent_mass
     except ImportError:
-        return out
+        return None
+    m = model.cfg.m
 
-    def fast():
+    def fast(x, u):
         z, zd = x[:, :m], x[:, m:]
         rhs = latent_input(model, z, u) - latent_force(model, z, zd, torch.zeros_like(z))
         return torch.cat([zd, torch.linalg.solve(latent_mass(model, z, zd), rhs)], -1)
 
+    return fast
+
+
+def batched_speed(run_dir: Path, rom_dir: Path, library: Path, batch: int) -> dict:
+    """Per-state time of the library's ``ode_batch`` on its B states against the torch fast path
+    evaluating the same B states as one batch (both one thread), and the FLOP rate."""
+    import torch
+
+    from export.reference import torch_model
+    from llnn_sym.rom import read_model_config, read_weights
+
+    from export.codegen import load_library
+
+    rng = np.random.default_rng(2)
+    X, U = rng.uniform(-0.5, 0.5, (4, batch)), rng.uniform(-1, 1, (2, batch))
+    buffer, evaluate = load_library(library, ["ode_batch"])["ode_batch"].buffer()
+    x_rows, u_rows, xdot_rows = np.ascontiguousarray(X.T), np.ascontiguousarray(U.T), np.zeros((batch, 4))
+    buffer.set_arg(0, memoryview(x_rows))  # row j of these is column j of CasADi's column-major x, u, xdot
+    buffer.set_arg(1, memoryview(u_rows))
+    buffer.set_res(0, memoryview(xdot_rows))
+    c_s = best_time(evaluate, 20)
+    model = torch_model(read_model_config(run_dir), read_weights(run_dir)).eval()
+    fast = torch_fast_ode(model)
+    xt, ut = torch.tensor(X.T), torch.tensor(U.T)
     with torch.no_grad():
-        np.testing.assert_allclose(fast().numpy()[0], reference._ode(x[0], u[0]).numpy(), rtol=1e-10)
-    return [("training.loss fast path", fast)] + out
+        torch_s = best_time(lambda: fast(xt, ut), 3)
+        np.testing.assert_allclose(xdot_rows, fast(xt, ut).numpy(), rtol=1e-9, atol=1e-9 * np.abs(xdot_rows).max())
+    flops = ode_flops(ca.Function.load(str(rom_dir / "ode_batch.casadi")))
+    return {
+        "batch_size": batch,
+        "c_batched_ode_us_per_state": round(c_s / batch * 1e6, 2),
+        "torch_batched_ode_us_per_state": round(torch_s / batch * 1e6, 2),
+        "batched_ode_flops_per_state": round(flops["total"] / batch),
+        "batched_speedup_vs_torch": round(torch_s / c_s, 1),
+        "batched_gflops": round(flops["total"] / c_s / 1e9, 2),
+    }
+
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="run folder or pretrained:NAME (default: pretrained:two-dof"
                                       " if shipped, else a random model of that size)")
+    parser.add_argument("--batch", type=int, default=1024,
+                        help="batch size of the exported ode_batch that is timed (default 1024)")
     parser.add_argument("--json", action="store_true", help="print one JSON line last")
     args = parser.parse_args(argv)
 
@@ -132,10 +187,10 @@ def main(argv=None) -> dict:
         run, source = "pretrained:two-dof", "pretrained:two-dof"
     else:
         run, source = random_two_dof_run(tmp / "run"), "random two-dof-size model (no pretrained:two-dof yet)"
-    bar = tqdm(total=6, desc="export_speed", unit="step")
+    bar = tqdm(total=7, desc="export_speed", unit="step")
 
     tic = time.perf_counter()
-    result = export_rom(run, tmp / "rom", progress=False)
+    result = export_rom(run, tmp / "rom", batch=args.batch, progress=False)
     export_s = time.perf_counter() - tic
     bar.update()
     c_dir = tmp / "rom" / "c"
@@ -167,6 +222,8 @@ def main(argv=None) -> dict:
     bar.update()
     flops = ode_flops(vm)
     bar.update()
+    batched = batched_speed(resolve_run_dir(run), result.rom_dir, result.c.library, args.batch)
+    bar.update()
     bar.close()
 
     torch_s = min(torch_times.values())
@@ -186,6 +243,8 @@ def main(argv=None) -> dict:
         "achieved_gflops_mapped": round(flops["total"] / map_s / 1e9, 2),
         "ode_call_speedup_vs_torch": round(torch_s / ext_s, 1),
         "ode_call_speedup_vs_torch_autograd": round(torch_times["autograd reference"] / ext_s, 1),
+        **batched,
+        "batched_speedup_vs_mapped": round(map_s * 1e6 / batched["c_batched_ode_us_per_state"], 1),
         "max_relative_difference_torch": max(result.torch_difference.values()),
         "max_relative_difference_library": max(result.library_difference.values()),
         "compile_command": result.c.command,
