@@ -84,31 +84,48 @@ _KERNEL_BODY = """  casadi_int i, j, k;
     }
   } else {
     /* matrix times matrix (a network layer on a batch of states): blocks of 16 rows x 4 columns
-       of z accumulate in registers while x's 16-row panel stays in L1 */
-    casadi_int j0 = 0, c;
+       of z accumulate in eight vector registers (GCC/clang vector extensions), x's 16-row panel
+       stays in L1 */
+    casadi_int j0 = 0;
+#if defined(__GNUC__)
+    typedef double v8 __attribute__((vector_size(64), aligned(8)));
     for (; j0+16<=nrow_x; j0+=16) {
       for (i=0; i<ncol_y; i+=4) {
-        casadi_int nc = ncol_y-i < 4 ? ncol_y-i : 4;
-        const casadi_real *y0 = y + i*ncol_x;
+        casadi_int c, nc = ncol_y-i < 4 ? ncol_y-i : 4;
+        const casadi_real *y0 = y + i*ncol_x, *xk = x + j0;
         const casadi_real *y1 = nc > 1 ? y0 + ncol_x : y0, *y2 = nc > 2 ? y0 + 2*ncol_x : y0;
         const casadi_real *y3 = nc > 3 ? y0 + 3*ncol_x : y0;
-        casadi_real s0[16] = {0}, s1[16] = {0}, s2[16] = {0}, s3[16] = {0};
-        for (k=0; k<ncol_x; ++k) {
-          const casadi_real *xk = x + k*nrow_x + j0, a0 = y0[k], a1 = y1[k], a2 = y2[k], a3 = y3[k];
-          _Pragma("omp simd")
-          for (j=0; j<16; ++j) {
-            s0[j] += xk[j] * a0;
-            s1[j] += xk[j] * a1;
-            s2[j] += xk[j] * a2;
-            s3[j] += xk[j] * a3;
-          }
+        v8 a0 = {0}, b0 = {0}, a1 = {0}, b1 = {0}, a2 = {0}, b2 = {0}, a3 = {0}, b3 = {0};
+        for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          v8 lo = *(const v8*)xk, hi = *(const v8*)(xk + 8);
+          a0 += lo * y0[k]; b0 += hi * y0[k];
+          a1 += lo * y1[k]; b1 += hi * y1[k];
+          a2 += lo * y2[k]; b2 += hi * y2[k];
+          a3 += lo * y3[k]; b3 += hi * y3[k];
         }
         for (c=0; c<nc; ++c) {
-          casadi_real *zc = z + j0 + (i+c)*nrow_x;
-          const casadi_real *sc = c == 0 ? s0 : c == 1 ? s1 : c == 2 ? s2 : s3;
-          for (j=0; j<16; ++j) zc[j] += sc[j];
+          v8 *zc = (v8*)(z + j0 + (i+c)*nrow_x);
+          zc[0] += c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3;
+          zc[1] += c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3;
         }
       }
+    }
+#endif
+    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && ncol_y > nrow_x) {
+      /* few rows (an output layer on a batch): dot products of x's rows, transposed once, with y's columns */
+      casadi_real xt[4096];
+      for (k=0; k<ncol_x; ++k) for (j=0; j<nrow_x; ++j) xt[j*ncol_x + k] = x[j + k*nrow_x];
+      for (i=0; i<ncol_y; ++i) {
+        const casadi_real *yi = y + i*ncol_x;
+        for (j=0; j<nrow_x; ++j) {
+          const casadi_real *xj = xt + j*ncol_x;
+          s = 0;
+          _Pragma("omp simd reduction(+:s)")
+          for (k=0; k<ncol_x; ++k) s += xj[k] * yi[k];
+          z[j + i*nrow_x] += s;
+        }
+      }
+      return;
     }
     for (i=0; i<ncol_y; ++i) {  /* the rows left over */
       casadi_real *zi = z + i*nrow_x;
