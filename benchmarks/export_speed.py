@@ -127,7 +127,7 @@ def torch_fast_ode(model):
     return fast
 
 
-def batched_speed(run_dir: Path, rom_dir: Path, library: Path, batch: int) -> dict:
+def batched_speed(run_dir: Path, library: Path, batch: int) -> dict:
     """Per-state time of the library's ``ode_batch`` on its B states against the torch fast path
     evaluating the same B states as one batch (both one thread), and the FLOP rate."""
     import torch
@@ -136,7 +136,9 @@ def batched_speed(run_dir: Path, rom_dir: Path, library: Path, batch: int) -> di
     from llnn_sym.rom import read_model_config, read_weights
 
     from export.codegen import load_library
+    from llnn_sym.batched import batched_functions
 
+    config, arrays = read_model_config(run_dir), read_weights(run_dir)
     rng = np.random.default_rng(2)
     X, U = rng.uniform(-0.5, 0.5, (4, batch)), rng.uniform(-1, 1, (2, batch))
     buffer, evaluate = load_library(library, ["ode_batch"])["ode_batch"].buffer()
@@ -145,13 +147,14 @@ def batched_speed(run_dir: Path, rom_dir: Path, library: Path, batch: int) -> di
     buffer.set_arg(1, memoryview(u_rows))
     buffer.set_res(0, memoryview(xdot_rows))
     c_s = best_time(evaluate, 20)
-    model = torch_model(read_model_config(run_dir), read_weights(run_dir)).eval()
+    model = torch_model(config, arrays).eval()
     fast = torch_fast_ode(model)
     xt, ut = torch.tensor(X.T), torch.tensor(U.T)
     with torch.no_grad():
         torch_s = best_time(lambda: fast(xt, ut), 3)
         np.testing.assert_allclose(xdot_rows, fast(xt, ut).numpy(), rtol=1e-9, atol=1e-9 * np.abs(xdot_rows).max())
-    flops = ode_flops(ca.Function.load(str(rom_dir / "ode_batch.casadi")))
+    # the same graph unchunked (llnn_sym.batched evaluates it in chunks, one call each): no call nodes
+    flops = ode_flops(batched_functions(config, arrays, batch, chunk=batch)["ode_batch"])
     return {
         "batch_size": batch,
         "c_batched_ode_us_per_state": round(c_s / batch * 1e6, 2),
@@ -222,7 +225,7 @@ def main(argv=None) -> dict:
     bar.update()
     flops = ode_flops(vm)
     bar.update()
-    batched = batched_speed(resolve_run_dir(run), result.rom_dir, result.c.library, args.batch)
+    batched = batched_speed(resolve_run_dir(run), result.c.library, args.batch)
     bar.update()
     bar.close()
 

@@ -40,6 +40,8 @@ BATCH_CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 #: the batch size ``llnn export`` builds them for unless told otherwise
 DEFAULT_BATCH = 256
+#: columns evaluated together inside a batched function (measured fastest on a 2 MiB L2 core)
+CHUNK = 128
 
 
 def batch_unsupported(config: ModelConfig) -> str | None:
@@ -109,8 +111,11 @@ def cholesky_solve(M: list[list], b):
     return ca.vertcat(*a)
 
 
-def batched_functions(config: ModelConfig, arrays, batch: int) -> dict[str, ca.Function]:
+def batched_functions(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> dict[str, ca.Function]:
     """The functions of :data:`BATCH_CONTRACT` for ``batch`` states, as MX functions.
+
+    The states are evaluated ``chunk`` columns at a time (one function called per chunk), so
+    the intermediate (width, chunk) matrices stay in cache; ``chunk >= batch``: one flat graph.
 
     Raises
     ------
@@ -128,13 +133,24 @@ def batched_functions(config: ModelConfig, arrays, batch: int) -> dict[str, ca.F
     kinetic = mlp_from_arrays(arrays, "kinetic", config.layer_sizes("kinetic"), config.activation)
     mass = structured_mass_entries(kinetic, m, p["kinetic_scale"], p["mass_epsilon"])
 
-    Z, Zd, U = ca.MX.sym("z", m, batch), ca.MX.sym("zdot", m, batch), ca.MX.sym("u", n, batch)
-    columns = _Columns(system, mass(Z))
-    rhs = columns._generalized_input(Z, U) - columns._bias_expr(Z, Zd)
-    inner = ca.Function("ode_batch_qv", [Z, Zd, U], [ca.vertcat(Zd, cholesky_solve(columns.mass, rhs))], _INNER)
+    def chunk_ode(size: int) -> ca.Function:
+        """ode on ``size`` columns, one flat graph (constant transposes folded)."""
+        Z, Zd, U = ca.MX.sym("z", m, size), ca.MX.sym("zdot", m, size), ca.MX.sym("u", n, size)
+        columns = _Columns(system, mass(Z))
+        rhs = columns._generalized_input(Z, U) - columns._bias_expr(Z, Zd)
+        inner = ca.Function("ode_qv", [Z, Zd, U], [ca.vertcat(Zd, cholesky_solve(columns.mass, rhs))], _INNER)
+        X, U = ca.MX.sym("x", 2 * m, size), ca.MX.sym("u", n, size)
+        name = "ode_batch" if size == batch else f"ode_chunk{size}"
+        return renamed(ca.Function(name, [X, U], [inner(X[:m, :], X[m:, :], U)]), name, BATCH_CONTRACT["ode_batch"])
+
     X, U = ca.MX.sym("x", 2 * m, batch), ca.MX.sym("u", n, batch)
-    ode = renamed(ca.Function("ode_batch", [X, U], [inner(X[:m, :], X[m:, :], U)]),
-                  "ode_batch", BATCH_CONTRACT["ode_batch"])
+    if chunk >= batch:
+        ode = chunk_ode(batch)
+    else:  # consecutive chunks of columns through one (or, for a remainder, two) compiled chunk function(s)
+        edges = list(range(0, batch, chunk)) + [batch]
+        kernels = {size: chunk_ode(size) for size in {b - a for a, b in zip(edges[:-1], edges[1:])}}
+        parts = [kernels[b - a](X[:, a:b], U[:, a:b]) for a, b in zip(edges[:-1], edges[1:])]
+        ode = ca.Function("ode_batch", [X, U], [ca.horzcat(*parts)], *map(list, BATCH_CONTRACT["ode_batch"]))
 
     # one forward direction per input row, seeded in every column: row k of the state
     directions = 2 * m + n

@@ -27,10 +27,11 @@ def _states(seed=0):
     return 0.6 * rng.normal(size=(4, B)), rng.normal(size=(3, B))
 
 
-@pytest.mark.parametrize("damping", ["hessian", "reference"])
-def test_batched_functions_match_the_one_state_ones(tmp_path, damping):
+@pytest.mark.parametrize("damping, chunk", [("hessian", B), ("reference", B), ("hessian", 3)])
+def test_batched_functions_match_the_one_state_ones(tmp_path, damping, chunk):
+    """chunk 3: columns 0-2, 3-5 and 6 through two chunk functions."""
     _, config, arrays = _model(tmp_path, damping)
-    batched, one = batched_functions(config, arrays, B), rom_functions(rom_from_arrays(config, arrays))
+    batched, one = batched_functions(config, arrays, B, chunk), rom_functions(rom_from_arrays(config, arrays))
     ode = one["ode"]
     X, U = _states()
     xdot = np.array(batched["ode_batch"](X, U))
