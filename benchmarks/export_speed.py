@@ -132,11 +132,10 @@ def batched_speed(run_dir: Path, library: Path, batch: int) -> dict:
     evaluating the same B states as one batch (both one thread), and the FLOP rate."""
     import torch
 
-    from export.reference import torch_model
-    from llnn_sym.rom import read_model_config, read_weights
-
     from export.codegen import load_library
+    from export.reference import torch_model
     from llnn_sym.batched import batched_functions
+    from llnn_sym.rom import read_model_config, read_weights
 
     config, arrays = read_model_config(run_dir), read_weights(run_dir)
     rng = np.random.default_rng(2)
@@ -160,7 +159,7 @@ def batched_speed(run_dir: Path, library: Path, batch: int) -> dict:
         "c_batched_ode_us_per_state": round(c_s / batch * 1e6, 2),
         "torch_batched_ode_us_per_state": round(torch_s / batch * 1e6, 2),
         "batched_ode_flops_per_state": round(flops["total"] / batch),
-        "batched_speedup_vs_torch": round(torch_s / c_s, 1),
+        "batched_speedup_vs_torch": round(torch_s / c_s, 2),
         "batched_gflops": round(flops["total"] / c_s / 1e9, 2),
     }
 
@@ -247,7 +246,7 @@ def main(argv=None) -> dict:
         "ode_call_speedup_vs_torch": round(torch_s / ext_s, 1),
         "ode_call_speedup_vs_torch_autograd": round(torch_times["autograd reference"] / ext_s, 1),
         **batched,
-        "batched_speedup_vs_mapped": round(map_s * 1e6 / batched["c_batched_ode_us_per_state"], 1),
+        "batched_speedup_vs_mapped": round(map_s * 1e6 / batched["c_batched_ode_us_per_state"], 2),
         "max_relative_difference_torch": max(result.torch_difference.values()),
         "max_relative_difference_library": max(result.library_difference.values()),
         "compile_command": result.c.command,
