@@ -224,7 +224,8 @@ def generate_c(
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
     library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
     ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
-    ``NAME_batch.c`` of the same library.
+    ``NAME_batch.c`` of the same library, compiled at -O2 where the flags say -O3 (as fast, in
+    half the compile time).
 
     Raises
     ------
@@ -254,7 +255,8 @@ def generate_c(
         )
     library = c_dir / f"lib{name}.so"
     batch_unit = [parts["batch_source"]] if batched else []
-    command = compile_library(compiler, [source, *parts["derivative_sources"], *batch_unit], library)
+    command = compile_library(compiler, [source, *parts["derivative_sources"], *batch_unit], library,
+                              moderate=batch_unit)
     return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
 
 
@@ -265,8 +267,11 @@ def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:
     return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [default, PORTABLE_CFLAGS]
 
 
-def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
+def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=(), moderate=()) -> str:
     """Compile C ``sources`` (in ``library``'s folder) to the shared ``library``; the commands run.
+
+    Sources in ``moderate`` get -O2 where the flags say -O3 (large units whose speed does not
+    gain from -O3, at half the compile time: the batched functions').
 
     Each source is compiled to an object file by its own compiler process, as many at
     a time as there are cores, then linked; the objects are removed. The flag sets
@@ -280,7 +285,8 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
     folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
     objects = [folder / f"{Path(s).stem}.o" for s in sources]
     for flags in flag_sets or compile_flags():
-        commands = [[compiler, *shlex.split(flags), "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
+        level = {s: ["-O2" if f == "-O3" and s in moderate else f for f in shlex.split(flags)] for s in sources}
+        commands = [[compiler, *level[s], "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
                     for s, o in zip(sources, objects)]
         with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
             runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),
