@@ -17,6 +17,7 @@ from export.folder import export_rom  # noqa: E402
 from export.verify import VerificationError  # noqa: E402
 from llnn_sym import ModelFolderError, load_rom, rom_from_run, rom_functions, simulate  # noqa: E402
 from llnn_sym.architecture import ModelConfig  # noqa: E402
+from llnn_sym.batched import BATCH_CONTRACT  # noqa: E402
 from llnn_sym.cli import main as llnn  # noqa: E402
 from llnn_sym.rom import CONTRACT  # noqa: E402
 from llnn_sym.rom_folder import sealed  # noqa: E402
@@ -106,7 +107,7 @@ def test_reference_damping_is_carried_by_rom_json(exported, tmp_path):
 def test_compiled_library_was_checked(exported):
     _, result = exported["structured"]
     assert result.c.library.is_file() and result.c.header.is_file()
-    assert set(result.library_difference) == set(CONTRACT)
+    assert set(result.library_difference) == set(CONTRACT) | set(BATCH_CONTRACT)  # derivatives=False
     assert max(result.library_difference.values()) < 1e-12
     ode = ca.external("ode", str(result.c.library))
     x, u = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.5, -0.5])
