@@ -205,7 +205,8 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
     CasADi functions within ``rtol`` (relative to the largest reference entry) on
     ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts), and so
     do its batched functions (rom.json's ``batch``) against the rebuilt one-state ``ode``.
-    The returned dict holds the batched functions too (``ode_batch``, ...), if the folder has them.
+    The returned dict holds the batched functions too (``ode_batch``, ...), if the folder has them
+    and the library carries them (one rebuilt without ``c/rom_batch.c`` does not).
     Functions whose derivatives the library carries can be differentiated
     (``jacobian``, ``hessian``, IPOPT) to the order it was built with.
     Loading a library runs its code: load only libraries you built or trust.
@@ -223,19 +224,23 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
         raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom*.c "
                                "(see the README) or export with a C compiler")
     path = (rom_dir / relative).resolve()
-    batch = batch_size(meta)
     try:
-        compiled = {name: ca.external(name, str(path)) for name in [*CONTRACT, *(BATCH_CONTRACT if batch else ())]}
+        compiled = {name: ca.external(name, str(path)) for name in CONTRACT}
     except RuntimeError as exc:
         raise ModelFolderError(f"{path} is not a loadable library of the ROM's functions: "
                                f"{str(exc).strip().splitlines()[-1]}") from None
+    if batch_size(meta):  # in a library rebuilt without c/rom_batch.c they are absent, and left out
+        try:
+            compiled.update({name: ca.external(name, str(path)) for name in BATCH_CONTRACT})
+        except RuntimeError:
+            pass
     if file_sha256(path) == meta["files"].get(relative):
         return compiled
     reference = rom_functions(system)
     arguments = sample_arguments(system, samples)
     differences = {name: _relative(compiled[name], reference[name], args) for name, args in arguments.items()}
     differences.update(derivative_differences(compiled, reference, arguments))
-    if batch:
+    if "ode_batch" in compiled:
         differences.update(batch_differences({k: compiled[k] for k in BATCH_CONTRACT}, reference["ode"],
                                              *arguments["ode"]))
     for name, worst in differences.items():

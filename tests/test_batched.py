@@ -5,7 +5,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from export.codegen import find_compiler
+from export.codegen import compile_library, find_compiler
 from llnn_sym.architecture import ModelConfig
 from llnn_sym.batched import batch_unsupported, batched_functions, cholesky_solve
 from llnn_sym.errors import UserError
@@ -110,6 +110,11 @@ def test_export_writes_and_checks_the_batched_library(tmp_path):
     ode = rom_functions(rom_from_arrays(config, arrays))["ode"]
     np.testing.assert_allclose(np.array(compiled["ode_batch"](X, U)), np.array(ode.map(B)(X, U)),
                                rtol=0, atol=1e-12 * float(np.abs(np.array(ode.map(B)(X, U))).max()))
+    c = tmp_path / "rom" / "c"  # a library rebuilt by the user is compared, batched functions included
+    compile_library(find_compiler(), [c / "rom.c", c / "rom_batch.c"], c / "librom.so", ["-O0"])
+    assert "ode_batch" in load_compiled(tmp_path / "rom")
+    compile_library(find_compiler(), [c / "rom.c"], c / "librom.so", ["-O0"])  # without them: left out
+    assert "ode_batch" not in load_compiled(tmp_path / "rom")
     (tmp_path / "rom" / "ode_batch.casadi").write_text("changed")
     with pytest.raises(UserError, match="ode_batch.casadi is corrupted"):
         load_compiled(tmp_path / "rom")
