@@ -16,7 +16,9 @@ the damping laws), evaluated on :class:`_Columns`: the same interface with energ
 over the columns (the states are independent, so the gradient of the sum is the gradient
 of each state's energy) and the mass matrix as m x m entries, each a (1, B) row. The
 m x m mass solves are a Cholesky factorization and two triangular substitutions written
-out entry by entry, each operation vectorized over the B columns.
+out entry by entry, each operation vectorized over the B columns. The columns are evaluated
+:data:`CHUNK` at a time (one chunk function called per chunk), so the (width, chunk)
+intermediates stay in cache.
 
 Supported: the structured kinetic energy, ``hessian`` and ``reference`` damping, the
 linear manifold and no polynomial potential (``model.potential_degree = 0``);
