@@ -1,5 +1,6 @@
 """Batched ROM functions (llnn_sym.batched): B states per call, against the one-state functions."""
 import json
+import shutil
 
 import casadi as ca
 import numpy as np
@@ -110,11 +111,12 @@ def test_export_writes_and_checks_the_batched_library(tmp_path):
     ode = rom_functions(rom_from_arrays(config, arrays))["ode"]
     np.testing.assert_allclose(np.array(compiled["ode_batch"](X, U)), np.array(ode.map(B)(X, U)),
                                rtol=0, atol=1e-12 * float(np.abs(np.array(ode.map(B)(X, U))).max()))
-    c = tmp_path / "rom" / "c"  # a library rebuilt by the user is compared, batched functions included
-    compile_library(find_compiler(), [c / "rom.c", c / "rom_batch.c"], c / "librom.so", ["-O0"])
-    assert "ode_batch" in load_compiled(tmp_path / "rom")
-    compile_library(find_compiler(), [c / "rom.c"], c / "librom.so", ["-O0"])  # without them: left out
-    assert "ode_batch" not in load_compiled(tmp_path / "rom")
+    for name, units in (("rebuilt", ["rom.c", "rom_batch.c"]), ("no-batch", ["rom.c"])):
+        # a library rebuilt by the user (in a copy: a loaded library is not rewritten) is compared,
+        # its batched functions included, or left out if it lacks them
+        rom = shutil.copytree(tmp_path / "rom", tmp_path / name)
+        compile_library(find_compiler(), [rom / "c" / u for u in units], rom / "c" / "librom.so", ["-O0"])
+        assert ("ode_batch" in load_compiled(rom)) == (name == "rebuilt")
     (tmp_path / "rom" / "ode_batch.casadi").write_text("changed")
     with pytest.raises(UserError, match="ode_batch.casadi is corrupted"):
         load_compiled(tmp_path / "rom")
