@@ -83,11 +83,55 @@ _KERNEL_BODY = """  casadi_int i, j, k;
       z[i] += s;
     }
   } else {
-    for (i=0; i<ncol_y; ++i) {
+    /* matrix times matrix (a network layer on a batch of states): blocks of 16 rows x 4 columns
+       of z accumulate in eight vector registers (GCC/clang vector extensions), x's 16-row panel
+       stays in L1 */
+    casadi_int j0 = 0;
+#if defined(__GNUC__)
+    typedef double v8 __attribute__((vector_size(64), aligned(8)));
+    for (; j0+16<=nrow_x; j0+=16) {
+      for (i=0; i<ncol_y; i+=4) {
+        casadi_int c, nc = ncol_y-i < 4 ? ncol_y-i : 4;
+        const casadi_real *y0 = y + i*ncol_x, *xk = x + j0;
+        const casadi_real *y1 = nc > 1 ? y0 + ncol_x : y0, *y2 = nc > 2 ? y0 + 2*ncol_x : y0;
+        const casadi_real *y3 = nc > 3 ? y0 + 3*ncol_x : y0;
+        v8 a0 = {0}, b0 = {0}, a1 = {0}, b1 = {0}, a2 = {0}, b2 = {0}, a3 = {0}, b3 = {0};
+        for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          v8 lo = *(const v8*)xk, hi = *(const v8*)(xk + 8);
+          a0 += lo * y0[k]; b0 += hi * y0[k];
+          a1 += lo * y1[k]; b1 += hi * y1[k];
+          a2 += lo * y2[k]; b2 += hi * y2[k];
+          a3 += lo * y3[k]; b3 += hi * y3[k];
+        }
+        for (c=0; c<nc; ++c) {
+          v8 *zc = (v8*)(z + j0 + (i+c)*nrow_x);
+          zc[0] += c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3;
+          zc[1] += c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3;
+        }
+      }
+    }
+#endif
+    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && ncol_y > nrow_x) {
+      /* few rows (an output layer on a batch): dot products of x's rows, transposed once, with y's columns */
+      casadi_real xt[4096];
+      for (k=0; k<ncol_x; ++k) for (j=0; j<nrow_x; ++j) xt[j*ncol_x + k] = x[j + k*nrow_x];
+      for (i=0; i<ncol_y; ++i) {
+        const casadi_real *yi = y + i*ncol_x;
+        for (j=0; j<nrow_x; ++j) {
+          const casadi_real *xj = xt + j*ncol_x;
+          s = 0;
+          _Pragma("omp simd reduction(+:s)")
+          for (k=0; k<ncol_x; ++k) s += xj[k] * yi[k];
+          z[j + i*nrow_x] += s;
+        }
+      }
+      return;
+    }
+    for (i=0; i<ncol_y; ++i) {  /* the rows left over */
       casadi_real *zi = z + i*nrow_x;
       for (k=0; k<ncol_x; ++k) {
         const casadi_real *xk = x + k*nrow_x, a = y[k + i*ncol_x];
-        for (j=0; j<nrow_x; ++j) zi[j] += xk[j] * a;
+        for (j=j0; j<nrow_x; ++j) zi[j] += xk[j] * a;
       }
     }
   }
@@ -126,6 +170,8 @@ class CBuild:
         What happened, one line.
     derivative_sources, derivative_headers : tuple of Path
         The units of the derivative functions, one per differentiated function.
+    batch_source, batch_header : Path or None
+        The unit ``NAME_batch.c`` of the batched functions (``llnn_sym.batched``), if any.
     derivatives : dict of str to int
         The highest derivative order in the library, per function.
     """
@@ -139,6 +185,8 @@ class CBuild:
     derivative_sources: tuple[Path, ...] = ()
     derivative_headers: tuple[Path, ...] = ()
     derivatives: dict = dataclasses.field(default_factory=dict)
+    batch_source: Path | None = None
+    batch_header: Path | None = None
 
 
 def find_compiler() -> str | None:
@@ -168,13 +216,16 @@ def generate_c(
     compile: bool = True,
     tune: bool = True,
     derivatives: Mapping[str, int] | None = None,
+    batched: Mapping[str, ca.Function] | None = None,
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
 
     With ``tune``, the dense product kernel is replaced (see the module docstring).
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
     library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
-    ``NAME_F_derivatives.c``.
+    ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
+    ``NAME_batch.c`` of the same library, compiled at -O2 where the flags say -O3 (as fast, in
+    half the compile time).
 
     Raises
     ------
@@ -192,6 +243,8 @@ def generate_c(
              for f, order in derivatives.items()]
     parts = dict(derivative_sources=tuple(s for s, _ in units), derivative_headers=tuple(h for _, h in units),
                  derivatives=derivatives)
+    if batched:
+        parts["batch_source"], parts["batch_header"] = _write_unit(batched.values(), c_dir, f"{name}_batch", tune)
     if not compile:
         return CBuild(source, header, None, None, "", "C sources written; compilation skipped", **parts)
     compiler = find_compiler()
@@ -201,7 +254,9 @@ def generate_c(
             "no C compiler found (set CC, or install gcc); C sources written, library not compiled", **parts,
         )
     library = c_dir / f"lib{name}.so"
-    command = compile_library(compiler, [source, *parts["derivative_sources"]], library)
+    batch_unit = [parts["batch_source"]] if batched else []
+    command = compile_library(compiler, [source, *parts["derivative_sources"], *batch_unit], library,
+                              moderate=batch_unit)
     return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
 
 
@@ -212,8 +267,11 @@ def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:
     return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [default, PORTABLE_CFLAGS]
 
 
-def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
+def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=(), moderate=()) -> str:
     """Compile C ``sources`` (in ``library``'s folder) to the shared ``library``; the commands run.
+
+    Sources in ``moderate`` get -O2 where the flags say -O3 (large units whose speed does not
+    gain from -O3, at half the compile time: the batched functions').
 
     Each source is compiled to an object file by its own compiler process, as many at
     a time as there are cores, then linked; the objects are removed. The flag sets
@@ -227,7 +285,8 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
     folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
     objects = [folder / f"{Path(s).stem}.o" for s in sources]
     for flags in flag_sets or compile_flags():
-        commands = [[compiler, *shlex.split(flags), "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
+        level = {s: ["-O2" if f == "-O3" and s in moderate else f for f in shlex.split(flags)] for s in sources}
+        commands = [[compiler, *level[s], "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
                     for s, o in zip(sources, objects)]
         with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
             runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),
