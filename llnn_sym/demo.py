@@ -187,7 +187,7 @@ def run_demo(
 
         # without the derivative units: nothing in the demo differentiates the library, and
         # they are most of the compile time (see the README's "Differentiable C library")
-        exported = export_rom(run_dir, out / "rom", derivatives=False)
+        exported = export_rom(run_dir, out / "rom", derivatives=False, batch=None)  # what the demo uses
         torch_diff = max(exported.torch_difference.values())
         lib_diff = max(exported.library_difference.values()) if exported.library_difference else None
         c_text = (f"C library vs CasADi {lib_diff:.1e}" if lib_diff is not None
