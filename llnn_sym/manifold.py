@@ -28,6 +28,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .pod import weighted_pod
+
 Expr = Any
 
 
@@ -131,13 +133,8 @@ class QuadraticManifold:
     def fit(cls, snapshots: np.ndarray, m: int, mass=None, ridge: float = 1e-8) -> "QuadraticManifold":
         """POD of the snapshots (..., n) to m modes (mass-orthonormal with ``mass``, (n, n):
         Phi^T M Phi = I and E = Phi^T M), uncentered, then Theta by least squares."""
-        from .pod import pod_basis
-
         X = np.asarray(snapshots, float).reshape(-1, np.shape(snapshots)[-1])
-        R = np.eye(X.shape[1]) if mass is None else np.linalg.cholesky(np.asarray(mass, float))
-        basis = pod_basis(X @ R, m)  # R R^T = M: Euclidean POD of R^T q
-        Phi = basis.modes if mass is None else np.linalg.solve(R.T, basis.modes)
-        E = (R @ basis.modes).T
+        _, Phi, E = weighted_pod(X, m, mass)
         Z = X @ E.T
         theta = fit_quadratic_correction(X - Z @ Phi.T, Z, ridge)
         return cls(Phi, E, theta, np.zeros(X.shape[1]))

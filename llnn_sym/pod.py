@@ -64,3 +64,28 @@ def pod_basis(snapshots: np.ndarray, r: int, center: bool = False) -> PODBasis:
     pivot = np.abs(modes).argmax(axis=0)
     modes *= np.sign(modes[pivot, np.arange(r)])
     return PODBasis(modes, s, shift)
+
+
+def weighted_pod(snapshots: np.ndarray, r: int, weight=None) -> tuple[PODBasis, np.ndarray, np.ndarray]:
+    """Leading ``r`` POD modes in the inner product of ``weight`` W (n, n), e.g. a mass matrix.
+
+    With W = R R^T (Cholesky), it is the Euclidean POD of R^T x; the modes Phi are
+    W-orthonormal (Phi^T W Phi = I) and the encoder E = Phi^T W, so E Phi = I. Without
+    ``weight``, W = I: Phi = E^T = the Euclidean POD (uncentered).
+
+    Returns
+    -------
+    basis : PODBasis
+        The Euclidean POD of R^T x (its singular values are those of the weighted snapshots).
+    modes : (n, r) ndarray
+        Phi.
+    encoder : (r, n) ndarray
+        E.
+    """
+    X = np.asarray(snapshots, dtype=float).reshape(-1, np.shape(snapshots)[-1])
+    if weight is None:
+        basis = pod_basis(X, r)
+        return basis, basis.modes, basis.modes.T
+    R = np.linalg.cholesky(np.asarray(weight, float))
+    basis = pod_basis(X @ R, r)
+    return basis, np.linalg.solve(R.T, basis.modes), (R @ basis.modes).T

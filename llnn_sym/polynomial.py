@@ -25,6 +25,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .manifold import feature_jacobian_np
+
 Expr = Any
 
 
@@ -107,8 +109,6 @@ def _symmetric_matrix(values: np.ndarray, m: int) -> np.ndarray:
 def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
     """Features of a symmetric P's upper triangle in G^T P G zdot, G = d[z; k(z)]/dz,
     (N, m) each -> (N, m, (m+p)(m+p+1)/2)."""
-    from .manifold import feature_jacobian_np
-
     N, m = z.shape
     G = np.concatenate([np.broadcast_to(np.eye(m), (N, m, m)), feature_jacobian_np(z)], axis=1)
     y = np.einsum("nai,ni->na", G, zdot)  # G zdot, (N, m+p)

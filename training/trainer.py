@@ -163,16 +163,15 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
     -------
     dict with ``captured`` (energy fraction of the m modes) and ``energy_scale``.
     """
-    from llnn_sym.pod import pod_basis
+    from llnn_sym.pod import weighted_pod
 
     shift, scale = model.q_shift.double().numpy(), model.q_scale.double().numpy()
     x = (q - shift) / scale
-    R = np.eye(x.shape[1]) if mass is None else np.linalg.cholesky(scale[:, None] * np.asarray(mass) * scale)
-    basis = pod_basis(x @ R, model.cfg.m)  # R R^T = W: Euclidean POD of R^T x
-    modes = basis.modes if mass is None else np.linalg.solve(R.T, basis.modes)  # Phi^T W Phi = I
+    weight = None if mass is None else scale[:, None] * np.asarray(mass) * scale
+    basis, modes, encoder = weighted_pod(x, model.cfg.m, weight)  # Phi^T W Phi = I, E = Phi^T W
     rms = float(np.sqrt(np.mean(basis.singular_values[: basis.r] ** 2) / q.shape[0]))
     decoder = modes * rms  # (n, m): J_dec / q_scale
-    encoder = (R @ basis.modes).T / rms  # (m, n): Phi^T W / s
+    encoder = encoder / rms  # (m, n): Phi^T W / s
     energy_scale = float(np.sqrt(np.mean(((f * scale) @ decoder) ** 2))) or 1.0
     (enc,), (dec,) = linear_layers(model.encoder), linear_layers(model.decoder)
     with torch.no_grad():
