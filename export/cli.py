@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=64, help="verification samples (default 64)")
     parser.add_argument("--batch", type=int, default=DEFAULT_BATCH, metavar="B",
                         help=f"batch size of the batched functions ode_batch, ode_jacobian_batch, rk4_step_batch "
-                             "(B states per call as matrix columns; default {DEFAULT_BATCH}; 0: none)")
+                             f"(B states per call as matrix columns; default {DEFAULT_BATCH}; 0: none)")
 
 
 def main(args: argparse.Namespace) -> int:

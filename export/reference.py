@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from torch.func import grad, hessian, jacfwd, vmap
+from torch.func import grad, hessian, jacfwd, jvp, vmap
 
 from training.model import LLNN
 
@@ -70,8 +70,9 @@ class TorchReference:
 
     def _force_q(self, q, qd, qdd):
         J = jacfwd(self.model.encode)(q)
-        dJ_qd = jacfwd(lambda p: jacfwd(self.model.encode)(p) @ qd)(q)
-        z, zd, zdd = self.model.encode(q), J @ qd, J @ qdd + dJ_qd @ qd
+        # (dJ/dt) qdot as a second directional derivative: n-sized work, not n^2 tangents
+        dJ_qd_qd = jvp(lambda p: jvp(self.model.encode, (p,), (qd,))[1], (q,), (qd,))[1]
+        z, zd, zdd = self.model.encode(q), J @ qd, J @ qdd + dJ_qd_qd
         return J.T @ self._latent_force(z, zd, zdd)
 
     def _ode(self, x, u):
@@ -87,7 +88,8 @@ class TorchReference:
         return torch.cat([v - zd, self._latent_force(z, zd, a) - Jd.T @ u])
 
     def _lift(self, q, qd):
-        return torch.cat([self.model.encode(q), jacfwd(self.model.encode)(q) @ qd])
+        z, zd = jvp(self.model.encode, (q,), (qd,))
+        return torch.cat([z, zd])
 
     def _output(self, x):
         z, zd = x[: self.m], x[self.m :]
