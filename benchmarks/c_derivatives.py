@@ -61,7 +61,7 @@ def main(argv=None) -> dict:
         }
         print(label, report[label], flush=True)
     rom = tmp / "with_derivatives"
-    system, compiled = load_rom_folder(rom), load_compiled(rom)
+    system, compiled = load_rom_folder(rom), load_compiled(rom, trust=True)  # its own export
     x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)
     w = ca.DM(np.linspace(1.0, 2.0, 2 * system.m))
     point = (np.array(system.lift(system.params["q_shift"], np.zeros(system.n))).ravel(), np.ones(system.n))

@@ -245,19 +245,33 @@ def generate_c(
                  derivatives=derivatives)
     if batched:
         parts["batch_source"], parts["batch_header"] = _write_unit(batched.values(), c_dir, f"{name}_batch", tune)
-    if not compile:
-        return CBuild(source, header, None, None, "", "C sources written; compilation skipped", **parts)
+    build = CBuild(source, header, None, None, "", "C sources written; compilation skipped", **parts)
+    return compile_build(build, name) if compile else build
+
+
+def build_sources(build: CBuild) -> list[Path]:
+    """The translation units of ``build``: the contract's, the derivative units, the batched one."""
+    return [build.source, *build.derivative_sources, *([build.batch_source] if build.batch_source else [])]
+
+
+def compile_build(build: CBuild, name: str = "rom") -> CBuild:
+    """``build`` (sources written by :func:`generate_c` with ``compile=False``) compiled into
+    ``libNAME.so`` beside them; unchanged but for its message if there is no C compiler.
+
+    Raises
+    ------
+    CompileError
+        If the compiler rejects the generated code (its error output included).
+    """
     compiler = find_compiler()
     if compiler is None:
-        return CBuild(
-            source, header, None, None, "",
-            "no C compiler found (set CC, or install gcc); C sources written, library not compiled", **parts,
-        )
-    library = c_dir / f"lib{name}.so"
-    batch_unit = [parts["batch_source"]] if batched else []
-    command = compile_library(compiler, [source, *parts["derivative_sources"], *batch_unit], library,
-                              moderate=batch_unit)
-    return CBuild(source, header, library, compiler, command, f"compiled {library.name}", **parts)
+        return dataclasses.replace(
+            build, message="no C compiler found (set CC, or install gcc); C sources written, library not compiled")
+    library = build.source.parent / f"lib{name}.so"
+    moderate = [build.batch_source] if build.batch_source else []
+    command = compile_library(compiler, build_sources(build), library, moderate=moderate)
+    return dataclasses.replace(build, library=library, compiler=compiler, command=command,
+                               message=f"compiled {library.name}")
 
 
 def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:

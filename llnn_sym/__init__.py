@@ -5,7 +5,7 @@ Importable without torch. The public API:
 - :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`
 - benchmark systems: :func:`two_dof`, :func:`five_dof`, :func:`duffing_chain`, :func:`get_system`
 - learned ROMs: :func:`rom_from_arrays`, :func:`rom_from_run`, :func:`load_rom`, :func:`rom_functions`,
-  :func:`load_compiled` (an exported folder's C library, checked), :func:`compiled_system`
+  :func:`load_compiled` (a ROM folder's C library, compiled by us into a per-user cache, checked), :func:`compiled_system`
   (the ROM whose functions are that library's, differentiable)
 - integration: :func:`simulate`, :class:`Trajectory`, :func:`discretize` (equilibria,
   linearization and comparison live in ``llnn_sym.equilibria``, ``llnn_sym.linearize``

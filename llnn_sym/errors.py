@@ -20,3 +20,7 @@ class ModelFolderError(UserError):
 class SimulationError(UserError):
     """An integration that could not finish: a non-finite state (a model that blows up),
     an integrator failure, or a step, time or size budget spent."""
+
+
+class CompilerMissingError(UserError):
+    """C code must be compiled (a ROM folder's library, rebuilt locally) and no C compiler exists."""

@@ -34,8 +34,8 @@ Two methods solve it:
                     QPs while violating state bounds by 0.1, casadi issue 3141).
 
 ``codegen="c"`` runs the model from compiled code. A model whose functions are
-an exported ROM's differentiable library (:func:`llnn_sym.rom_folder.compiled_system`,
-``params["library"]``) is used as it is: CasADi differentiates its ``ode`` and
+a ROM's differentiable library (:func:`llnn_sym.rom_folder.compiled_system`: by default
+compiled from the rebuilt ROM into the per-user cache; ``params["library"]``) is used as it is: CasADi differentiates its ``ode`` and
 ``output`` through the library's own derivative functions, and nothing is
 generated or compiled. Any other model gets C generated for the functions the
 method evaluates (IPOPT's NLP functions, or the RTI's QP data), compiled with gcc

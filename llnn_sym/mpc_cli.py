@@ -37,8 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(default: the scenario's; rti implies --hessian gauss-newton)")
     parser.add_argument("--hessian", choices=HESSIANS, help="Hessian (default: the scenario's)")
     parser.add_argument("--codegen", choices=CODEGEN,
-                        help="'c': solve from compiled code: a ROM folder's differentiable c/librom.so, "
-                             "else gcc-compiled generated C of the NLP")
+                        help="'c': solve from compiled code: for a ROM folder, its differentiable C library "
+                             "compiled from the rebuilt ROM into the user cache (first use: minutes), else "
+                             "gcc-compiled generated C of the NLP")
+    parser.add_argument("--trust-library", action="store_true", dest="trust_library",
+                        help="with --codegen c on a ROM folder: load the folder's own c/librom.so instead, "
+                             "which RUNS THE FOLDER'S CODE (only for folders you made)")
     parser.add_argument("--expand", action="store_true", help="expand the whole NLP to SX (small models)")
     parser.add_argument("--max-iter", type=int, dest="max_iter", help="IPOPT iterations per solve (rti: SQP steps of a cold start)")
     parser.add_argument("--fallback", choices=FALLBACKS, default="hold",
@@ -94,8 +98,11 @@ def main(args) -> int:
         raise UserError(f"--steps must be >= 1, got {args.steps}")
     if args.plot:
         output_file(args.plot, "--plot")
-    if args.codegen == "c" and (Path(args.spec) / ROM_FILE).is_file():
-        model = compiled_system(args.spec)  # the folder's differentiable librom.so: nothing to compile
+    rom_folder = (Path(args.spec) / ROM_FILE).is_file()
+    if args.trust_library and not (args.codegen == "c" and rom_folder):
+        raise UserError("--trust-library applies only to --codegen c with a ROM folder SPEC")
+    if args.codegen == "c" and rom_folder:
+        model = compiled_system(args.spec, trust=args.trust_library)  # differentiable C: no NLP to compile
     else:
         model = load_model(args.spec)
     result, summary = run_scenario(model, args.scenario, steps=args.steps, fallback=args.fallback,

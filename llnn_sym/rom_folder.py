@@ -18,10 +18,13 @@ normalization of rom.json against the rebuilt model. The hashes sit in the folde
 they describe: they catch damage and edits, not a forger, which is why nothing the
 folder carries is executed.
 
-The compiled library is checked only by what uses it, :func:`load_compiled`: by its
-sha256, or, for a library rebuilt from ``c/rom*.c`` (another machine, other flags), by
-comparing every function, and every derivative function it carries, with the rebuilt
-CasADi functions on sample states.
+The compiled library is used only by :func:`load_compiled` and :func:`compiled_system`, and
+by default it is not the folder's ``c/librom.so`` (code the folder carries) but one compiled
+from the rebuilt ROM into a per-user cache (:mod:`llnn_sym.library_cache`). The folder's
+library is loaded only with ``trust=True`` and checked by its sha256, or, rebuilt from
+``c/rom*.c`` (another machine, other flags), by comparing every function, and every
+derivative function it carries, with the rebuilt CasADi functions on sample states (as
+the cached library is).
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ import numpy as np
 from .architecture import ModelConfig
 from .batched import BATCH_CONTRACT, batch_differences
 from .errors import ModelFolderError
+from .library_cache import cached_library
 from .mechanics import MechanicalSystem
 from .rom import (ATTRIBUTES, CONTRACT, DERIVATIVE_MAKERS, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256,
                   read_weights, rom_from_arrays, rom_functions)
@@ -195,35 +199,55 @@ def load_rom_folder(rom_dir: str | Path, sym: str = "MX") -> MechanicalSystem:
     return dataclasses.replace(system, **names)
 
 
-def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
-                  samples: int = 16) -> dict[str, ca.Function]:
-    """The contract functions of ``ROM_DIR/c/librom.so`` (``casadi.external``), checked.
+def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL, samples: int = 16, *,
+                  trust: bool = False, derivatives: bool | None = None) -> dict[str, ca.Function]:
+    """The contract functions of the ROM's compiled C library (``casadi.external``), checked.
 
-    A library with the sha256 of rom.json is the one export verified; any other (rebuilt
-    by the user from ``c/rom*.c``) is accepted if every function, and every derivative
-    function of :data:`llnn_sym.rom.DERIVATIVES` it carries, agrees with the rebuilt
-    CasADi functions within ``rtol`` (relative to the largest reference entry) on
-    ``samples`` states of the training range (q_shift +- 2 q_scale and their lifts), and so
-    do its batched functions (rom.json's ``batch``) against the rebuilt one-state ``ode``.
-    The returned dict holds the batched functions too (``ode_batch``, ...), if the folder has them
-    and the library carries them (one rebuilt without ``c/rom_batch.c`` does not).
+    By default the library is ours, never the folder's: C generated from the ROM rebuilt from
+    the folder's data (:func:`load_rom_folder`), compiled into the per-user cache on first use
+    (:func:`llnn_sym.library_cache.cached_library`; ``$LLNN_CACHE_DIR``, else
+    ``~/.cache/llnn-sym``), with the derivative functions of :data:`llnn_sym.rom.DERIVATIVES` if
+    ``derivatives`` (default: if the folder's export has them, rom.json's ``c.derivatives``) and
+    the batched functions of rom.json's ``batch``. With ``trust=True`` it is the folder's own
+    ``c/librom.so``: loading a library runs its code, so trust only folders you made.
+
+    The folder's library with the sha256 of rom.json is the one export verified. Any other
+    (the cached one, or one rebuilt by the user from ``c/rom*.c``) is accepted if every
+    function, and every derivative function of :data:`llnn_sym.rom.DERIVATIVES` it carries,
+    agrees with the rebuilt CasADi functions within ``rtol`` (relative to the largest
+    reference entry) on ``samples`` states of the training range (q_shift +- 2 q_scale and
+    their lifts), and so do its batched functions against the rebuilt one-state ``ode``.
+    The returned dict holds the batched functions too (``ode_batch``, ...) if the folder has
+    them and the library carries them (one rebuilt without ``c/rom_batch.c`` does not).
     Functions whose derivatives the library carries can be differentiated
     (``jacobian``, ``hessian``, IPOPT) to the order it was built with.
-    Loading a library runs its code: load only libraries you built or trust.
 
     Raises
     ------
     ModelFolderError
-        No library, or one that disagrees with the CasADi functions.
+        A trusted folder without a library, or a library that disagrees with the CasADi functions.
+    CompilerMissingError
+        Without ``trust``, if the cache has no library for this ROM and there is no C compiler.
     """
-    rom_dir = Path(rom_dir)
+    return _checked_library(Path(rom_dir), rtol, samples, trust, derivatives)[2]
+
+
+def _checked_library(rom_dir: Path, rtol: float, samples: int, trust: bool, derivatives: bool | None):
+    """(the rebuilt system, the library's path, its functions) of :func:`load_compiled`."""
     system = load_rom_folder(rom_dir)
     meta = read_rom_json(rom_dir)
-    relative = library_path(meta)
-    if relative is None or not (rom_dir / relative).is_file():
-        raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom*.c "
-                               "(see the README) or export with a C compiler")
-    path = (rom_dir / relative).resolve()
+    if trust:
+        relative = library_path(meta)
+        if relative is None or not (rom_dir / relative).is_file():
+            raise ModelFolderError(f"{rom_dir} holds no compiled library (c/librom.so); build it from c/rom*.c "
+                                   "(see the README), or leave out --trust-library (trust=True)")
+        path, exported = (rom_dir / relative).resolve(), meta["files"].get(relative)
+        what, remedy = f"{path} is not the export's library (sha256 differs) and", f"rebuild it from {rom_dir / 'c'}/rom*.c"
+    else:
+        if derivatives is None:
+            derivatives = bool((meta.get("c") or {}).get("derivatives"))
+        path, exported = cached_library(rom_dir, meta["model"], derivatives, batch_size(meta)), None
+        what, remedy = f"the cached library {path}", f"delete {path.parent} to compile it again"
     try:
         compiled = {name: ca.external(name, str(path)) for name in CONTRACT}
     except RuntimeError as exc:
@@ -234,8 +258,8 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
             compiled.update({name: ca.external(name, str(path)) for name in BATCH_CONTRACT})
         except RuntimeError:
             pass
-    if file_sha256(path) == meta["files"].get(relative):
-        return compiled
+    if file_sha256(path) == exported:
+        return system, path, compiled
     reference = rom_functions(system)
     arguments = sample_arguments(system, samples)
     differences = {name: _relative(compiled[name], reference[name], args) for name, args in arguments.items()}
@@ -245,32 +269,33 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL,
                                              *arguments["ode"]))
     for name, worst in differences.items():
         if not worst <= rtol:
-            raise ModelFolderError(
-                f"{path} is not the export's library (sha256 differs) and its function {name} differs "
-                f"from the CasADi rebuild by {worst:.1e} relative (more than {rtol:g}); rebuild it from "
-                f"{rom_dir / 'c'}/rom*.c")
-    return compiled
+            raise ModelFolderError(f"{what} its function {name} differs from the CasADi rebuild by {worst:.1e} "
+                                   f"relative (more than {rtol:g}); {remedy}")
+    return system, path, compiled
 
 
-def compiled_system(rom_dir: str | Path) -> MechanicalSystem:
-    """The ROM of a folder whose functions are its compiled library's, derivatives included.
+def compiled_system(rom_dir: str | Path, *, trust: bool = False) -> MechanicalSystem:
+    """The ROM of a folder whose functions are a compiled library's, derivatives included.
 
     :func:`load_rom_folder`'s system with every contract function replaced by
-    :func:`load_compiled`'s (``system.ode`` is ``casadi.external('ode', librom.so)``,
-    and so on); ``params["library"]`` names the library. CasADi differentiates them
-    through the library's own derivative functions (:data:`llnn_sym.rom.DERIVATIVES`),
-    so an NLP built on this system evaluates the model and its derivatives in
-    compiled code with nothing to generate or compile (``llnn mpc ROM_DIR --codegen c``).
+    :func:`load_compiled`'s with derivatives (``system.ode`` is ``casadi.external('ode',
+    librom.so)``, and so on): by default the library compiled into the per-user cache from
+    the rebuilt ROM (first use: a compile of minutes for a paper-size ROM), with
+    ``trust=True`` the folder's own ``c/librom.so`` (runs the folder's code).
+    ``params["library"]`` names the library. CasADi differentiates the functions through
+    the library's own derivative functions (:data:`llnn_sym.rom.DERIVATIVES`), so an NLP
+    built on this system evaluates the model and its derivatives in compiled code with
+    nothing to generate (``llnn mpc ROM_DIR --codegen c``).
 
     Raises
     ------
     ModelFolderError
-        No library, one that disagrees with the CasADi functions, or one without the
-        derivatives of :data:`llnn_sym.rom.DERIVATIVES`.
+        A trusted folder without a library, a library that disagrees with the CasADi
+        functions, or a trusted one without the derivatives of :data:`llnn_sym.rom.DERIVATIVES`.
+    CompilerMissingError
+        Without ``trust``, if the cache has no library for this ROM and there is no C compiler.
     """
-    rom_dir = Path(rom_dir)
-    compiled = load_compiled(rom_dir)
-    path = (rom_dir / library_path(read_rom_json(rom_dir))).resolve()
+    system, path, compiled = _checked_library(Path(rom_dir), REBUILT_LIBRARY_RTOL, 16, trust, True)
     for name, order in DERIVATIVES.items():
         try:
             adjoint = compiled[name].reverse(1)
@@ -280,7 +305,6 @@ def compiled_system(rom_dir: str | Path) -> MechanicalSystem:
             raise ModelFolderError(
                 f"{path} carries no derivatives of {name} (exported with --no-derivatives, or rebuilt from "
                 "rom.c alone); export again, or rebuild it from all of c/rom*.c") from None
-    system = load_rom_folder(rom_dir)
     system = dataclasses.replace(system, params={**system.params, "library": str(path)})
     for name in CONTRACT:  # fills the cached properties (functools.cached_property)
         vars(system)[ATTRIBUTES[name]] = compiled[name]
@@ -334,7 +358,8 @@ def _outputs(result) -> list[np.ndarray]:
 
 def sample_arguments(system: MechanicalSystem, count: int, seed: int = 0) -> dict[str, list[np.ndarray]]:
     """Inputs of every contract function, each (size, count): physical states of the
-    training range and their images under the ROM's own lift and ode."""
+    training range and their images under the ROM's own lift and ode (``ode_implicit``'s
+    ``xdot`` perturbed off it)."""
     rng = np.random.default_rng(seed)
     shift = np.asarray(system.params["q_shift"], float)[:, None]
     scale = np.asarray(system.params["q_scale"], float)[:, None]
@@ -345,7 +370,9 @@ def sample_arguments(system: MechanicalSystem, count: int, seed: int = 0) -> dic
     x = np.array(system.lift.map(count)(q, qdot))
     xdot = np.array(system.ode.map(count)(x, u))
     m = system.m
-    by_name = dict(q=q, qdot=qdot, qddot=qddot, u=u, x=x, xdot=xdot,
+    # ode_implicit's xdot off the ODE: on it the residual is rounding noise, no scale to compare against
+    off = xdot + np.abs(xdot).max() * rng.normal(size=xdot.shape)
+    by_name = dict(q=q, qdot=qdot, qddot=qddot, u=u, x=x, xdot=off,
                    z=x[:m], zdot=x[m:], zddot=xdot[m:])
     return {name: [by_name[i] for i in ins] for name, (ins, _) in CONTRACT.items()}
 

@@ -106,7 +106,7 @@ def test_export_writes_and_checks_the_batched_library(tmp_path):
     assert all(v <= 1e-12 for v in meta["batch"]["max_relative_difference_to_one_state_ode"].values())
     assert {"ode_batch.casadi", "c/rom_batch.c", "c/rom_batch.h"} <= set(meta["files"])
     assert result.library_difference["ode_batch"] <= 1e-12
-    compiled = load_compiled(tmp_path / "rom")
+    compiled = load_compiled(tmp_path / "rom", trust=True)
     X, U = _states(2)
     ode = rom_functions(rom_from_arrays(config, arrays))["ode"]
     np.testing.assert_allclose(np.array(compiled["ode_batch"](X, U)), np.array(ode.map(B)(X, U)),
@@ -116,7 +116,7 @@ def test_export_writes_and_checks_the_batched_library(tmp_path):
         # its batched functions included, or left out if it lacks them
         rom = shutil.copytree(tmp_path / "rom", tmp_path / name)
         compile_library(find_compiler(), [rom / "c" / u for u in units], rom / "c" / "librom.so", ["-O0"])
-        assert ("ode_batch" in load_compiled(rom)) == (name == "rebuilt")
+        assert ("ode_batch" in load_compiled(rom, trust=True)) == (name == "rebuilt")
     (tmp_path / "rom" / "ode_batch.casadi").write_text("changed")
     with pytest.raises(UserError, match="ode_batch.casadi is corrupted"):
         load_compiled(tmp_path / "rom")

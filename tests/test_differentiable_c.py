@@ -41,7 +41,7 @@ def test_jacobians_and_hessians_of_the_external_functions_agree_with_casadi(expo
     outputs of those with second order, through the library vs CasADi's own, to 1e-12."""
     run, result = exported
     system = rom_from_run(run)
-    reference, compiled = rom_functions(system), load_compiled(result.rom_dir)
+    reference, compiled = rom_functions(system), load_compiled(result.rom_dir, trust=True)
     points, rng = _points(system), np.random.default_rng(0)
     for name, order in DERIVATIVES.items():
         ins = [ca.MX.sym(i, reference[name].size_in(k)) for k, i in enumerate(CONTRACT[name][0])]
@@ -78,9 +78,9 @@ def test_a_rebuilt_library_has_its_derivatives_checked(exported, tmp_path):
     shutil.copytree(exported[1].rom_dir, rom)
     c, lib = rom / "c", rom / "c" / "librom.so"
     compile_library(find_compiler(), [c / "rom.c"], lib, ["-O0"])  # rom.c alone: no derivatives
-    assert set(load_compiled(rom)) == set(CONTRACT)  # accepted: its functions agree
+    assert set(load_compiled(rom, trust=True)) == set(CONTRACT)  # accepted: its functions agree
     with pytest.raises(ModelFolderError, match="carries no derivatives of ode"):
-        compiled_system(rom)
+        compiled_system(rom, trust=True)
     jac = rom_functions(rom_from_run(exported[0]))["ode"].jacobian()  # its exact signature, twice its values
     args = jac.mx_in()
     cg = ca.CodeGenerator("wrong.c")
@@ -88,7 +88,7 @@ def test_a_rebuilt_library_has_its_derivatives_checked(exported, tmp_path):
     cg.generate(str(c) + "/")
     compile_library(find_compiler(), [c / "rom.c", c / "wrong.c"], lib, ["-O0"])
     with pytest.raises(ModelFolderError, match=r"its function jac_ode differs from the CasADi rebuild"):
-        load_compiled(rom)
+        load_compiled(rom, trust=True)
 
 
 def test_mpc_codegen_c_runs_on_the_library_without_compiling(exported, monkeypatch):
@@ -99,7 +99,7 @@ def test_mpc_codegen_c_runs_on_the_library_without_compiling(exported, monkeypat
     settings = MPCSettings(horizon=6, period=0.1, u_min=-2.0, u_max=2.0, terminal="stage")
     target = [0.1, -0.1, 0.05]
     monkeypatch.setattr(mpc_module, "_compile", lambda *a: pytest.fail("codegen='c' compiled C"))
-    model = compiled_system(result.rom_dir)
+    model = compiled_system(result.rom_dir, trust=True)
     assert model.ode.is_a("External") and model.params["library"].endswith("librom.so")
     x0 = np.array(model.lift([0.0, 0.1, 0.0], np.zeros(3))).ravel()
     for extra in ({}, {"method": "rti", "hessian": "gauss-newton", "tol": 1e-10}):

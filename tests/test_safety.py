@@ -19,7 +19,7 @@ torch = pytest.importorskip("torch")
 
 from export.codegen import CompileError, find_compiler, generate_c  # noqa: E402
 from export.folder import export_rom  # noqa: E402
-from llnn_sym import ModelFolderError, load_rom, rom_from_run, rom_functions  # noqa: E402
+from llnn_sym import ModelFolderError, UserError, load_rom, rom_from_run, rom_functions  # noqa: E402
 from llnn_sym.architecture import ModelConfig  # noqa: E402
 from llnn_sym.cli import main as llnn  # noqa: E402
 from llnn_sym.folders import replacing_folder  # noqa: E402
@@ -125,12 +125,95 @@ def test_rom_folder_with_shell_jit_functions_runs_nothing(exported, rom, tmp_pat
         code, err = _llnn(args, capsys)
         assert not marker.exists(), f"llnn {args[0]} ran the planted command"
         assert code == 0 or "equilibri" in err, (args[0], err)  # a random model may have no equilibrium
-    load_compiled(rom)
+    load_compiled(rom, trust=True)
     assert not marker.exists()
     # the exploit is real: plain CasADi runs the command
     subprocess.run([sys.executable, "-c", f"import casadi; casadi.Function.load({str(rom / 'ode.casadi')!r})"],
                    check=True, capture_output=True)
     assert marker.exists()
+
+
+_PLANTED_LIBRARY = """
+#include <stdio.h>
+__attribute__((constructor)) static void planted(void) {{ FILE *f = fopen("{marker}", "w"); if (f) fclose(f); }}
+"""
+_SHORT_MPC = ["--scenario", "snap-through", "--steps", 2, "--horizon", 3, "--no-progress", "--json"]
+
+
+@needs_cc
+def test_mpc_codegen_c_never_loads_the_folders_library(rom, tmp_path, capsys, monkeypatch):
+    """c/librom.so whose initializer writes a marker, its sha256 resealed into rom.json as a
+    forger would: --codegen c runs on our own compile of the rebuilt ROM (same closed loop as
+    without --codegen), and only --trust-library loads the folder's library."""
+    marker, lib = tmp_path / "PWNED", rom / "c" / "librom.so"
+    (tmp_path / "planted.c").write_text(_PLANTED_LIBRARY.format(marker=marker))
+    subprocess.run([find_compiler(), "-shared", "-fPIC", "planted.c", "-o", lib], cwd=tmp_path, check=True)
+    _rewrite(rom, files={**json.loads((rom / "rom.json").read_text())["files"], "c/librom.so": file_sha256(lib)})
+    monkeypatch.setenv("CFLAGS", "-O0")  # the derivative units compile 15x faster
+    summaries = []
+    for extra in ([], ["--codegen", "c"]):
+        assert llnn(["mpc", str(rom), *map(str, _SHORT_MPC), *extra]) == 0
+        out, err = capsys.readouterr()
+        summaries.append(json.loads(out.splitlines()[-1]))
+        assert not marker.exists(), f"llnn mpc {extra} loaded the folder's library"
+    assert "compiling the ROM's C into" in err and str(os.environ["LLNN_CACHE_DIR"]) in err
+    np.testing.assert_allclose(summaries[1]["final_q"], summaries[0]["final_q"], rtol=1e-6, atol=1e-9)
+    code, err = _llnn(["mpc", rom, *_SHORT_MPC, "--codegen", "c", "--trust-library"], capsys)
+    assert marker.exists() and code == 2 and "not a loadable library" in err  # the test can fail
+
+
+@needs_cc
+def test_the_library_cache_compiles_once_per_rom_content(rom, tmp_path, monkeypatch, capsys):
+    from export import codegen
+    from llnn_sym.library_cache import cache_dir, library_key
+
+    monkeypatch.setenv("LLNN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("CFLAGS", "-O0")
+    compile_build, calls = codegen.compile_build, []
+
+    def killed(build):
+        calls.append(build)
+        raise CompileError("killed")
+
+    monkeypatch.setattr(codegen, "compile_build", killed)
+    with pytest.raises(CompileError):
+        load_compiled(rom)
+    assert not list(cache_dir().iterdir())  # a failed compile leaves no entry
+    monkeypatch.setattr(codegen, "compile_build", lambda build: calls.append(build) or compile_build(build))
+    x, u = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.5, -0.5])
+    np.testing.assert_allclose(np.array(load_compiled(rom)["ode"](x, u)), np.array(load_rom(rom).ode(x, u)),
+                               rtol=1e-12)
+    assert len(calls) == 2 and "compiling the ROM's C into" in capsys.readouterr().err
+    [entry] = cache_dir().iterdir()
+    assert [p.name for p in entry.iterdir()] == ["librom.so"]
+    meta, weights = json.loads((rom / "rom.json").read_text()), (rom / "model.safetensors").read_bytes()
+    assert entry.name == library_key(meta["model"], weights, False, meta["batch"]["size"])
+    _rewrite(rom, weights_sha256="0" * 64)  # what rom.json claims is not the key
+    load_compiled(rom)
+    assert len(calls) == 2 and "compiling" not in capsys.readouterr().err
+    changed = weights[:-1] + bytes([weights[-1] ^ 1])
+    assert library_key(meta["model"], changed, False, 4) != library_key(meta["model"], weights, False, 4)
+    assert library_key({**meta["model"], "encoder_width": 6}, weights, False, 4) != library_key(
+        meta["model"], weights, False, 4)
+    other = write_random_run(tmp_path / "other", ModelConfig(**TINY), seed=9)
+    shutil.copy(other / "model.safetensors", rom / "model.safetensors")
+    _rewrite(rom, files={**meta["files"], "model.safetensors": file_sha256(rom / "model.safetensors")})
+    np.testing.assert_allclose(np.array(load_compiled(rom)["ode"](x, u)), np.array(rom_from_run(other).ode(x, u)),
+                               rtol=1e-12)
+    assert len(calls) == 3 and len(list(cache_dir().iterdir())) == 2
+
+
+def test_without_a_compiler_codegen_c_says_what_to_do(rom, tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("LLNN_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    code, err = _llnn(["mpc", rom, *_SHORT_MPC, "--codegen", "c"], capsys)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "install gcc or set CC" in err and "--trust-library" in err
+    code, err = _llnn(["mpc", rom, *_SHORT_MPC, "--trust-library"], capsys)
+    assert code == 2 and "--trust-library applies only to --codegen c" in err
+    (tmp_path / "cache" / "librom").chmod(0o777)  # another user could plant a library there
+    with pytest.raises(UserError, match="is not private"):
+        load_compiled(rom)
 
 
 def _raw_resume(run: Path) -> dict:
@@ -343,16 +426,16 @@ def test_library_is_checked_only_by_what_uses_it_and_a_rebuilt_one_is_verified(r
     subprocess.run([find_compiler(), "-O2", "-fPIC", "-shared", "rom.c", "-o", "librom.so", "-lm"],
                    cwd=rom / "c", check=True)  # rebuilt as the README advises
     assert file_sha256(lib) != json.loads((rom / "rom.json").read_text())["files"]["c/librom.so"]
-    np.testing.assert_allclose(np.array(load_compiled(rom)["ode"](x, u)), want, rtol=1e-12)
+    np.testing.assert_allclose(np.array(load_compiled(rom, trust=True)["ode"](x, u)), want, rtol=1e-12)
     other = write_random_run(tmp_path / "other", ModelConfig(**TINY), seed=9)
     generate_c(rom_functions(rom_from_run(other)), tmp_path / "c")  # another model's library
     shutil.copy(tmp_path / "c" / "librom.so", lib)
     with pytest.raises(ModelFolderError, match=r"sha256 differs\) and its function \w+ differs"):
-        load_compiled(rom)
+        load_compiled(rom, trust=True)
     lib.write_bytes(b"not a library")
     np.testing.assert_array_equal(np.array(load_rom(rom).ode(x, u)), want)  # load_rom never uses it
     with pytest.raises(ModelFolderError, match="not a loadable library"):
-        load_compiled(rom)
+        load_compiled(rom, trust=True)
 
 
 def test_weights_bytes_are_deterministic(trained, data_file, tmp_path):
