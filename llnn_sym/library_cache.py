@@ -32,9 +32,9 @@ from .rom import DERIVATIVES, WEIGHTS_FILE, read_weights, rom_from_arrays, rom_f
 #: the environment variable that overrides the cache folder
 CACHE_ENV = "LLNN_CACHE_DIR"
 LIBRARY = "librom.so"
-#: gcc's throughput on generated C at the default flags, bytes of source per second and core
-#: (this machine: the two-dof ROM's units with derivatives)
-_COMPILE_RATE = 0.1e6
+#: gcc's throughput on generated C at the default flags, bytes of source per CPU second (the
+#: two-dof ROM's 10 MB of units with derivatives: 120 s of CPU)
+_COMPILE_RATE = 0.08e6
 
 
 def cache_dir() -> Path:
