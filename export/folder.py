@@ -35,10 +35,10 @@ from llnn_sym.errors import UserError
 from llnn_sym.folders import check_writable_folder, replacing_folder
 from llnn_sym.rom import (
     CONTRACT,
-    DERIVATIVES,
     ROM_FILE,
     WEIGHTS_FILE,
     file_sha256,
+    library_derivatives,
     read_model_config,
     read_weights,
     rom_from_arrays,
@@ -106,7 +106,7 @@ def export_rom(
     c : bool
         Generate, compile and check C code.
     derivatives : bool
-        Put the derivative functions of :data:`llnn_sym.rom.DERIVATIVES` into the
+        Put the derivative functions of :func:`llnn_sym.rom.library_derivatives` into the
         library (``casadi.external`` of it is then differentiable; most of the compile time).
     samples : int
         Number of verification samples.
@@ -161,7 +161,7 @@ def export_rom(
             if c:
                 tic = time.perf_counter()
                 try:
-                    build = generate_c(functions, tmp / "c", derivatives=DERIVATIVES if derivatives else None,
+                    build = generate_c(functions, tmp / "c", derivatives=library_derivatives(system.n) if derivatives else None,
                                        batched=batched)
                 except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
                     raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "

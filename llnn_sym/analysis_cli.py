@@ -131,8 +131,10 @@ def main_linearize(args) -> int:
     else:
         print(f"state-space model: {ss.nstates} states, {ss.ninputs} inputs, {ss.noutputs} outputs (--json has it)")
     print(f"{'wn':>10} {'zeta':>10}  pole")
-    for w, z, p in zip(md.wn, md.zeta, md.poles):
+    for w, z, p in list(zip(md.wn, md.zeta, md.poles))[:2 * SHOWN]:
         print(f"{w:10.6f} {z:10.6f}  {p:.6f}")
+    if md.wn.size > 2 * SHOWN:
+        print(f"... the lowest {2 * SHOWN} of {md.wn.size} modes (--json has all)")
     if args.json:
         print(json.dumps({
             "A": ss.A.tolist(), "B": ss.B.tolist(), "C": ss.C.tolist(), "D": ss.D.tolist(),

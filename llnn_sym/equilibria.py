@@ -23,7 +23,7 @@ from scipy.stats import qmc
 
 from .errors import UserError
 from .limits import finite
-from .linearize import jacobian_function
+from .linearize import state_space_matrices
 from .mechanics import MechanicalSystem
 
 #: default search boxes of the true systems, in their coordinates (lower, upper)
@@ -95,11 +95,22 @@ def default_region(system: MechanicalSystem) -> tuple[np.ndarray, np.ndarray]:
         unit = qmc.Halton(system.n, seed=0).random(256) * 2 - 1
         if system.n <= 8:
             unit = np.vstack([unit, list(itertools.product((-1.0, 1.0), repeat=system.n))])
+        unit = np.vstack([unit, _coherent_directions(system, shift, scale)])
         z = np.array(system.encode_function.map(unit.shape[0])((shift + 2 * scale * unit).T), float)
         lo, hi = z.min(axis=1), z.max(axis=1)
         pad = 0.1 * (hi - lo)
         return lo - pad, hi + pad
     return np.full(m, -UNKNOWN_LATENT_HALF_WIDTH), np.full(m, UNKNOWN_LATENT_HALF_WIDTH)
+
+
+def _coherent_directions(system: MechanicalSystem, shift: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(2m, n) unit-rms physical directions +-d_i/rms(d_i), d_i = the decoder's i-th column (over
+    q_scale) at encode(q_shift): a large model's responses lie along them, where a random point of
+    the box q_shift +- 2 q_scale encodes to latent coordinates sqrt(n) times smaller."""
+    z0 = np.array(system.encode_function(shift), float).ravel()
+    J = np.array(system.input_map_function(z0), float).T / scale[:, None]  # J_dec (n, m) over q_scale
+    d = J / np.sqrt(np.mean(J**2, axis=0))
+    return np.vstack([d.T, -d.T])
 
 
 def _region(system, region) -> tuple[np.ndarray, np.ndarray]:
@@ -151,15 +162,17 @@ def _check_finite_balance(residual: ca.Function, points: np.ndarray, u: np.ndarr
                         f"(max |u| = {np.max(np.abs(u)):.3g}) is too large")
 
 
-def _classify(stiffness_eigs, eigs, tol) -> str:
+def _classify(stiffness_eigs, eigs) -> str:
     """stable: asymptotically stable linearization; otherwise by the count of negative stiffnesses.
 
     A saddle has both negative and nonnegative stiffness directions; anything
     else that is not asymptotically stable (a maximum of V, or a minimum without
-    effective damping) is reported as unstable.
+    effective damping) is reported as unstable. Stiffnesses count as negative below
+    -1e-9 of the largest; a pole counts as stable with a real part below -1e-9 of its own
+    modulus (a stiff FE model's fastest poles are 1e9 times its slowest).
     """
-    negative = int(np.sum(stiffness_eigs < -tol))
-    if negative == 0 and np.max(eigs.real) < -tol:
+    negative = int(np.sum(stiffness_eigs < -1e-9 * max(1.0, float(np.max(np.abs(stiffness_eigs))))))
+    if negative == 0 and np.all(eigs.real < -1e-9 * np.maximum(1.0, np.abs(eigs))):
         return "stable"
     if 0 < negative < stiffness_eigs.size:
         return "saddle"
@@ -240,7 +253,7 @@ def equilibria(
     u = np.broadcast_to(finite(u, "the force u"), (system.n,)).copy()
     lo, hi = _region(system, region)
     balance, residual_only = _balance_functions(system)
-    jac = jacobian_function(system)
+    matrices = state_space_matrices(system)
     width = np.max(hi - lo)
     points = _starts(starts, lo, hi, system.m)
     _check_finite_balance(residual_only, points, u, system.name)
@@ -256,16 +269,15 @@ def equilibria(
         if any(np.max(np.abs(e.z - z)) < dedup_tol * width for e in found):
             continue
         k_eigs = np.linalg.eigvalsh(0.5 * (Ks + Ks.T))
-        A = np.array(jac(np.r_[z, np.zeros(system.m)], u)[0], float)
+        A = matrices(np.r_[z, np.zeros(system.m)], u, np.zeros((system.n, 1)))[0]
         eigs = np.linalg.eigvals(A)
         eigs = eigs[np.argsort(eigs.real, kind="stable")]
-        scale = max(1.0, float(np.max(np.abs(k_eigs))))
         found.append(Equilibrium(
             z=z,
             q=np.array(system.decode_function(z), float).ravel(),
             u=u,
             V=float(system.potential_function(z)),
-            stability=_classify(k_eigs, eigs, 1e-9 * scale),
+            stability=_classify(k_eigs, eigs),
             stiffness_eigenvalues=k_eigs,
             eigenvalues=eigs,
             residual=residual,

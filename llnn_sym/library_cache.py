@@ -27,7 +27,7 @@ from .architecture import ModelConfig
 from .batched import batch_unsupported, batched_functions
 from .errors import CompilerMissingError, UserError
 from .folders import replacing_folder
-from .rom import DERIVATIVES, WEIGHTS_FILE, read_weights, rom_from_arrays, rom_functions
+from .rom import WEIGHTS_FILE, library_derivatives, read_weights, rom_from_arrays, rom_functions
 
 #: the environment variable that overrides the cache folder
 CACHE_ENV = "LLNN_CACHE_DIR"
@@ -71,7 +71,7 @@ def library_key(model: dict, weights: bytes, derivatives: bool, batch: int | Non
 
     content = {"model": model, "weights_sha256": hashlib.sha256(weights).hexdigest(),
                "llnn_sym": llnn_sym.__version__, "casadi": ca.__version__,
-               "derivatives": DERIVATIVES if derivatives else {}, "batch": batch,
+               "derivatives": library_derivatives(int(model["n"])) if derivatives else {}, "batch": batch,
                "compiler": find_compiler(), "cflags": compile_flags(), "machine": platform.machine(), "cpu": _cpu()}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 
@@ -86,7 +86,7 @@ def cached_library(rom_dir: Path, model: dict, derivatives: bool, batch: int | N
     model : dict
         Its rom.json's ``model`` table.
     derivatives : bool
-        Put the derivative functions of :data:`llnn_sym.rom.DERIVATIVES` into the library.
+        Put the derivative functions of :func:`llnn_sym.rom.library_derivatives` into the library.
     batch : int or None
         Batch size of the batched functions (``llnn_sym.batched``); None: none (also for the
         model variants that have none).
@@ -111,7 +111,7 @@ def cached_library(rom_dir: Path, model: dict, derivatives: bool, batch: int | N
     arrays = read_weights(rom_dir, weights)
     with replacing_folder(entry, lambda name: True, "compiled-library cache entry") as tmp:
         build = generate_c(rom_functions(rom_from_arrays(config, arrays)), tmp, compile=False,
-                           derivatives=DERIVATIVES if derivatives else None,
+                           derivatives=library_derivatives(config.n) if derivatives else None,
                            batched=batched_functions(config, arrays, batch) if batch else None)
         sources = [p.stat().st_size for p in build_sources(build)]
         estimate = max(max(sources), sum(sources) / (os.cpu_count() or 1)) / _COMPILE_RATE

@@ -16,9 +16,15 @@ import dataclasses
 import casadi as ca
 import control
 import numpy as np
+import scipy.sparse.linalg
 
 from .errors import UserError
 from .mechanics import MechanicalSystem
+from .structural import ConstantMassForm, to_scipy
+
+#: full-order constant-mass systems from this many DOFs are linearized from their sparse
+#: matrices (:func:`_structural_matrices`) rather than through CasADi's symbolic Jacobian of ode
+STRUCTURAL_MIN_N = 100
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,9 +98,50 @@ def _input_names(system: MechanicalSystem, Bu: np.ndarray) -> list[str]:
     return names
 
 
-def _matrices(system: MechanicalSystem, jac: ca.Function, x, u, Bu: np.ndarray):
-    A, B, C = (np.array(M, float) for M in jac(x, u))
-    return A, B @ Bu, C, np.zeros((C.shape[0], Bu.shape[1]))
+def state_space_matrices(system: MechanicalSystem):
+    """``matrices(x, u, Bu) -> (A, B, C, D)`` of the linearization about (x, u) with inputs Bu (n, n_u).
+
+    A large full-order structure (constant M and C, n >= :data:`STRUCTURAL_MIN_N`) is linearized
+    from its sparse matrices (:func:`_structural_matrices`); anything else through
+    :func:`jacobian_function`, built once here.
+    """
+    form = _structural_form(system)
+    if form is not None:
+        return lambda x, u, Bu: _structural_matrices(form, x, Bu)
+    jac = jacobian_function(system)
+
+    def matrices(x, u, Bu):
+        A, B, C = (np.array(M, float) for M in jac(x, u))
+        return A, B @ Bu, C, np.zeros((C.shape[0], Bu.shape[1]))
+
+    return matrices
+
+
+def _structural_matrices(form: ConstantMassForm, x, Bu: np.ndarray):
+    """A, B, C, D of M q'' + C q' + f_int(q) = u from sparse M, C and K(q) = d2V/dq2.
+
+    The same matrices as :func:`jacobian_function`'s, without the symbolic inverse of M that
+    makes that function cost O(n^3) to build (10 min at n = 1002).
+    """
+    n = form.n
+    K = to_scipy(form.system.tangent_function(x[:n])[1])
+    lu = scipy.sparse.linalg.splu(form.M.tocsc())
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, n:] = np.eye(n)
+    A[n:, :n] = -lu.solve(K.toarray())
+    A[n:, n:] = -lu.solve(form.C.toarray())
+    B = np.vstack([np.zeros_like(Bu), lu.solve(Bu)])
+    return A, B, np.eye(2 * n), np.zeros((2 * n, Bu.shape[1]))
+
+
+def _structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
+    """The constant-mass form of a large full-order structure, else None."""
+    if system.encoder is not None or system.m < STRUCTURAL_MIN_N:
+        return None
+    try:
+        return ConstantMassForm.from_system(system)
+    except ValueError:
+        return None
 
 
 def _point(system: MechanicalSystem, x_eq, u_eq) -> tuple[np.ndarray, np.ndarray]:
@@ -135,7 +182,7 @@ def linearize(
     """
     x, u = _point(system, x_eq, u_eq)
     Bu = input_matrix_for(system, input_matrix)
-    A, B, C, D = _matrices(system, jacobian_function(system), x, u, Bu)
+    A, B, C, D = state_space_matrices(system)(x, u, Bu)
     ss = control.ss(
         A, B, C, D,
         states=list(system.state_names), inputs=_input_names(system, Bu),
@@ -165,7 +212,7 @@ class CasadiIOSystem(control.NonlinearIOSystem):
     def __init__(self, system: MechanicalSystem, input_matrix=None, name: str | None = None):
         self.mechanical_system = system
         self.input_matrix = input_matrix_for(system, input_matrix)
-        self._jac = jacobian_function(system)
+        self._matrices = state_space_matrices(system)
         ode, out, Bu = system.ode, system.output, self.input_matrix
         super().__init__(
             lambda t, x, v, params: np.array(ode(x, Bu @ np.asarray(v, float)), float).ravel(),
@@ -182,8 +229,7 @@ class CasadiIOSystem(control.NonlinearIOSystem):
         """
         v0 = np.zeros(self.ninputs) if u0 is None else np.asarray(u0, float).ravel()
         x = np.asarray(x0, float).ravel()
-        A, B, C, D = _matrices(self.mechanical_system, self._jac, x, self.input_matrix @ v0,
-                               self.input_matrix)
+        A, B, C, D = self._matrices(x, self.input_matrix @ v0, self.input_matrix)
         linsys = control.StateSpace(A, B, C, D, self.dt, remove_useless_states=False)
         if copy_names:
             linsys._copy_names(self, prefix_suffix_name="linearized")

@@ -67,6 +67,15 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 #: first order of everything a simulation, an estimator or an optimizer differentiates,
 #: second order where an MPC's exact Hessian needs it (the dynamics and the decoded output)
 DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_q": 1, "lift": 1}
+#: above this many physical DOFs the library leaves out force_q's derivatives: its Jacobian is
+#: n x 3n (3 million entries at n = 1002: a 48 MB C file that gcc had not compiled after 25 min)
+FORCE_Q_DERIVATIVES_MAX_N = 200
+
+
+def library_derivatives(n: int) -> dict[str, int]:
+    """The derivative orders the C library of a ROM with n physical DOFs carries: :data:`DERIVATIVES`,
+    without ``force_q`` above :data:`FORCE_Q_DERIVATIVES_MAX_N`."""
+    return {k: v for k, v in DERIVATIVES.items() if k != "force_q" or n <= FORCE_Q_DERIVATIVES_MAX_N}
 #: (order, how it is made from F) of each derivative function of a function F, under the names
 #: ``casadi.external`` looks up: ``jac_F``, ``fwd1_F``, ``adj1_F``, ``fwd1_adj1_F``
 DERIVATIVE_MAKERS = ((1, lambda f: f.jacobian()), (1, lambda f: f.forward(1)), (1, lambda f: f.reverse(1)),

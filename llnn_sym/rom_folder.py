@@ -42,7 +42,7 @@ from .errors import ModelFolderError
 from .library_cache import cached_library
 from .mechanics import MechanicalSystem
 from .rom import (ATTRIBUTES, CONTRACT, DERIVATIVE_MAKERS, DERIVATIVES, ROM_FILE, WEIGHTS_FILE, file_sha256,
-                  read_weights, rom_from_arrays, rom_functions)
+                  library_derivatives, read_weights, rom_from_arrays, rom_functions)
 
 #: rom.json's ``format`` and the ``format_version`` this code writes and reads
 FORMAT, FORMAT_VERSION = "llnn-sym rom", 2
@@ -283,7 +283,7 @@ def compiled_system(rom_dir: str | Path, *, trust: bool = False) -> MechanicalSy
     the rebuilt ROM (first use: a compile of minutes for a paper-size ROM), with
     ``trust=True`` the folder's own ``c/librom.so`` (runs the folder's code).
     ``params["library"]`` names the library. CasADi differentiates the functions through
-    the library's own derivative functions (:data:`llnn_sym.rom.DERIVATIVES`), so an NLP
+    the library's own derivative functions (:func:`llnn_sym.rom.library_derivatives`), so an NLP
     built on this system evaluates the model and its derivatives in compiled code with
     nothing to generate (``llnn mpc ROM_DIR --codegen c``).
 
@@ -291,12 +291,12 @@ def compiled_system(rom_dir: str | Path, *, trust: bool = False) -> MechanicalSy
     ------
     ModelFolderError
         A trusted folder without a library, a library that disagrees with the CasADi
-        functions, or a trusted one without the derivatives of :data:`llnn_sym.rom.DERIVATIVES`.
+        functions, or a trusted one without the derivatives of :func:`llnn_sym.rom.library_derivatives`.
     CompilerMissingError
         Without ``trust``, if the cache has no library for this ROM and there is no C compiler.
     """
     system, path, compiled = _checked_library(Path(rom_dir), REBUILT_LIBRARY_RTOL, 16, trust, True)
-    for name, order in DERIVATIVES.items():
+    for name, order in library_derivatives(system.n).items():
         try:
             adjoint = compiled[name].reverse(1)
             if order == 2:

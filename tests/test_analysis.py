@@ -282,3 +282,23 @@ def test_rom_folder_spec_loads_and_analyses_like_its_run(tmp_path):
     x0 = np.array([0.1, -0.2, 0.3, 0.1])
     A_run = linearize(from_run, x0, [0.2, 0.1])[0].A
     np.testing.assert_allclose(linearize(from_folder, x0, [0.2, 0.1])[0].A, A_run, rtol=1e-10, atol=1e-12)
+
+
+def test_large_structures_linearize_from_sparse_matrices_like_the_symbolic_jacobian():
+    import llnn_sym.linearize as lin
+    from llnn_sym import get_system
+    from llnn_sym.structural import ConstantMassForm
+
+    beam = get_system("beam-34")  # n = 99: under the threshold, linearize takes the symbolic path
+    assert beam.n < lin.STRUCTURAL_MIN_N
+    rng = np.random.default_rng(0)
+    x = np.concatenate([1e-3 * rng.standard_normal(beam.n), rng.standard_normal(beam.n)])
+    Bu = np.eye(beam.n)[:, [10, 40]]
+    exact, _ = linearize(beam, x, input_matrix=Bu)
+    ours = lin._structural_matrices(ConstantMassForm.from_system(beam), x, Bu)
+    for mine, ref in zip(ours, (exact.A, exact.B, exact.C, exact.D)):
+        assert np.abs(mine - ref).max() <= 1e-9 * max(np.abs(ref).max(), 1.0)
+    big = get_system("beam-40")  # n = 117: the sparse path, frequencies = the FE eigenproblem's
+    assert lin._structural_form(big) is not None and lin._structural_form(get_system("five-dof")) is None
+    wn = modes(linearize(big, np.zeros(2 * big.n))[0]).wn[:3]
+    assert np.allclose(wn, ConstantMassForm.from_system(big).modes(3)[0], rtol=1e-6)  # eig of a stiff A
