@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .integrate import METHODS
 from .limits import finite, output_file
 
 
@@ -151,7 +152,9 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case", required=True, metavar="paper|FILE",
                         help="`paper` (the paper's validation case for n = 2 or 5) or an .npz with "
                              "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval")
-    parser.add_argument("--method", default="cvodes", choices=["cvodes", "idas", "rk", "collocation"])
+    parser.add_argument("--method", default="auto", choices=METHODS,
+                        help="integrator (default auto: generalized-alpha for a full-order structure of "
+                             "n >= 100 DOFs, which is stiff, else cvodes)")
     parser.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance of cvodes/idas (default 1e-8)")
     parser.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance of cvodes/idas (default 1e-10)")
     parser.add_argument("--dt", type=float, default=0.01, help="output step of --case paper (default 0.01)")
@@ -185,6 +188,8 @@ def _case_from_file(path: Path, n: int):
 def main_simulate(args) -> int:
     from .compare import paper_case, relative_errors
     from .integrate import simulate
+    from .metrics import global_error, worst_active_error
+    from .structure_plots import plot_deformation
 
     if args.plot:
         output_file(args.plot, "--plot")
@@ -199,32 +204,66 @@ def main_simulate(args) -> int:
     print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")
     out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
     ref = None
+    truth = None
     if args.truth:
-        ref = run(_truth(args))
+        truth = _truth(args)
+        ref = run(truth)
         e_q, e_qd = relative_errors(traj, ref)
         print(f"relative errors vs truth:{args.truth} (Algorithm 2)")
-        for i in range(system.n):
-            print(f"  {system.physical_names[i]:>6}: e_q = {e_q[i]:.4f}  e_qdot = {e_qd[i]:.4f}")
+        if system.n > 2 * SHOWN:
+            g_q, g_qd = global_error(ref.q, traj.q), global_error(ref.qdot, traj.qdot)
+            worst = worst_active_error(ref.q, traj.q)
+            print(f"  global e_q = {g_q:.4f}  e_qdot = {g_qd:.4f}; worst active DOF e_q = {worst:.4f} "
+                  f"(DOFs with rms >= 1 % of the largest; --json has every DOF)")
+            out.update(global_e_q=g_q, global_e_qdot=g_qd, worst_active_e_q=worst)
+        else:
+            for i in range(system.n):
+                print(f"  {system.physical_names[i]:>6}: e_q = {e_q[i]:.4f}  e_qdot = {e_qd[i]:.4f}")
         out.update(e_q=e_q.tolist(), e_qdot=e_qd.tolist())
     if args.plot:
-        _plot_response(traj, ref, system, args.plot)
+        beam = _beam(args, system, truth)
+        if beam is None:
+            _plot_response(traj, ref, system, args.plot)
+        elif system.encoder is None:  # the FE model itself
+            plot_deformation(beam, args.plot, traj.t, q_true=traj.q)
+        else:
+            plot_deformation(beam, args.plot, traj.t, traj.q, None if ref is None else ref.q, label=system.name)
         print(f"wrote {args.plot}")
     if args.json:
         print(json.dumps(out))
     return 0
 
 
+def _beam(args, system, truth):
+    """The beam geometry for ``--plot``: the truth's, the system's, or that of the built-in beam the
+    SPEC's folder records; None for anything else (then every DOF is plotted)."""
+    from .specs import recorded_system
+    from .structure_plots import beam_geometry
+    from .systems import get_system
+
+    beam = beam_geometry(truth if truth is not None else system)
+    if beam is None and not args.spec.startswith("truth:"):
+        recorded = recorded_system(args.spec)
+        if recorded and recorded.startswith(("beam-", "cantilever-")):
+            beam = beam_geometry(get_system(recorded))
+    return beam if beam is not None and beam.n == system.n else None
+
+
 def _plot_response(traj, ref, system, path) -> None:
+    """q(t) and qdot(t) per DOF; above 2 SHOWN DOFs only the SHOWN with the largest rms."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = system.n
+    shown = np.arange(system.n)
+    if system.n > 2 * SHOWN:
+        shown = np.sort(np.argsort(-np.sqrt(np.mean((traj.q if ref is None else ref.q) ** 2, axis=0)))[:SHOWN])
+    n = shown.size
     fig, axes = plt.subplots(n, 2, figsize=(10, 1.8 * n + 1), sharex=True, squeeze=False)
-    for i in range(n):
+    for row, i in enumerate(shown):
         for col, (data, label) in enumerate(((traj.q, "q"), (traj.qdot, "qdot"))):
-            ax = axes[i, col]
+            ax = axes[row, col]
             if ref is not None:
                 ref_data = ref.q if col == 0 else ref.qdot
                 ax.plot(ref.t, ref_data[:, i], "k-", lw=1.2, label="truth")

@@ -19,10 +19,18 @@ import numpy as np
 
 from .errors import SimulationError, UserError
 from .limits import MAX_SAMPLES, finite
+from .implicit import integrate_implicit
 from .mechanics import MechanicalSystem
+from .structural import ConstantMassForm, structural_form
 
 #: casadi integrator plugins ``simulate`` accepts
-METHODS = ("cvodes", "idas", "rk", "collocation")
+CASADI_METHODS = ("cvodes", "idas", "rk", "collocation")
+#: ``simulate``'s methods: auto (generalized-alpha for a large structure, else cvodes), the
+#: casadi plugins, and generalized-alpha (:func:`llnn_sym.implicit.integrate_implicit`)
+METHODS = ("auto", *CASADI_METHODS, "generalized-alpha")
+#: generalized-alpha steps per first linear period T1 = 2 pi / omega_1 of a structure (the beams'
+#: data and held-out truths: T1 / 50 per sample x 32 substeps)
+STEPS_PER_PERIOD = 1600
 #: explicit one-step schemes ``discretize`` writes out symbolically
 EXPLICIT_SCHEMES = ("rk4", "euler")
 
@@ -92,7 +100,7 @@ def simulate(
     t=None,
     u=None,
     *,
-    method: str = "cvodes",
+    method: str = "auto",
     y0=None,
     rtol: float = 1e-8,
     atol: float = 1e-10,
@@ -116,9 +124,15 @@ def simulate(
         (:class:`llnn_sym.recorded.SampledForce`, sampled at exactly the times ``t``) is
         integrated as an exact function of time if smooth (a cubic spline), else piece by
         piece, its polynomial exact on each interval (the integrator restarts at every sample).
-    method : {"cvodes", "idas", "rk", "collocation"}
-        casadi integrator plugin. ``rk`` and ``collocation`` are fixed-step;
-        set their ``number_of_finite_elements`` per output interval in ``options``.
+    method : {"auto", "cvodes", "idas", "rk", "collocation", "generalized-alpha"}
+        A casadi integrator plugin (``rk`` and ``collocation`` are fixed-step; set their
+        ``number_of_finite_elements`` per output interval in ``options``), or
+        ``generalized-alpha``: :func:`llnn_sym.implicit.integrate_implicit` for a full-order
+        constant-mass structure (sparse and stiff-stable; uniform ``t``; steps of T1 /
+        :data:`STEPS_PER_PERIOD`, or ``options={"substeps": k}`` per output interval; Newton
+        tolerance 1e-10 of max |q|; ``rtol``, ``atol`` are cvodes'). ``auto``: generalized-alpha for
+        a structure of n >= 100 DOFs (:func:`llnn_sym.structural.structural_form`), cvodes
+        otherwise.
     y0 : tuple ``(q0, qdot0)`` of (n,) array_like, optional
         Physical initial state, lifted by ``system.lift``.
     rtol, atol : float
@@ -141,6 +155,10 @@ def simulate(
         raise UserError(f"method {method!r}: expected one of {', '.join(METHODS)}")
     x_init = initial_state(system, x0, y0)
     grid = _grid(t)
+    form = structural_form(system)
+    if method == "generalized-alpha" or (method == "auto" and form is not None):
+        return _simulate_structure(system, form, x_init, grid, u, options or {})
+    method = "cvodes" if method == "auto" else method
     opts = dict(options or {})
     if method in ("cvodes", "idas"):
         opts = {"reltol": rtol, "abstol": atol, **opts}
@@ -168,6 +186,38 @@ def simulate(
         raise SimulationError(f"simulating {system.name} ({method}): the state is not finite at t = {grid[k]:g} "
                               f"(sample {k} of {grid.size}): the model blows up")
     return Trajectory(t=grid, x=x, y=y, u=u_grid)
+
+
+def _simulate_structure(system, form, x_init, grid, u, options: dict) -> Trajectory:
+    """:func:`simulate` by generalized-alpha (see its ``method``)."""
+    if form is None:
+        try:
+            form = ConstantMassForm.from_system(system)
+        except ValueError as exc:
+            raise UserError(f"method generalized-alpha: {exc}") from None
+    dt = grid[1] - grid[0]
+    if not np.allclose(np.diff(grid), dt, rtol=1e-9, atol=0):
+        raise UserError("method generalized-alpha: t must be a uniform grid")
+    unknown = sorted(set(options) - {"substeps"})
+    if unknown:
+        raise UserError(f"method generalized-alpha: unknown option(s) {', '.join(unknown)} (only substeps)")
+    T1 = 2 * np.pi / form.modes(1)[0][0]
+    substeps = int(options.get("substeps") or max(1, int(np.ceil(dt * STEPS_PER_PERIOD / T1))))
+    if hasattr(u, "coefficients") or callable(u):
+        u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
+        force = lambda tk: np.asarray(u(tk), float).reshape(1, system.n)  # noqa: E731
+    else:
+        u_grid = _force_samples(system, u, grid.size)
+        # u[k] on (t[k], t[k+1]]: an implicit step ending at t[k+1] still belongs to interval k
+        index = lambda tk: int(np.searchsorted(grid, tk - 1e-9 * dt, "right")) - 1  # noqa: E731
+        force = lambda tk: u_grid[min(max(index(tk), 0), grid.size - 2)][None]  # noqa: E731
+    n = system.n
+    try:
+        sol = integrate_implicit(form, force, grid, x_init[None, :n], x_init[None, n:], substeps=substeps)
+    except ValueError as exc:
+        raise UserError(f"method generalized-alpha: {exc}") from None
+    x = np.hstack([sol.q[0], sol.qdot[0]])
+    return Trajectory(t=grid, x=x, y=x.copy(), u=u_grid)
 
 
 def _grid(t) -> np.ndarray:

@@ -20,11 +20,7 @@ import scipy.sparse.linalg
 
 from .errors import UserError
 from .mechanics import MechanicalSystem
-from .structural import ConstantMassForm, to_scipy
-
-#: full-order constant-mass systems from this many DOFs are linearized from their sparse
-#: matrices (:func:`_structural_matrices`) rather than through CasADi's symbolic Jacobian of ode
-STRUCTURAL_MIN_N = 100
+from .structural import ConstantMassForm, structural_form, to_scipy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,11 +97,11 @@ def _input_names(system: MechanicalSystem, Bu: np.ndarray) -> list[str]:
 def state_space_matrices(system: MechanicalSystem):
     """``matrices(x, u, Bu) -> (A, B, C, D)`` of the linearization about (x, u) with inputs Bu (n, n_u).
 
-    A large full-order structure (constant M and C, n >= :data:`STRUCTURAL_MIN_N`) is linearized
+    A large full-order structure (:func:`llnn_sym.structural.structural_form`) is linearized
     from its sparse matrices (:func:`_structural_matrices`); anything else through
     :func:`jacobian_function`, built once here.
     """
-    form = _structural_form(system)
+    form = structural_form(system)
     if form is not None:
         return lambda x, u, Bu: _structural_matrices(form, x, Bu)
     jac = jacobian_function(system)
@@ -132,16 +128,6 @@ def _structural_matrices(form: ConstantMassForm, x, Bu: np.ndarray):
     A[n:, n:] = -lu.solve(form.C.toarray())
     B = np.vstack([np.zeros_like(Bu), lu.solve(Bu)])
     return A, B, np.eye(2 * n), np.zeros((2 * n, Bu.shape[1]))
-
-
-def _structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
-    """The constant-mass form of a large full-order structure, else None."""
-    if system.encoder is not None or system.m < STRUCTURAL_MIN_N:
-        return None
-    try:
-        return ConstantMassForm.from_system(system)
-    except ValueError:
-        return None
 
 
 def _point(system: MechanicalSystem, x_eq, u_eq) -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,10 @@ Agg) next to it, linked relatively, so the folder can be moved or zipped:
   by ``llnn_sym.mpc_cli``);
 - when given, the steps that produced the model (``llnn demo`` passes them).
 
+A finite-element beam as the truth gets :mod:`llnn_sym.structure_report`'s sections instead of
+the first three: held-out cases with pictures of the deformed beam, ROM against truth, the
+linear modes and static deflections.
+
 Every number comes from the analysis modules; this module only lays them out.
 """
 from __future__ import annotations
@@ -37,6 +41,8 @@ from .mechanics import MechanicalSystem
 from .metrics import active_dofs
 from .recorded import INTERPOLATIONS, validate_recorded
 from .specs import load_model, recorded_system, resolve_run_dir, truth_for
+from .structure_plots import beam_geometry
+from .structure_report import structure_sections
 
 #: Algorithm 2 errors the paper reports on clean data (two-dof: Figs. 4-5, five-dof: Figs. 10-11)
 PAPER_ERRORS = {
@@ -628,8 +634,12 @@ def write_report(
         if true_system.n != model.n:
             raise UserError(f"--truth {truth_name} has n = {true_system.n}, the model has n = {model.n}")
         out.mkdir(parents=True, exist_ok=True)
-        truth_html, cards = _truth_sections(model, true_system, truth_name, out, validation, comparison, grids,
-                                            starts, resolution)
+        beam = beam_geometry(true_system)
+        if beam is not None:  # a finite-element beam: its own sections (llnn_sym.structure_report)
+            truth_html, cards = structure_sections(model, true_system, beam, out, _table, _card, _e)
+        else:
+            truth_html, cards = _truth_sections(model, true_system, truth_name, out, validation, comparison, grids,
+                                                starts, resolution)
     data_html = ""
     if data is not None:
         recorded = validate_data(model, data, interpolation)

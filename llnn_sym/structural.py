@@ -138,6 +138,22 @@ class ConstantMassForm:
         return BatchTangent(self.system.tangent_function, series)
 
 
+#: full-order constant-mass systems from this many DOFs take the sparse paths (linearize from
+#: M, C, K(q); simulate by generalized-alpha) instead of CasADi's dense symbolic ode, whose
+#: inverse of M costs O(n^3) to build (10 min at n = 1002)
+STRUCTURAL_MIN_N = 100
+
+
+def structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
+    """The constant-mass form of a large full-order structure (n >= :data:`STRUCTURAL_MIN_N`), else None."""
+    if system.encoder is not None or system.m < STRUCTURAL_MIN_N:
+        return None
+    try:
+        return ConstantMassForm.from_system(system)
+    except ValueError:
+        return None
+
+
 class BatchTangent:
     """``tangent`` of S states at once: q (S, n) -> f_int (S, n), K nonzeros (S, nnz).
 

@@ -290,7 +290,7 @@ def test_large_structures_linearize_from_sparse_matrices_like_the_symbolic_jacob
     from llnn_sym.structural import ConstantMassForm
 
     beam = get_system("beam-34")  # n = 99: under the threshold, linearize takes the symbolic path
-    assert beam.n < lin.STRUCTURAL_MIN_N
+    assert lin.structural_form(beam) is None
     rng = np.random.default_rng(0)
     x = np.concatenate([1e-3 * rng.standard_normal(beam.n), rng.standard_normal(beam.n)])
     Bu = np.eye(beam.n)[:, [10, 40]]
@@ -299,6 +299,6 @@ def test_large_structures_linearize_from_sparse_matrices_like_the_symbolic_jacob
     for mine, ref in zip(ours, (exact.A, exact.B, exact.C, exact.D)):
         assert np.abs(mine - ref).max() <= 1e-9 * max(np.abs(ref).max(), 1.0)
     big = get_system("beam-40")  # n = 117: the sparse path, frequencies = the FE eigenproblem's
-    assert lin._structural_form(big) is not None and lin._structural_form(get_system("five-dof")) is None
+    assert lin.structural_form(big) is not None and lin.structural_form(get_system("five-dof")) is None
     wn = modes(linearize(big, np.zeros(2 * big.n))[0]).wn[:3]
     assert np.allclose(wn, ConstantMassForm.from_system(big).modes(3)[0], rtol=1e-6)  # eig of a stiff A

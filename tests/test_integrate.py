@@ -112,3 +112,24 @@ def test_bad_inputs_raise_user_errors():
         simulate(s, np.zeros(4), T, np.zeros((3, 2)))
     with pytest.raises(UserError, match="method"):
         simulate(s, np.zeros(4), T, method="euler")
+
+
+def test_large_structures_simulate_by_generalized_alpha_like_cvodes():
+    from llnn_sym import get_system
+    from llnn_sym.systems.beam import beam_of
+
+    beam = get_system("beam-40")  # n = 117: method auto takes generalized-alpha
+    load = 0.5 * beam_of(beam).point_load(0.5)
+    t, rest = np.linspace(0.0, 0.4, 201), (np.zeros(beam.n), np.zeros(beam.n))
+    smooth = lambda s: load * np.sin(30 * s)  # noqa: E731
+    ref = simulate(beam, t=t, y0=rest, u=smooth, method="cvodes", rtol=1e-10, atol=1e-12)
+    auto = simulate(beam, t=t, y0=rest, u=smooth)
+    assert np.linalg.norm(auto.q - ref.q) / np.linalg.norm(ref.q) < 1e-4  # 1.7e-5 measured
+    t = t[:41]
+    held = np.outer(np.sin(30 * t), load)  # zero-order hold: u[k] on each interval
+    ref = simulate(beam, t=t, y0=rest, u=held, method="cvodes", rtol=1e-10, atol=1e-12)
+    ours = simulate(beam, t=t, y0=rest, u=held, method="generalized-alpha")
+    # each jump of the held force costs the implicit step an O(h) error: 2e-3 over 200 jumps
+    assert np.linalg.norm(ours.q - ref.q) / np.linalg.norm(ref.q) < 5e-3
+    with pytest.raises(UserError, match="uniform"):
+        simulate(beam, t=np.r_[0.0, 0.1, 0.3], y0=rest, method="generalized-alpha")

@@ -1,5 +1,6 @@
 """The shipped models: loadable by name, torch-free, and as accurate as recorded."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,9 +9,11 @@ from llnn_sym.report import PAPER_ERRORS, validate_paper_case
 from llnn_sym.specs import PRETRAINED_DIR, load_model, pretrained_names
 from llnn_sym.systems import get_system
 
+CONFIGS = Path(__file__).resolve().parents[1] / "training" / "configs"
 
-def test_both_paper_systems_are_shipped():
-    assert {"two-dof", "five-dof"} <= set(pretrained_names())
+
+def test_both_paper_systems_and_the_beam_are_shipped():
+    assert {"two-dof", "five-dof", "beam-335"} <= set(pretrained_names())
 
 
 def test_two_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():
@@ -34,7 +37,26 @@ def test_five_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():
     assert np.all(v.e_qdot < 0.5 * np.array(paper["e_qdot"])), v.e_qdot
 
 
-@pytest.mark.parametrize("name", ["two-dof", "five-dof"])
+def test_the_beam_is_the_shipped_config_and_has_the_fe_models_linear_modes():
+    """pretrained:beam-335 (n = 1002, m = 4) was trained by training/configs/beam_335.toml as it is;
+    from data alone its linearization at rest has the FE model's first four frequencies (0.10 % at
+    most, recorded in benchmarks/RESULTS.md) and Rayleigh damping ratios (1.7 %)."""
+    pytest.importorskip("torch")
+    from llnn_sym.linearize import linearize, modes
+    from llnn_sym.structural import ConstantMassForm
+    from training.config import load_config
+
+    shipped, ran = load_config(CONFIGS / "beam_335.toml"), load_config(PRETRAINED_DIR / "beam-335" / "config.toml")
+    assert shipped == ran
+    rom, truth = load_model("pretrained:beam-335"), get_system("beam-335")
+    got = modes(linearize(rom, np.zeros(2 * rom.m), input_matrix=np.zeros((rom.n, 1)))[0])
+    omega = ConstantMassForm.from_system(truth).modes(4)[0]
+    zeta = truth.params["rayleigh_a"] / (2 * omega) + truth.params["rayleigh_b"] * omega / 2
+    assert np.max(np.abs(got.wn / omega - 1)) < 0.002
+    assert np.max(np.abs(got.zeta / zeta - 1)) < 0.03
+
+
+@pytest.mark.parametrize("name", ["two-dof", "five-dof", "beam-335"])
 def test_shipped_folder_is_a_complete_run(name):
     folder = PRETRAINED_DIR / name
     metrics = json.loads((folder / "metrics.json").read_text())

@@ -128,3 +128,28 @@ def test_cli_errors_are_one_line(run, tmp_path, capsys):
     assert "--truth five-dof has n = 5, the model has n = 2" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_a_beam_gets_pictures_of_its_deformation_modes_and_static_deflections(tmp_path):
+    """On a Galerkin ROM in the span of the first 4 linear modes, whose linear frequencies are the
+    FE model's exactly (an invariant subspace), and which locks under large deflections."""
+    from llnn_sym import get_system
+    from llnn_sym.galerkin import galerkin_rom
+    from llnn_sym.pod import PODBasis
+    from llnn_sym.structural import ConstantMassForm
+    from llnn_sym.structure_report import STATIC_LEVELS, beam_cases
+    from llnn_sym.systems.beam import beam_of
+
+    truth = get_system("beam-10")
+    omega, phi = ConstantMassForm.from_system(truth).modes(4)
+    basis = np.linalg.qr(phi)[0]
+    rom = galerkin_rom(truth, PODBasis(basis, np.ones(4), np.zeros(truth.n)), name="modal-4")
+    page = write_report(rom, tmp_path, truth="beam-10").read_text()
+    assert (tmp_path / "beam_release.png").is_file() and (tmp_path / "beam_two-tone.png").is_file()
+    assert "validation on" not in page.lower() and "Potential energy" not in page  # the beam's sections only
+    section = page[page.index('id="beam"'):]
+    ratios = [float(x) for x in re.findall(r"<td>([+-]\d+\.\d+)%</td>", section)]
+    assert len(ratios) == 4 and max(map(abs, ratios)) < 1e-3  # ROM / FE - 1, in percent
+    assert section.count("× linear h") == len(STATIC_LEVELS)
+    cases = beam_cases(beam_of(truth), truth)
+    assert [c.name for c in cases] == ["release", "two-tone"] and np.abs(cases[0].q0).max() > 0
