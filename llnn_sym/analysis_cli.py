@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import UserError
 from .integrate import METHODS
-from .limits import finite, output_file
+from .limits import finite, output_file, time_grid
 
 
 # --------------------------------------------------------------------------- shared arguments
@@ -149,15 +149,26 @@ def main_linearize(args) -> int:
 # --------------------------------------------------------------------------- simulate
 def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     _add_model(parser)
-    parser.add_argument("--case", required=True, metavar="paper|FILE",
+    parser.add_argument("--case", metavar="paper|FILE",
                         help="`paper` (the paper's validation case for n = 2 or 5) or an .npz with "
-                             "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval")
+                             "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval. "
+                             "Without it: --force / --q0 / --qdot0 over --t-end")
+    parser.add_argument("--force", metavar="ITEM", nargs="+", action="extend",
+                        help="the physical force, expressions in t (numpy functions), one for every DOF, n "
+                             "values, or K=EXPR items (K1:K2 a range), the rest zero; e.g. --force "
+                             "503='2.24*(t < 0.5)' (default 0)")
+    parser.add_argument("--q0", metavar="ITEM", nargs="+", action="extend",
+                        help="initial displacement (default 0), items as --force without t, e.g. "
+                             "'0.001*sin(pi*i/n)' or 503=0.001")
+    parser.add_argument("--qdot0", metavar="ITEM", nargs="+", action="extend", help="initial velocity (default 0)")
+    parser.add_argument("--t-end", type=float, default=10.0, help="simulated time without --case (default 10)")
     parser.add_argument("--method", default="auto", choices=METHODS,
                         help="integrator (default auto: generalized-alpha for a full-order structure of "
                              "n >= 100 DOFs, which is stiff, else cvodes)")
     parser.add_argument("--rtol", type=float, default=1e-8, help="relative tolerance of cvodes/idas (default 1e-8)")
     parser.add_argument("--atol", type=float, default=1e-10, help="absolute tolerance of cvodes/idas (default 1e-10)")
-    parser.add_argument("--dt", type=float, default=0.01, help="output step of --case paper (default 0.01)")
+    parser.add_argument("--dt", type=float, default=0.01,
+                        help="output step of --case paper and of --force / --q0 (default 0.01)")
     parser.add_argument("--truth", metavar="NAME",
                         help="also simulate truth:NAME (NAME may be FILE.py[:FACTORY], which runs that file) "
                              "and print Algorithm 2's relative errors")
@@ -185,8 +196,28 @@ def _case_from_file(path: Path, n: int):
     return Case(path.name, t, f, q0, qd0)
 
 
+def _simulate_case(args, system):
+    """The case of ``llnn simulate``: --case paper, --case FILE, or --force / --q0 / --qdot0."""
+    from .compare import Case, paper_case
+    from .inputs import parse_force, parse_values
+
+    given = [f"--{k.replace('_', '-')}" for k in ("force", "q0", "qdot0") if getattr(args, k)]
+    if args.case is not None:
+        if given:
+            raise UserError(f"--case {args.case} takes no {', '.join(given)}; give either")
+        return paper_case(system.n, args.dt) if args.case == "paper" else _case_from_file(Path(args.case), system.n)
+    if not given:
+        raise UserError("give --case paper|FILE, or --force and/or --q0 (see --help)")
+    t = time_grid(args.t_end, args.dt, "--t-end and --dt")
+    n, names = system.n, system.physical_names
+    force = parse_force(args.force, n, names) if args.force else np.zeros(n)
+    shown = lambda items: " ".join(items or ["0"])  # noqa: E731
+    return Case("custom", t, force, parse_values(args.q0, n, "--q0", names), parse_values(args.qdot0, n, "--qdot0", names),
+                f"F = ({shown(args.force)}), q0 = ({shown(args.q0)})")
+
+
 def main_simulate(args) -> int:
-    from .compare import paper_case, relative_errors
+    from .compare import relative_errors
     from .integrate import simulate
     from .metrics import global_error, worst_active_error
     from .structure_plots import plot_deformation
@@ -194,7 +225,7 @@ def main_simulate(args) -> int:
     if args.plot:
         output_file(args.plot, "--plot")
     system = _load(args.spec)
-    case = paper_case(system.n, args.dt) if args.case == "paper" else _case_from_file(Path(args.case), system.n)
+    case = _simulate_case(args, system)
     if not (0 < args.rtol < 1 and 0 < args.atol < 1):
         raise UserError(f"--rtol and --atol must be in (0, 1), got {args.rtol:g} and {args.atol:g}")
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method,  # noqa: E731

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import ast
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -33,6 +33,18 @@ NAMES = {name: getattr(np, name) for name in (
     "sin", "cos", "tan", "exp", "log", "sqrt", "abs", "tanh", "sinh", "cosh", "arctan",
     "sign", "heaviside", "minimum", "maximum", "where", "clip", "pi", "e")}
 _FUNCTIONS = {name for name, value in NAMES.items() if callable(value)}
+
+
+def _casadi_names() -> dict:
+    """:data:`NAMES` as CasADi functions, so a force can be traced with a symbol t (:meth:`Force.symbolic`)."""
+    import casadi as ca
+
+    return {**{k: getattr(ca, k) for k in ("sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "sinh", "cosh",
+                                             "sign")},
+            "abs": ca.fabs, "arctan": ca.atan, "minimum": ca.fmin, "maximum": ca.fmax,
+            "heaviside": lambda x, h0: ca.if_else(x > 0, 1, ca.if_else(x < 0, 0, h0)),
+            "where": ca.if_else, "clip": lambda x, lo, hi: ca.fmin(ca.fmax(x, lo), hi),
+            "pi": np.pi, "e": np.e}
 MAX_CHARACTERS = 10_000
 _NODES = (ast.Expression, ast.Tuple, ast.BinOp, ast.UnaryOp, ast.Call, ast.Name, ast.Load,
           ast.Constant, ast.Compare, ast.operator, ast.unaryop, ast.cmpop)
@@ -73,16 +85,40 @@ class Expression:
             raise UserError(f"{self.what} is not finite{_at(values)}: {out.tolist()}")
         return out
 
+    def symbolic(self, part: int = 0, **values):
+        """Component ``part`` with CasADi functions for :data:`NAMES` (values may be CasADi symbols)."""
+        return eval(self.parts[part], {"__builtins__": {}}, {**_casadi_names(), **values})  # names checked
 
-def parse_force(items, n: int, names: Sequence[str] | None = None, what: str = "--force") -> Callable[[float], np.ndarray]:
+
+def parse_force(items, n: int, names: Sequence[str] | None = None, what: str = "--force") -> "Force":
     """A force ``t -> (n,)`` from items in ``t``, ``i`` and ``n`` (see the module docstring).
 
     ``None`` or no items is zero; checked by an evaluation at t = 0.
     """
-    vector = _DofVector(items, n, ("t", "i", "n"), names, what)
-    force = lambda t: vector(t=float(t))  # noqa: E731
+    force = Force(_DofVector(items, n, ("t", "i", "n"), names, what))
     force(0.0)
     return force
+
+
+class Force:
+    """``force(t) -> (n,)`` ndarray of a parsed force; ``force.symbolic(t)`` the same as a CasADi
+    expression of a symbol t (what ``llnn_sym.integrate.simulate`` traces)."""
+
+    def __init__(self, vector: "_DofVector"):
+        self.vector = vector
+
+    def __call__(self, t) -> np.ndarray:
+        return self.vector(t=float(t))
+
+    def symbolic(self, t):
+        """(n, 1) CasADi expression of the symbol ``t`` (the DOF index i and n enter as numbers)."""
+        import casadi as ca
+
+        out = [ca.DM(0.0)] * self.vector.n
+        for dofs, expr, part in self.vector.pieces:
+            for k in dofs:
+                out[k] = ca.DM(0.0) + expr.symbolic(part, t=t, i=float(k + 1), n=float(self.vector.n))
+        return ca.vertcat(*out)
 
 
 def parse_values(items, n: int, what: str, names: Sequence[str] | None = None) -> np.ndarray:

@@ -249,7 +249,7 @@ def _trace_force(system: MechanicalSystem, u: Callable, t_sym) -> ca.SX | ca.MX:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # numpy ufuncs on casadi symbols
         try:
-            value = u(t_sym)
+            value = u.symbolic(t_sym) if hasattr(u, "symbolic") else u(t_sym)  # llnn_sym.inputs.Force
         except Exception as exc:  # any failure of user code to trace symbolically
             raise UserError(
                 f"u(t) could not be evaluated on a CasADi symbol ({exc}); write it with numpy "

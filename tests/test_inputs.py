@@ -91,3 +91,28 @@ def test_equilibria_take_indexed_and_named_forces(capsys):
     assert equilibria("2=0.5") == explicit and equilibria("q2=0.5") == explicit and equilibria("0, 0.5") == explicit
     assert llnn(["equilibria", "truth:two-dof", "--force", "q3=1"]) == 2
     assert "unknown DOF 'q3'; give a 1-based index 1..2 (the DOF names are q1, q2)" in capsys.readouterr().err
+
+
+def test_a_parsed_force_traces_as_casadi_exactly_as_it_evaluates():
+    import casadi as ca
+
+    force = parse_force(["1=where(t < 1, 0.5*sin(3*t), 0) + heaviside(t - 0.2, 0.5)", "2:3=clip(t, 0, 0.3)*i/n",
+                         "5=abs(minimum(cos(t), maximum(-0.2, tanh(t)))) + exp(-t)*sign(t - 0.5) + pi*arctan(t)"], 5)
+    t = ca.MX.sym("t")
+    traced = ca.Function("f", [t], [force.symbolic(t)])
+    for tk in (0.0, 0.2, 0.37, 0.999, 1.5, 3.0):
+        assert np.allclose(np.array(traced(tk)).ravel(), force(tk), rtol=1e-14, atol=1e-15)
+
+
+def test_simulate_takes_force_and_initial_state_items(capsys):
+    assert llnn(["simulate", "truth:two-dof", "--force", "1=0.5*sin(t)", "--q0", "0.1,0.2", "--t-end", "1",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    from llnn_sym import two_dof
+    from llnn_sym.integrate import simulate
+
+    t = np.linspace(0, 1, 101)
+    ref = simulate(two_dof(), t=t, y0=([0.1, 0.2], [0, 0]), u=lambda s: np.array([0.5 * np.sin(s), 0 * s]))
+    assert np.allclose(np.array(out["y"]), ref.y, atol=1e-8)
+    assert llnn(["simulate", "truth:two-dof", "--case", "paper", "--q0", "0.1"]) == 2
+    assert "takes no --q0" in capsys.readouterr().err
