@@ -16,7 +16,12 @@ Without ``--run`` the ROM is a random ``training.model.LLNN`` of the paper's
 two-dof size (Table 2), rebuilt by ``llnn_sym.rom.rom_from_arrays``: solve
 times depend on the network's size, not on how well it was trained.
 
-    python benchmarks/mpc_speed.py [--steps 10] [--horizon N] [--run RUN_DIR] [--json]
+    python benchmarks/mpc_speed.py [--steps 10] [--horizon N] [--run RUN_DIR] [--five-dof K] [--json]
+
+``--five-dof K`` also runs K periods of the vibration-suppression scenario with
+``pretrained:five-dof`` as the RTI model on the true five-dof plant. With ``--json`` the
+last line carries ``rti_step_ms_vm``, ``rti_step_ms_compiled`` (median RTI step, CasADi VM
+and compiled C) and, with ``--five-dof``, ``five_dof_rti_real_time_factor``.
 """
 from __future__ import annotations
 
@@ -146,6 +151,14 @@ def time_variant(label, model, settings, steps, discrete=None) -> dict:
                 final_q=s["final_q"])
 
 
+def five_dof_rti(steps: int) -> dict:
+    """The vibration-suppression scenario's summary with pretrained:five-dof as the RTI model."""
+    from llnn_sym.closed_loop import run_scenario
+    from llnn_sym.specs import load_model
+
+    return run_scenario(load_model("pretrained:five-dof"), "vibration-suppression", steps=steps, method="rti")[1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=10, help="closed-loop MPC steps per variant")
@@ -154,6 +167,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-extras", action="store_true",
                     help="only the RTI variants (skip IPOPT)")
+    ap.add_argument("--five-dof", type=int, default=0, metavar="K",
+                    help="also K periods of vibration-suppression with pretrained:five-dof (RTI)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
@@ -187,9 +202,12 @@ def main() -> None:
     if not args.no_extras:
         ratios["callback_over_casadi_ipopt_lbfgs"] = (median["torch-callback, IPOPT L-BFGS"]
                                                      / median["casadi-rom, IPOPT L-BFGS"])
+    five = five_dof_rti(args.five_dof) if args.five_dof else None
     out = dict(benchmark="mpc_speed", scenario="snap-through", model="random" if not args.run else args.run,
                horizon=base.horizon, period_s=base.period, steps=args.steps, variants=rows,
                median_ratios=ratios, torch_threads=1,
+               rti_step_ms_vm=1e3 * median["casadi-rom, RTI"], rti_step_ms_compiled=1e3 * median["casadi-rom, RTI, compiled C"],
+               five_dof_rti_real_time_factor=five and five["real_time_factor"], five_dof=five,
                machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread")
     for r in rows:
         print(f"{r['variant']:42s} median {r['solve_time_median_s'] * 1e3:9.1f} ms  max "
@@ -197,6 +215,11 @@ def main() -> None:
               f"iters {r['iterations_median']:5.0f}  build {r['build_s']:6.1f} s  failed {r['failed_solves']}")
     for key, value in ratios.items():
         print(f"median solve time ratio {key}: {value:.2f}x")
+    if five:
+        print(f"five-dof vibration-suppression, pretrained:five-dof RTI: median {five['solve_time_median_s'] * 1e3:.1f} "
+              f"ms per {five['control_period_s']} s period (real-time factor {five['real_time_factor']:.3f}), RMS "
+              f"{five['rms_controlled']:.4f} vs {five['rms_uncontrolled']:.4f} uncontrolled, "
+              f"{five['failed_solves']} failed")
     if args.json:
         print(json.dumps(out))
 

@@ -1,7 +1,7 @@
 """Time to the paper's accuracy: train the two-dof config from scratch, check the paper case.
 
     python benchmarks/time_to_accuracy.py [--config training/configs/two_dof.toml]
-        [--set KEY=VALUE ...] [--check-every 5] [--max-minutes 20] [--out RUN_DIR] [--json]
+        [--set KEY=VALUE ...] [--seeds 0,1,2] [--check-every 5] [--max-minutes 20] [--out DIR] [--json]
 
 Generates the config's dataset, trains, and every ``--check-every`` epochs runs
 Algorithm 2 on the paper's validation case (``training.validate``) with the
@@ -9,7 +9,9 @@ current weights. Reports the wall time (dataset generation + training, without
 the checks) until e_q <= (0.012, 0.016) and e_qdot <= (0.019, 0.020), the
 paper's Figs. 4-5, and when half of those is reached (the stretch goal). Stops
 at the stretch goal, at the config's own stopping rules, or after --max-minutes.
-With --json the last line is a JSON summary.
+Each of ``--seeds`` (train.seed; default the config's) is one training, one after the other.
+With --json the last line is a JSON summary: ``seconds_to_paper`` (one per seed, null where
+not reached), ``seconds_to_half_paper`` and each seed's run under ``runs``.
 """
 from __future__ import annotations
 
@@ -30,18 +32,32 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default=str(DEFAULT_CONFIG))
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--seeds", help="comma-separated training seeds, one run each (default: the config's)")
     parser.add_argument("--check-every", type=int, default=5, help="epochs between checks (default 5)")
     parser.add_argument("--max-minutes", type=float, default=20.0,
-                        help="training time budget in minutes (default 20)")
-    parser.add_argument("--out", help="run folder (default: a temporary folder)")
+                        help="training time budget per seed in minutes (default 20)")
+    parser.add_argument("--out", help="folder of the run folders (default: a temporary folder)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
+    seeds = [int(k) for k in args.seeds.split(",")] if args.seeds else [None]
+    out = Path(args.out or tempfile.mkdtemp(prefix="time_to_accuracy_"))
+    runs = [one_seed(args, seed, out / f"seed-{seed if seed is not None else 'config'}") for seed in seeds]
+    summary = dict(seeds=seeds, runs=runs,
+                   seconds_to_paper=[r["reached_paper"] and r["reached_paper"]["wall_s"] for r in runs],
+                   seconds_to_half_paper=[r["reached_half_paper"] and r["reached_half_paper"]["wall_s"] for r in runs])
+    if args.json:
+        print(json.dumps(summary))
+    return 0
 
+
+def one_seed(args, seed: int | None, run_dir: Path) -> dict:
+    """One training from scratch with its checks; the summary of :func:`main`'s ``runs``."""
     from training.config import load_config
     from training.trainer import dataset_for, train
     from training.validate import paper_case, validate
 
-    cfg = load_config(args.config, [*args.overrides, f"train.time_budget_s={args.max_minutes * 60}"])
+    overrides = [*args.overrides, *([f"train.seed={seed}"] if seed is not None else [])]
+    cfg = load_config(args.config, [*overrides, f"train.time_budget_s={args.max_minutes * 60}"])
     case = paper_case(cfg.data.system)
     t0 = time.perf_counter()
     data = dataset_for(cfg, None)
@@ -66,7 +82,6 @@ def main(argv=None) -> int:
                 reached[name] = dict(epoch=epoch, wall_s=wall)
         return "half_paper" in reached
 
-    run_dir = args.out or tempfile.mkdtemp(prefix="time_to_accuracy_")
     result = train(cfg, run_dir, data, callback=callback)
     best = min(checks, key=lambda c: max(np.max(np.array(c["e_q"]) / PAPER_E_Q),
                                          np.max(np.array(c["e_v"]) / PAPER_E_V))) if checks else None
@@ -75,14 +90,13 @@ def main(argv=None) -> int:
         best_check=best, dataset_seconds=gen_s, check_seconds=check_s,
         epochs=result.metrics["epochs"], stop_reason=result.metrics["stop_reason"],
         train_seconds=result.metrics["train_seconds"], run_dir=str(run_dir),
-        overrides=args.overrides,
+        overrides=overrides,
     )
     for name in ("paper", "half_paper"):
         r = reached.get(name)
-        print(f"{name}: " + (f"reached at epoch {r['epoch']}, {r['wall_s']:.0f} s" if r else "not reached"))
-    if args.json:
-        print(json.dumps(summary))
-    return 0
+        print(f"seed {seed}, {name}: " + (f"reached at epoch {r['epoch']}, {r['wall_s']:.0f} s" if r
+                                          else "not reached"))
+    return summary
 
 
 if __name__ == "__main__":
