@@ -145,6 +145,9 @@ class SystemSpec:
         The ROMs are stiff (a fine FE mesh): OpInf is integrated by BDF instead of DOP853.
     plot_case : str
         The held-out case ``--plot`` draws.
+    also_recipes : tuple of str
+        Other training recipes a config may use with these held-out cases (beams: ``modal-8``,
+        the ``modal`` series plus 8-mode ones; its loads reach the out-of-band frequencies).
     """
 
     system: str
@@ -156,6 +159,7 @@ class SystemSpec:
     paper: bool = False
     stiff: bool = False
     plot_case: str = "modal-decay"
+    also_recipes: tuple[str, ...] = ()
 
     def truth(self) -> MechanicalSystem:
         return get_system(self.system)
@@ -180,7 +184,7 @@ BEAM_TRUTH = Implicit(substeps=32, atol=1e-12)
 
 def _beam(elements: int) -> SystemSpec:
     return SystemSpec(f"beam-{elements}", "modal", f"beam_{elements}.toml", 8, BEAM_HELD_OUT, BEAM_TRUTH,
-                      stiff=True)
+                      stiff=True, also_recipes=("modal-8",))
 
 
 #: The systems (a new one is one entry).
@@ -246,9 +250,10 @@ def config_for(name: str, spec: SystemSpec, path: str | None, m: str | None, qui
 
 
 def _check_data(where: str, cfg, spec: SystemSpec):
-    if (cfg.data.system, cfg.data.recipe) != (spec.system, spec.recipe):
+    if cfg.data.system != spec.system or cfg.data.recipe not in (spec.recipe, *spec.also_recipes):
         raise UserError(f"{where}: data.system, data.recipe = {cfg.data.system!r}, {cfg.data.recipe!r}; "
-                        f"the held-out cases of this entry need {spec.system!r}, {spec.recipe!r}")
+                        f"the held-out cases of this entry need {spec.system!r} and recipe "
+                        f"{' or '.join(repr(r) for r in (spec.recipe, *spec.also_recipes))}")
 
 
 # --------------------------------------------------------------------------- models

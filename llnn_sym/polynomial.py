@@ -106,6 +106,14 @@ def _symmetric_matrix(values: np.ndarray, m: int) -> np.ndarray:
     return A + np.triu(A, 1).T
 
 
+def _upper(matrix, size: int, name: str) -> np.ndarray:
+    """The upper triangle (``numpy.triu_indices`` order) of a symmetric (size, size) matrix."""
+    matrix = np.asarray(matrix, float)
+    if matrix.shape != (size, size):
+        raise ValueError(f"{name} must be ({size}, {size}), got {matrix.shape}")
+    return matrix[np.triu_indices(size)]
+
+
 def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
     """Features of a symmetric P's upper triangle in G^T P G zdot, G = d[z; k(z)]/dz,
     (N, m) each -> (N, m, (m+p)(m+p+1)/2)."""
@@ -119,7 +127,7 @@ def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
 
 def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
                    ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3,
-                   balance: bool = False) -> dict:
+                   balance: bool = False, known_mass=None, known_damping=None) -> dict:
     """Least-squares M (m, m), D (m, m) and T_1..T_degree of M zddot + D zdot + grad V_poly = force.
 
     With ``damping = "quadratic"`` the damping term is G(z)^T P G(z) zdot (llnn_sym.manifold,
@@ -142,8 +150,14 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     damping : {"constant", "quadratic"}
         The damping term (see above).
     balance : bool
-        Divide the equation of coordinate i by the rms of force_i, so that every coordinate's
-        residual counts relative to its own force (else the stiff high modes dominate).
+        Divide the equation of coordinate i by the rms of force_i (less the known terms), so
+        that every coordinate's residual counts relative to its own force (else the stiff
+        high modes dominate).
+    known_mass : (m, m) array_like, optional
+        Hold M at this matrix (its term moves to the right-hand side) instead of fitting it.
+    known_damping : array_like, optional
+        Hold the damping at this matrix: D (m, m), or P (m+p, m+p) with ``damping =
+        "quadratic"``. Known terms are not fitted; the rest is fitted to what they leave.
 
     Returns
     -------
@@ -162,30 +176,44 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     if damping not in ("constant", "quadratic"):
         raise ValueError(f"damping must be 'constant' or 'quadratic', got {damping!r}")
     monomials = _monomials(m, degree)
+    Fm = _symmetric_features(zddot)
     Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
-    A = np.concatenate([_symmetric_features(zddot), Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
+    k, kd = Fm.shape[2], Fd.shape[2]
+    kd_size = m + m * (m + 1) // 2 if damping == "quadratic" else m  # the damping matrix's size
+    known = np.zeros(N * m)
+    if known_mass is not None:
+        known += np.einsum("nip,p->ni", Fm, _upper(known_mass, m, "known_mass")).reshape(-1)
+        Fm = Fm[:, :, :0]
+    if known_damping is not None:
+        known += np.einsum("nip,p->ni", Fd, _upper(known_damping, kd_size, "known_damping")).reshape(-1)
+        Fd = Fd[:, :, :0]
+    A = np.concatenate([Fm, Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
     b = force.reshape(-1)
-    if balance:
-        rms = np.sqrt(np.mean(force**2, axis=0))
+    if balance:  # by what the fitted terms balance: the force less the known terms
+        rms = np.sqrt(np.mean((force - known.reshape(N, m))**2, axis=0))
         w = np.tile(1.0 / np.where(rms > 0, rms, 1.0), N)
-        A, b = A * w[:, None], b * w
+        A, b, known = A * w[:, None], b * w, known * w
     norms = np.linalg.norm(A, axis=0)
     norms[norms == 0] = 1.0
-    k, kd = m * (m + 1) // 2, Fd.shape[2]
+    k_fit, kd_fit = Fm.shape[2], Fd.shape[2]
     weights = np.zeros(A.shape[1])
-    weights[k + kd:] = ridge
-    weights[k:k + kd] = damping_ridge if damping == "quadratic" else 0.0
-    scaled, rhs = A / norms, b
+    weights[k_fit + kd_fit:] = ridge
+    weights[k_fit:k_fit + kd_fit] = damping_ridge if damping == "quadratic" else 0.0
+    scaled, rhs = A / norms, b - known
     if weights.any():
         penalty = np.diag(np.sqrt(weights))[weights > 0]
-        scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([b, np.zeros(penalty.shape[0])])
+        scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([rhs, np.zeros(penalty.shape[0])])
     coef = np.linalg.lstsq(scaled, rhs, rcond=1e-12)[0] / norms
+    residual = float(np.linalg.norm(b - known - A @ coef) / max(np.linalg.norm(b), 1e-300))
+    mass_values = _upper(known_mass, m, "known_mass") if known_mass is not None else coef[:k_fit]
+    damping_values = (_upper(known_damping, kd_size, "known_damping") if known_damping is not None
+                      else coef[k_fit:k_fit + kd_fit])
+    coef = np.concatenate([mass_values, damping_values, coef[k_fit + kd_fit:]])
     tensors = [np.zeros((m,) * d) for d in range(1, degree + 1)]
     for c, a in zip(coef[k + kd:], monomials):
         value = c * math.prod(math.factorial(a.count(i)) for i in set(a))
         for perm in set(itertools.permutations(a)):
             tensors[len(a) - 1][perm] = value
-    residual = float(np.linalg.norm(b - A @ coef) / max(np.linalg.norm(b), 1e-300))
     out = dict(M=_symmetric_matrix(coef[:k], m), tensors=tensors, residual=residual)
     if damping == "quadratic":
         out["P"] = _symmetric_matrix(coef[k:k + kd], m + m * (m + 1) // 2)

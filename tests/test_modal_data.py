@@ -57,3 +57,25 @@ def test_unknown_recipe_names_the_valid_ones():
 
     with pytest.raises(UserError, match="modal, points, free"):
         generate("beam-4", recipe="paper", progress=False)
+
+
+def test_a_mixed_recipe_is_its_parts_generated_alone_and_concatenated():
+    import dataclasses
+
+    from llnn_sym.errors import UserError
+
+    rec = RECIPES["beam-N"]["modal-8"]
+    one = generate("beam-6", recipe="modal", series=2, seed=0, progress=False)
+    short = dict(duration=20 * one.meta["dt"], seed=0, progress=False)
+    mixed = generate("beam-6", recipe="modal-8", **short)
+    assert mixed.series == rec.series == sum(p.series for p in rec.parts)
+    RECIPES["beam-N"]["_part"] = dataclasses.replace(rec.parts[1])
+    try:
+        alone = generate("beam-6", recipe="_part", **short)
+    finally:
+        del RECIPES["beam-N"]["_part"]
+    assert np.array_equal(mixed.q[rec.parts[0].series:], alone.q)
+    assert np.array_equal(mixed.f[:2, :21], generate("beam-6", recipe="modal", series=16, **short).f[:2])
+    assert [p["modes"] for p in mixed.meta["recipe_details"]["parts"]] == [4, 8]
+    with pytest.raises(UserError, match="--series must be 40"):
+        generate("beam-6", recipe="modal-8", series=3, **short)

@@ -118,3 +118,94 @@ def test_fit_recovers_an_exact_quadratic_feature_damping():
     assert fit["residual"] < 1e-11
     np.testing.assert_allclose(fit["P"], P, atol=1e-9)
     np.testing.assert_allclose(fit["M"], M, atol=1e-10)
+
+
+@pytest.mark.parametrize("balance", [False, True])
+def test_known_mass_and_damping_are_held_and_the_potential_fitted_to_the_rest(balance):
+    """fit_lagrangian(known_mass=, known_damping=): those terms are not fitted (a wrong guess
+    of them shows in the potential and the residual, the true ones recover V exactly)."""
+    from llnn_sym.manifold import QuadraticDamping
+
+    rng = np.random.default_rng(2)
+    tensors, M, _ = random_lagrangian(2, rng)
+    A = rng.normal(size=(5, 5))
+    P = A @ A.T
+    z, zd = ca.SX.sym("z", 2), ca.SX.sym("zd", 2)
+    rhs = ca.Function("r", [z, zd], [ca.gradient(polynomial_expr(tensors, z), z)
+                                     + QuadraticDamping(np.zeros((2, 2)), P).force(None, z, zd)])
+    Z, Zd, Zdd = (rng.normal(size=(400, 2)) for _ in range(3))
+    F = Zdd @ M + np.array(rhs.map(400)(Z.T, Zd.T)).T
+    fit = fit_lagrangian(Z, Zd, Zdd, F, 4, damping="quadratic", balance=balance, known_mass=M, known_damping=P)
+    assert fit["residual"] < 1e-11
+    np.testing.assert_array_equal(fit["M"], M)
+    np.testing.assert_allclose(fit["P"], P, rtol=1e-15)
+    for got, want in zip(fit["tensors"], tensors):
+        np.testing.assert_allclose(got, want, atol=1e-9)
+    wrong = fit_lagrangian(Z, Zd, Zdd, F, 4, damping="quadratic", balance=balance, known_mass=1.1 * M,
+                           known_damping=P)
+    assert wrong["residual"] > 1e-3  # a held term is not refitted
+    with pytest.raises(ValueError, match=r"known_damping must be \(5, 5\)"):
+        fit_lagrangian(Z, Zd, Zdd, F, 4, damping="quadratic", known_damping=np.eye(2))
+
+
+def test_known_latent_matrices_are_the_fe_matrices_seen_through_the_manifold():
+    """train.fit_known: J0^T M J0 and B^T C B with G^T P G = J(z)^T C J(z), J = dD/dz (finite differences)."""
+    from llnn_sym.manifold import feature_jacobian_np
+    from training.trainer import known_latent_matrices
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(n=6, m=2, encoder_depth=0, decoder_depth=0, damping="quadratic", manifold="quadratic",
+                      potential_depth=1, potential_width=8, kinetic_width=8)
+    model = LLNN(cfg).double()
+    rng = np.random.default_rng(3)
+    with torch.no_grad():
+        model.decoder[0].weight.copy_(torch.as_tensor(rng.normal(size=(6, 2))))
+        model.manifold.copy_(torch.as_tensor(rng.normal(size=(6, 3))))
+        model.q_scale.copy_(torch.as_tensor(rng.uniform(0.5, 2.0, size=6)))
+    A, B = rng.normal(size=(6, 6)), rng.normal(size=(6, 6))
+    Mq, Cq = A @ A.T, B @ B.T
+    M_lat, P = known_latent_matrices(model, Mq, Cq)
+    z = rng.normal(size=2)
+    decode = lambda x: model.decode(torch.as_tensor(x)[None])[0].detach().numpy()  # noqa: E731
+    J = np.stack([(decode(z + h) - decode(z - h)) / 2e-6 for h in 1e-6 * np.eye(2)], axis=1)
+    G = np.vstack([np.eye(2), feature_jacobian_np(z[None])[0]])
+    np.testing.assert_allclose(G.T @ P @ G, J.T @ Cq @ J, rtol=1e-7)
+    J0 = np.stack([(decode(h) - decode(-h)) / 2e-6 for h in 1e-6 * np.eye(2)], axis=1)
+    np.testing.assert_allclose(M_lat, J0.T @ Mq @ J0, rtol=1e-7)
+    assert known_latent_matrices(model, Mq)[1] is None
+
+
+def test_fit_known_needs_a_fitted_pod_start_and_quadratic_damping():
+    from training.config import DataConfig
+
+    model = ModelConfig(n=6, m=2, encoder_depth=0, decoder_depth=0, damping="reference", potential_degree=4)
+    data = DataConfig(system="beam-2")
+    with pytest.raises(ConfigError, match="needs train.init = 'fit' and train.pod = true"):
+        RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass", pod=True))
+    with pytest.raises(ConfigError, match="needs model.damping = 'quadratic'"):
+        RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass-damping", pod=True, init="fit"))
+    with pytest.raises(ConfigError, match="train.fit_known = 'all'"):
+        TrainConfig(fit_known="all")
+    RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass", pod=True, init="fit"))
+
+
+def test_an_uncentered_start_with_the_fe_mass_and_damping_passes_through_zero(tmp_path):
+    """train.center = false and train.fit_known = "mass-damping" on a beam: q_shift = 0 (the
+    manifold passes through the equilibrium), the start's latent mass and P are the FE model's."""
+    from training.config import DataConfig
+    from training.trainer import known_latent_matrices, system_matrices
+
+    data = generate("beam-4", recipe="modal", series=4, seed=0, progress=False)
+    model = ModelConfig(n=data.n, m=2, potential_degree=4, damping="quadratic", manifold="quadratic",
+                        encoder_depth=0, decoder_depth=0, potential_depth=1, potential_width=8, kinetic_width=8)
+    cfg = RunConfig(model, data=DataConfig(system="beam-4"),
+                    train=TrainConfig(epochs=1, lr=1e-12, damping_lr=1e-12, min_lr=0.0, pod=True, pod_inner="mass",
+                                      scale="global", center=False, init="fit", fit_balance=True,
+                                      fit_known="mass-damping", dtype="float64"))
+    fitted = train(cfg, tmp_path, data, progress=False).model
+    assert not fitted.q_shift.any()
+    assert not fitted.decode(torch.zeros(1, 2, dtype=torch.float64)).any()
+    M_lat, P = known_latent_matrices(fitted, *system_matrices("beam-4", data.n))
+    np.testing.assert_allclose(fitted.W(torch.zeros(1, 2, dtype=torch.float64))[0].detach().numpy(), M_lat,
+                               rtol=1e-6, atol=1e-9 * np.abs(M_lat).max())
+    np.testing.assert_allclose(fitted.damping_P().detach().numpy(), P, rtol=1e-6, atol=1e-8 * np.abs(P).max())

@@ -142,3 +142,15 @@ def test_in_child_returns_the_result_and_its_peak_memory():
     assert result == dict(total=big * 2**17) and peak > big and start > 0
     with pytest.raises(RuntimeError, match="ZeroDivisionError"):
         reach.in_child(lambda: 1 / 0)
+
+
+def test_a_config_on_another_recipe_is_refused_unless_the_entry_allows_it():
+    from pathlib import Path
+
+    from llnn_sym.errors import UserError
+    from training.config import load_config
+
+    cfg = load_config(Path(__file__).parents[1] / "training" / "configs" / "beam_17_m8.toml")
+    reach._check_data("config", cfg, reach.SYSTEMS["beam-17"])  # modal-8: the beam's held-out cases apply
+    with pytest.raises(UserError, match="need 'five-dof' and recipe 'paper'"):
+        reach._check_data("config", cfg, reach.SYSTEMS["five-dof"])

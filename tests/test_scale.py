@@ -103,11 +103,11 @@ def test_a_pod_run_trains_selects_on_global_error_and_scores_the_last_epoch(tmp_
 
 
 def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
-    from training.trainer import system_mass
+    from training.trainer import system_matrices
 
     data = generate("beam-6", recipe="modal", series=3, seed=0, progress=False)
     n = data.n
-    M = system_mass("beam-6", data.n)
+    M, _ = system_matrices("beam-6", data.n)
     model = LLNN(ModelConfig(n=n, m=3, encoder_depth=0, decoder_depth=0, potential_depth=1,
                              potential_width=8, kinetic_width=8)).double()
     q, f = data.q.reshape(-1, n), data.f.reshape(-1, n)
@@ -121,10 +121,10 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
     np.testing.assert_allclose(gram / gram[0, 0], np.eye(3), atol=1e-10)
     np.testing.assert_allclose(J_enc, J_dec.T @ M / gram[0, 0], rtol=1e-8, atol=1e-12)  # encoder = Phi^T M / ...
     with pytest.raises(ConfigError, match="pod_inner = 'mass'"):
-        system_mass("no-such-system", 3)
+        system_matrices("no-such-system", 3)
 
 
-@pytest.mark.parametrize("name", ["two_dof", "five_dof", "duffing_50", "beam_17", "beam_335"])
+@pytest.mark.parametrize("name", ["two_dof", "five_dof", "duffing_50", "beam_17", "beam_17_m8", "beam_335"])
 def test_every_shipped_config_loads_and_builds_its_model(name):
     from pathlib import Path
 

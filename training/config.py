@@ -26,6 +26,7 @@ PROJECTIONS = ("paper", "consistent")
 POD_INNERS = ("euclidean", "mass")
 SELECTIONS = ("active", "global")
 INITS = ("default", "fit")
+FIT_KNOWN = ("none", "mass", "mass-damping")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +116,13 @@ class TrainConfig:
         of the largest (so a DOF that barely moves does not blow up its residual);
         ``global`` is one scale for all DOFs, the rms std (for large models whose DOFs
         differ by orders of magnitude, e.g. axial and transverse displacements).
+    center : bool
+        ``normalize`` shifts q by its training mean (q_shift). ``false``: q_shift = 0, so
+        that a POD model's (quadratic) manifold passes through q = 0, the structure's
+        equilibrium: a von Karman beam's axial DOFs have a nonzero mean (u ~ w'^2), and a
+        manifold through the mean misplaces the axial stretch of every shape (beam-17,
+        m = 8: the true-physics Galerkin ROM on the centered manifold 15-86 % off,
+        uncentered 1-10 %).
     pod : bool
         Fix the linear autoencoder (``model.encoder_depth = decoder_depth = 0``) to the
         POD basis of the normalized training displacements: decode z = s Phi z,
@@ -147,6 +155,15 @@ class TrainConfig:
         so that the high modes' large stiffness forces do not dominate the residual (on the
         beam it halves the held-out errors of the fitted start but for one case; see
         benchmarks/RESULTS.md, "Quadratic manifolds").
+    fit_known : {"none", "mass", "mass-damping"}
+        What that fit takes from the FE model ``data.system`` (constant mass M and damping C,
+        as an FE code gives them) instead of fitting it: ``mass`` holds the latent mass at
+        J0^T M J0 (J0 the POD decoder's Jacobian), ``mass-damping`` also the damping at the
+        manifold's exact projection P = B^T C B, B = [J0, Theta] (``model.damping =
+        "quadratic"``: then G^T P G = J^T C J). Only the potential is fitted from the data.
+        Needs ``train.pod``. On beam-17 at m = 8 the fitted mass and damping were 28-107 %
+        off on held-out cases, mostly the damping of the slaved axial motion
+        (benchmarks/RESULTS.md, "Beam-17 at m = 8").
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
@@ -178,6 +195,7 @@ class TrainConfig:
     checkpoint_every: int = 10
     normalize: bool = True
     scale: str = "per-dof"
+    center: bool = True
     pod: bool = False
     pod_inner: str = "euclidean"
     projection: str = "paper"
@@ -185,6 +203,7 @@ class TrainConfig:
     init: str = "default"
     fit_ridge: float = 0.0
     fit_balance: bool = False
+    fit_known: str = "none"
     threads: int = 1
 
     def __post_init__(self):
@@ -206,7 +225,7 @@ class TrainConfig:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
         for key, allowed in (("scheduler", SCHEDULERS), ("scale", SCALES),
                              ("projection", PROJECTIONS), ("pod_inner", POD_INNERS), ("selection", SELECTIONS),
-                             ("init", INITS)):
+                             ("init", INITS), ("fit_known", FIT_KNOWN)):
             if getattr(self, key) not in allowed:
                 raise ConfigError(
                     f"train.{key} = {getattr(self, key)!r}; expected one of {', '.join(allowed)}"
@@ -238,6 +257,12 @@ class RunConfig:
         if self.model.manifold == "quadratic" and not self.train.pod:
             raise ConfigError("model.manifold = 'quadratic' is fitted to the residual off the POD "
                               "subspace: it needs train.pod = true")
+        if self.train.fit_known != "none" and (self.train.init != "fit" or not self.train.pod):
+            raise ConfigError(f"train.fit_known = {self.train.fit_known!r} holds parts of the fitted start on "
+                              "the POD projection of the FE model: it needs train.init = 'fit' and train.pod = true")
+        if self.train.fit_known == "mass-damping" and self.model.damping != "quadratic":
+            raise ConfigError("train.fit_known = 'mass-damping' projects the FE damping on the manifold's "
+                              f"features: it needs model.damping = 'quadratic' (got {self.model.damping!r})")
         if self.train.pod_inner != "euclidean" and not self.train.pod:
             raise ConfigError("train.pod_inner weights the POD basis: it needs train.pod = true")
         if self.train.selection != "active" and not self.train.rollout_seconds:

@@ -34,7 +34,7 @@ from llnn_sym.errors import DatasetError, UserError
 from llnn_sym.systems import get_system, is_user_spec
 from llnn_sym.systems.user import resolve_spec, spec_sha256
 
-from .modal_data import ModalRecipe, generate_modal
+from .modal_data import MixedRecipe, ModalRecipe, generate_modal
 
 #: Arrays every dataset file must hold, with their axes.
 REQUIRED_ARRAYS = {"t": "(S, N)", "q": "(S, N, n)", "qdot": "(S, N, n)", "qddot": "(S, N, n)",
@@ -81,11 +81,14 @@ class Recipe:
         return dofs
 
 
+_BEAM_MODAL = ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 4,
+                          "ours: loads on the first 4 bending modes and initial "
+                          "displacements in their span, up to 2 thicknesses")
 #: family -> recipe name -> Recipe (harmonic forcing from rest, RK4) or ModalRecipe (global
 #: modes, implicit; training/modal_data.py). ``five-dof`` is ``duffing-5``: the chain recipes
 #: apply to every ``duffing-N``; the beam recipes to ``beam-N`` and ``cantilever-N``; the
 #: ``user`` recipes to user systems (``FILE.py[:FACTORY]``, any n).
-RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
+RECIPES: dict[str, dict[str, Recipe | ModalRecipe | MixedRecipe]] = {
     "two-dof": {
         "paper": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0), "section 3.2"),
         "noisy": Recipe(50, (0, 1), (-5.0, 5.0), (0.0, 5.0),
@@ -101,15 +104,19 @@ RECIPES: dict[str, dict[str, Recipe | ModalRecipe]] = {
                                  "8-mode POD-Galerkin ROM is 3 % off on its validation series)"),
     },
     "beam-N": {
-        "modal": ModalRecipe(16, 4, "modal", (0.02, 0.2), (0.0, 2.0), (0.5, 1.5), 8, 8.0, 50, 4,
-                             "ours: loads on the first 4 bending modes and initial "
-                             "displacements in their span, up to 2 thicknesses"),
+        "modal": _BEAM_MODAL,
         "points": ModalRecipe(16, 4, "points", (0.2, 1.5), (0.0, 0.0), (0.2, 1.2), 8, 8.0, 50,
                               4, "ours: point loads at x/L = 0.2, 0.5, 0.7 from rest",
                               points=(0.2, 0.5, 0.7)),
         "free": ModalRecipe(16, 4, "none", (0.0, 0.0), (0.5, 3.0), (0.0, 0.0), 1, 8.0, 50, 4,
                             "ours: free motion from displacements in the span of the first "
                             "4 bending modes, 0.5 to 3 thicknesses"),
+        "modal-8": MixedRecipe(
+            (_BEAM_MODAL, dataclasses.replace(_BEAM_MODAL, series=24, modes=8,
+                                              source="the modal recipe on the first 8 bending modes")),
+            "ours: the modal recipe's 16 series, then 24 of the same on the first 8 bending modes "
+            "(for m = 8: the 4-mode data leave modes 5-8 undetermined, the 8-mode data alone "
+            "under-weight the low modes; benchmarks/RESULTS.md, \"Beam-17 at m = 8\")"),
     },
     "user": {
         "paper": Recipe(50, None, (-5.0, 5.0), (0.0, 5.0),
@@ -306,6 +313,18 @@ def generate(
     for name, value in (("duration", duration), ("dt", dt)):
         if value is not None and not value > 0:
             raise UserError(f"{name} must be positive, got {value}")
+    if isinstance(rec, MixedRecipe):
+        if S != rec.series:
+            raise UserError(f"recipe {recipe!r} mixes {' + '.join(str(p.series) for p in rec.parts)} series of "
+                            f"its parts: --series must be {rec.series} (or not given), got {S}")
+        parts = [_generate_global(sysm, recipe, part, part.series, seed, duration, dt, progress)
+                 for part in rec.parts]
+        if any(p.t.shape[1] != parts[0].t.shape[1] or not np.allclose(p.t[0], parts[0].t[0]) for p in parts):
+            raise ValueError(f"recipe {recipe!r}: its parts must share one time grid (periods, samples_per_period)")
+        ds = Dataset(**{k: np.concatenate([p.arrays()[k] for p in parts]) for k in parts[0].arrays()},
+                     meta=dict(parts[0].meta, series=S, recipe_details=dict(
+                         source=rec.source, parts=[p.meta["recipe_details"] for p in parts])))
+        return add_noise(ds, noise, seed) if noise > 0 else ds
     if isinstance(rec, ModalRecipe):
         ds = _generate_global(sysm, recipe, rec, S, seed, duration, dt, progress)
         return add_noise(ds, noise, seed) if noise > 0 else ds

@@ -59,6 +59,19 @@ class ModalRecipe:
             raise ValueError(f"loads must be one of {LOADS}, got {self.loads!r}")
 
 
+@dataclasses.dataclass(frozen=True)
+class MixedRecipe:
+    """Several global-mode recipes on one time grid, their series concatenated in order
+    (each part drawn with the dataset's seed, as if generated alone)."""
+
+    parts: tuple[ModalRecipe, ...]
+    source: str
+
+    @property
+    def series(self) -> int:
+        return sum(part.series for part in self.parts)
+
+
 def _is_beam(system: MechanicalSystem) -> bool:
     return "thickness" in system.params
 

@@ -193,7 +193,8 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
 
 
 def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
-                  f: torch.Tensor, ridge: float = 0.0, balance: bool = False) -> float:
+                  f: torch.Tensor, ridge: float = 0.0, balance: bool = False,
+                  mass=None, damping=None) -> float:
     """Start the model at the least-squares Lagrangian of its latent data.
 
     :func:`llnn_sym.polynomial.fit_lagrangian` fits W zddot + D zdot + grad V_poly(z) =
@@ -213,6 +214,10 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     ----------
     q, qdot, qddot, f : (N, n) tensors
         Training samples.
+    mass, damping : (n, n) array_like, optional
+        The FE model's constant mass and damping matrices (``train.fit_known``): the fit then
+        holds the latent mass at J0^T M J0 and the quadratic damping at P = B^T C B
+        (:func:`known_latent_matrices`) and fits the rest.
 
     Returns
     -------
@@ -227,9 +232,10 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         z, zd, zdd, _ = latent_kinematics(model, q, qdot, qddot)
         target = latent_input(model, z, f)
         as_np = lambda t: t.double().numpy()  # noqa: E731
+        known_mass, known_damping = known_latent_matrices(model, mass, damping)
         fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree,
                              ridge=ridge, damping="quadratic" if cfg.damping == "quadratic" else "constant",
-                             balance=balance)
+                             balance=balance, known_mass=known_mass, known_damping=known_damping)
         es = float(model.energy_scale)
         eigenvalues = np.linalg.eigvalsh(0.5 * (fit["M"] + fit["M"].T))
         if not eigenvalues.max() > 0:
@@ -269,21 +275,42 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     return fit["residual"]
 
 
-def system_mass(name: str, n: int) -> np.ndarray:
-    """The constant mass matrix (n, n) of the built-in system ``name`` (``train.pod_inner = "mass"``),
-    checked to have the data's n."""
+def known_latent_matrices(model: LLNN, mass=None, damping=None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The FE model's constant mass and damping seen by a POD model's latent coordinates.
+
+    With decode(z) = q_shift + q_scale * (W z + Theta k(z)) (W the fixed linear decoder,
+    Theta = 0 on a linear manifold), J0 = q_scale W and B = q_scale [W, Theta]:
+    the latent mass J0^T M J0 (m, m) (the constant part of J^T M J; the rest, through
+    Theta, is the inertia of the slaved motion, neglected) and P = B^T C B (m+p, m+p), with
+    which G^T P G = J^T C J exactly. None where the matrix is not given.
+    """
+    (dec,) = linear_layers(model.decoder)
+    scale = model.q_scale.double().numpy()[:, None]
+    J0 = scale * dec.weight.detach().double().numpy()
+    known_mass = None if mass is None else J0.T @ np.asarray(mass) @ J0
+    if damping is None:
+        return known_mass, None
+    theta = (model.manifold.double().numpy() if model.cfg.manifold == "quadratic"
+             else np.zeros((J0.shape[0], model.cfg.m * (model.cfg.m + 1) // 2)))
+    B = np.hstack([J0, scale * theta])
+    return known_mass, B.T @ np.asarray(damping) @ B
+
+
+def system_matrices(name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The constant mass and damping matrices (n, n) each of the built-in system ``name``
+    (``train.pod_inner = "mass"``, ``train.fit_known``), checked to have the data's n."""
     from llnn_sym.structural import ConstantMassForm
     from llnn_sym.systems import get_system
 
     try:
-        M = ConstantMassForm.from_system(get_system(name)).M.toarray()
+        form = ConstantMassForm.from_system(get_system(name))
     except ValueError as exc:
-        raise ConfigError(f"train.pod_inner = 'mass' needs the mass matrix of data.system = {name!r}: "
-                          f"{exc}") from None
-    if M.shape != (n, n):
-        raise ConfigError(f"train.pod_inner = 'mass': data.system = {name!r} has n = {M.shape[0]} DOFs, "
-                          f"the data n = {n}; set data.system to the data's system")
-    return M
+        raise ConfigError(f"train.pod_inner = 'mass' and train.fit_known need the constant mass and damping "
+                          f"matrices of data.system = {name!r}: {exc}") from None
+    if form.M.shape != (n, n):
+        raise ConfigError(f"train.pod_inner = 'mass' / train.fit_known: data.system = {name!r} has "
+                          f"n = {form.M.shape[0]} DOFs, the data n = {n}; set data.system to the data's system")
+    return form.M.toarray(), form.C.toarray()
 
 
 def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
@@ -355,15 +382,21 @@ def train(
     n = cfg.model.n
     if tc.normalize:
         norm = fit_normalization(train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n), tc.scale)
-        model.set_normalization(norm["q_shift"], norm["q_scale"], norm["energy_scale"])
+        model.set_normalization(norm["q_shift"] if tc.center else 0.0 * norm["q_shift"], norm["q_scale"],
+                                norm["energy_scale"])
         scales = LossScales(torch.as_tensor(norm["q_scale"], dtype=dtype), norm["f_scale"])
     else:
         scales = LossScales.unit(n, dtype)
+    M = C = None
+    if tc.pod_inner == "mass" or tc.fit_known != "none":
+        M, C = system_matrices(cfg.data.system, n)
     if tc.pod:
         fix_pod_autoencoder(model, train_ds.q.reshape(-1, n), train_ds.f.reshape(-1, n),
-                            system_mass(cfg.data.system, n) if tc.pod_inner == "mass" else None)
+                            M if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
-        init_from_fit(model, *train_t, ridge=tc.fit_ridge, balance=tc.fit_balance)
+        init_from_fit(model, *train_t, ridge=tc.fit_ridge, balance=tc.fit_balance,
+                      mass=M if tc.fit_known != "none" else None,
+                      damping=C if tc.fit_known == "mass-damping" else None)
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
