@@ -121,7 +121,7 @@ class TrainConfig:
         that a POD model's (quadratic) manifold passes through q = 0, the structure's
         equilibrium: a von Karman beam's axial DOFs have a nonzero mean (u ~ w'^2), and a
         manifold through the mean misplaces the axial stretch of every shape (beam-17,
-        m = 8: the true-physics Galerkin ROM on the centered manifold 15-86 % off,
+        m = 8: the true-physics Galerkin ROM on the centered manifold 12-86 % off,
         uncentered 1-10 %).
     pod : bool
         Fix the linear autoencoder (``model.encoder_depth = decoder_depth = 0``) to the
@@ -161,9 +161,9 @@ class TrainConfig:
         J0^T M J0 (J0 the POD decoder's Jacobian), ``mass-damping`` also the damping at the
         manifold's exact projection P = B^T C B, B = [J0, Theta] (``model.damping =
         "quadratic"``: then G^T P G = J^T C J). Only the potential is fitted from the data.
-        Needs ``train.pod``. On beam-17 at m = 8 the fitted mass and damping were 28-107 %
-        off on held-out cases, mostly the damping of the slaved axial motion
-        (benchmarks/RESULTS.md, "Beam-17 at m = 8").
+        Needs ``train.pod``. On beam-17 at m = 8 the start fitted from data alone was 25-105 %
+        off on held-out cases, with the FE mass and damping 1.7-5.7 %: the data do not
+        determine the damping of the slaved axial motion (benchmarks/RESULTS.md, "Beam-17 at m = 8").
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
