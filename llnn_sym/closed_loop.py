@@ -4,7 +4,7 @@ Each control period :func:`run_closed_loop` measures the true physical state
 (q, qdot), lifts it to the prediction model's state with ``model.lift``
 (encoder and its Jacobian for a ROM), solves the MPC, applies the first input
 to the true plant, which cvodes integrates over the period (with the
-disturbance as an exact function of time), and records everything. A failed
+disturbance as an exact function of time; see :func:`plant_step`), and records everything. A failed
 solve never stops the loop: the fallback input (the last applied one, or zero)
 is applied and the failure is counted.
 
@@ -15,57 +15,103 @@ Scenarios (:data:`SCENARIOS`, run by :func:`run_scenario` and ``llnn mpc``):
 ``vibration-suppression``  five-dof: a multi-sine force on DOF 5; the controller
                            pushes DOF 5 only, |F| <= 0.5, to cut mass 5's RMS
                            displacement relative to no control.
+``beam-vibration``         beam-335 (n = 1002 finite-element DOFs): a multi-sine point
+                           load at x = 0.35 L near the first two bending frequencies; one
+                           transverse force at midspan, |F| <= 0.5 N, to cut the RMS of the
+                           midspan deflection w relative to no control.
+
+A large full-order constant-mass structure (n >= 100, such as the beam) is integrated
+by the project's generalized-alpha integrator (sparse, banded) instead of cvodes on its
+dense ode, in the closed loop and in the uncontrolled reference alike.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import casadi as ca
 import numpy as np
 
 from .errors import UserError
+from .implicit import integrate_implicit
 from .integrate import simulate
 from .mechanics import MechanicalSystem
 from .mpc import MPC, MPCSettings, actuation_matrix
+from .structural import ConstantMassForm
 from .systems import get_system
+from .systems.beam import Beam
 
 FALLBACKS = ("hold", "zero")
+#: generalized-alpha steps per period of the lowest mode of a structural plant, and the
+#: Newton atol (m): the beams' truth of benchmarks/reach.py (T1 / 50 samples, 32 steps each)
+IMPLICIT_STEPS_PER_T1 = 1600
+IMPLICIT_ATOL = 1e-12
+#: the beam-vibration actuator's node: x = 168 / 335 L (an odd mesh has no midspan node)
+BEAM_MIDSPAN_NODE = 168
 
 
 @dataclasses.dataclass(frozen=True)
 class MultiSine:
-    """A force sum_i a_i sin(w_i t + phi_i) on one physical DOF.
+    """A force s(t) b with s(t) = sum_i a_i sin(w_i t + phi_i) and a fixed load shape b.
 
     Parameters
     ----------
-    dof : int
-        0-based index of the physical coordinate pushed.
     amplitudes, frequencies, phases : tuple of float
         a_i, w_i (rad/s), phi_i (rad); same lengths.
+    dof : int, optional
+        0-based index of the one physical coordinate pushed (b its unit vector), or
+    load : tuple of float, optional
+        The (n,) load shape b, e.g. a beam's consistent nodal load of a point force.
+        Give exactly one of ``dof`` and ``load``.
     """
 
-    dof: int
     amplitudes: tuple
     frequencies: tuple
     phases: tuple
+    dof: int | None = None
+    load: tuple | None = None
+
+    def __post_init__(self):
+        if (self.dof is None) == (self.load is None):
+            raise ValueError("MultiSine: give exactly one of dof and load")
+
+    def shape(self, n: int) -> np.ndarray:
+        """The (n,) load shape b."""
+        if self.load is None:
+            return np.eye(n)[self.dof]
+        b = np.asarray(self.load, float)
+        if b.shape != (n,):
+            raise UserError(f"the disturbance's load has {b.size} entries, the plant n = {n}")
+        return b
+
+    def signal(self, t):
+        """s(t) at time ``t`` (a float or a CasADi symbol)."""
+        return sum(a * ca.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
 
     def force(self, t, n: int):
         """The (n,) force at time ``t`` (a float or a CasADi symbol)."""
-        value = sum(a * ca.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
-        return ca.vertcat(*[value if i == self.dof else 0 * t for i in range(n)])
+        return self.signal(t) * ca.sparsify(ca.DM(self.shape(n)))
 
     def samples(self, t: np.ndarray, n: int) -> np.ndarray:
         """(N, n) force on the times ``t`` (N,)."""
-        return np.array([np.array(self.force(float(tk), n), float).ravel() for tk in np.ravel(t)])
+        t = np.ravel(np.asarray(t, float))
+        values = sum(a * np.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
+        return np.asarray(values)[:, None] * self.shape(n)[None, :]
 
 
 def plant_step(plant: MechanicalSystem, period: float, disturbance: MultiSine | None = None,
-               rtol: float = 1e-8, atol: float = 1e-10) -> ca.Function:
-    """``step(x, u, t0) -> x_next``: the plant over one period by cvodes.
+               rtol: float = 1e-8, atol: float = 1e-10):
+    """``step(x, u, t0) -> x_next``: the plant over one period.
 
-    u (n,) is the control force, held over [t0, t0 + period]; the disturbance
-    is added as an exact function of time.
+    u (n,) is the control force, held over [t0, t0 + period]; the disturbance is
+    added as an exact function of time. A large full-order constant-mass structure
+    (:func:`structural_form`) is integrated by generalized-alpha
+    (:func:`implicit_step`), any other plant by cvodes (``rtol``, ``atol``) and
+    the step is a ``casadi.Function``.
     """
+    form = structural_form(plant)
+    if form is not None:
+        return implicit_step(form, period, disturbance)
     sx = plant.with_sym("SX")
     x, u, t0, tau = ca.SX.sym("x", 2 * sx.m), ca.SX.sym("u", sx.n), ca.SX.sym("t0"), ca.SX.sym("tau")
     force = u if disturbance is None else u + disturbance.force(t0 + tau, sx.n)
@@ -74,6 +120,58 @@ def plant_step(plant: MechanicalSystem, period: float, disturbance: MultiSine | 
     xm, um, tm = ca.MX.sym("x", 2 * sx.m), ca.MX.sym("u", sx.n), ca.MX.sym("t0")
     return ca.Function("plant_step", [xm, um, tm], [F(x0=xm, p=ca.vertcat(um, tm))["xf"]],
                        ["x", "u", "t0"], ["x_next"])
+
+
+def structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
+    """The constant-mass form of a large full-order structure (n >= 100), else None."""
+    if system.encoder is not None or system.m < 100:
+        return None
+    try:
+        return ConstantMassForm.from_system(system)
+    except ValueError:
+        return None
+
+
+def implicit_substeps(form: ConstantMassForm, interval: float) -> int:
+    """Generalized-alpha steps over ``interval`` s: a step of at most T1 / :data:`IMPLICIT_STEPS_PER_T1`."""
+    T1 = 2 * np.pi / form.modes(1)[0][0]
+    return max(1, math.ceil(interval * IMPLICIT_STEPS_PER_T1 / T1 - 1e-9))
+
+
+def implicit_step(form: ConstantMassForm, period: float, disturbance: MultiSine | None = None):
+    """``step(x, u, t0) -> x_next`` (2n,) of a constant-mass structure by generalized-alpha.
+
+    Each period is one :func:`llnn_sym.implicit.integrate_implicit` run from the
+    measured state (its acceleration consistent with the force at t0, the new held
+    u included), :func:`implicit_substeps` steps, Newton atol :data:`IMPLICIT_ATOL`.
+    """
+    n, substeps = form.n, implicit_substeps(form, period)
+    shape = None if disturbance is None else disturbance.shape(n)
+
+    def step(x, u, t0):
+        x, u = np.asarray(x, float).ravel(), np.asarray(u, float).ravel()
+        force = ((lambda t: u[None]) if shape is None else
+                 (lambda t: (u + disturbance.signal(t) * shape)[None]))
+        sol = integrate_implicit(form, force, np.array([t0, t0 + period]), x[None, :n], x[None, n:],
+                                 substeps=substeps, atol=IMPLICIT_ATOL)
+        return np.r_[sol.q[0, -1], sol.qdot[0, -1]]
+
+    return step
+
+
+def free_response(plant: MechanicalSystem, t: np.ndarray, q0, disturbance: MultiSine | None) -> np.ndarray:
+    """(N, n) positions of the uncontrolled plant from rest at ``q0`` on the grid ``t`` (N,),
+    by the integrator :func:`plant_step` uses for it (the same step on a structure)."""
+    n, q0 = plant.n, np.asarray(q0, float)
+    form = structural_form(plant)
+    if form is None:
+        u = None if disturbance is None else (lambda tk: disturbance.force(tk, n))
+        return simulate(plant, t=t, y0=(q0, np.zeros(n)), u=u).q
+    shape = np.zeros(n) if disturbance is None else disturbance.shape(n)
+    signal = (lambda tk: 0.0) if disturbance is None else disturbance.signal
+    sol = integrate_implicit(form, lambda tk: (signal(tk) * shape)[None], t, q0[None], np.zeros((1, n)),
+                             substeps=implicit_substeps(form, t[1] - t[0]), atol=IMPLICIT_ATOL)
+    return sol.q[0]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,7 +237,7 @@ def run_closed_loop(mpc: MPC, plant: MechanicalSystem, q0, qdot0=None, *, steps:
     mpc : MPC
         Built on a prediction model (truth or ROM) with ``model.n == plant.n``.
     plant : MechanicalSystem
-        The true system, integrated by cvodes.
+        The true system, integrated by :func:`plant_step` (cvodes, or generalized-alpha for a large structure).
     q0, qdot0 : (n,) array_like
         Initial physical state (qdot0 default zero).
     steps : int
@@ -213,6 +311,35 @@ class Scenario:
     rms_dof: int | None = None
 
 
+def _beam_vibration() -> Scenario:
+    """beam-335: a multi-sine point load at x = 0.35 L; one force at midspan, |F| <= 0.5 N."""
+    beam = Beam(elements=335)  # the plant's mesh: n = 1002, omega_1 = 32.9 rad/s (T1 = 0.191 s)
+    n = beam.n
+    mid = int(beam.dofs("w")[BEAM_MIDSPAN_NODE - 1])  # inner nodes 1 .. 334 carry the free DOFs
+    Q = np.ones(2 * n)  # a small weight on the whole beam's motion keeps the QP's Hessian definite
+    Q[mid], Q[n + mid] = 1e6, 1e3  # midspan w in mm^2 and its velocity in (mm / 31.6 ms)^2
+    return Scenario(
+        name="beam-vibration",
+        plant="beam-335",
+        description="multi-sine point load at x = 0.35 L near modes 1 and 2; one force at midspan, "
+                    "|F| <= 0.5 N; RMS of the midspan w",
+        q0=(0.0,) * n,
+        target_q=(0.0,) * n,
+        # 10 ms periods (T1 / 19) over a 0.2 s horizon (one T1), the real-time iteration. The
+        # stage cost as terminal cost: the LQR cost-to-go of the lightly damped modes has a
+        # condition number of 1e9, and with it DAQP's steps leave gaps of 1e-6 and no cold
+        # start converges (measured: RMS 1.6x the uncontrolled one; with "stage" 0.07x)
+        settings=MPCSettings(horizon=20, period=0.01, Q=tuple(Q), R=0.01, terminal="stage",
+                             u_min=-0.5, u_max=0.5, method="rti", hessian="gauss-newton"),
+        steps=300,
+        input_matrix=tuple((float(i == mid),) for i in range(n)),
+        # 0.15 N near mode 1 (1.1 N static at midspan deflects it by h = 1 mm), 0.1 N near mode 2
+        disturbance=MultiSine(amplitudes=(0.15, 0.1), frequencies=(31.0, 88.0), phases=(0.0, 1.0),
+                              load=tuple(beam.point_load(0.35 * beam.length))),
+        rms_dof=mid,
+    )
+
+
 SCENARIOS = {
     "snap-through": Scenario(
         name="snap-through",
@@ -242,6 +369,7 @@ SCENARIOS = {
                               phases=(0.0, 1.0, 2.0)),
         rms_dof=4,
     ),
+    "beam-vibration": _beam_vibration(),
 }
 
 
@@ -304,11 +432,11 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
     if q0 is not sc.q0 or target_q is not sc.target_q:
         summary.update(q0=list(map(float, q0)), target_q=list(map(float, target_q)))
     if sc.rms_dof is not None:
-        free = simulate(plant, t=result.t, y0=(q0, np.zeros(plant.n)),
-                        u=lambda t: sc.disturbance.force(t, plant.n))
+        free = free_response(plant, result.t, q0, sc.disturbance)
         summary["rms_dof"] = sc.rms_dof
+        summary["rms_coordinate"] = plant.coordinate_names[sc.rms_dof]
         summary["rms_controlled"] = float(np.sqrt(np.mean(result.q[:, sc.rms_dof] ** 2)))
-        summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free.q[:, sc.rms_dof] ** 2)))
+        summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free[:, sc.rms_dof] ** 2)))
     return result, summary
 
 

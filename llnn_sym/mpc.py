@@ -51,10 +51,13 @@ from pathlib import Path
 import casadi as ca
 import control
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg
 
 from .errors import UserError
 from .integrate import discretize
 from .mechanics import MechanicalSystem
+from .structural import to_scipy
 
 #: IPOPT return statuses that count as a usable solution
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -74,6 +77,10 @@ QP_FAILURES = {"-1": "infeasible", "-2": "cycling", "-3": "unbounded", "-4": "it
 #: largest violation of a QP step's bounds or linearized constraints, relative to
 #: max(1, |bound|), that still counts as feasible
 QP_PRIMAL_TOL = 1e-8
+#: largest change of a QP step's states, relative to max(1, |w|), by recomputing them from its
+#: inputs through the linearized dynamics that is still round-off (DAQP's on beam-335's
+#: QPs: <= 1e-8 with the stage terminal cost, 7e-6 with an LQR cost-to-go of condition 1e9)
+QP_REPAIR_TOL = 1e-5
 
 
 def actuation_matrix(system: MechanicalSystem, input_matrix=None) -> np.ndarray:
@@ -311,15 +318,21 @@ class MPC:
             p[name], i = P_all[i:i + size], i + size
         P_root = ca.reshape(p["P"], 2 * m, 2 * m)  # S with S^T S = P
 
-        F = self.discrete.map(N)
-        x_next = F(X[:, :-1], ca.mtimes(ca.DM(self.B), U))
+        # the period map of the controller's inputs, F(x, B v): its derivatives are taken
+        # with respect to the n_u inputs, not the n physical forces (n = 1002 for a beam)
+        x1, v1 = ca.MX.sym("x", 2 * m), ca.MX.sym("v", nu)
+        F = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(ca.sparsify(ca.DM(self.B)), v1))])
+        x_next = F.map(N)(X[:, :-1], U)
+        # only the weighted cost coordinates enter the residual (a decoded physical output
+        # of a large structure is 2n long, of which a few coordinates are weighted)
+        weighted = np.flatnonzero(self._Q > 0)
         if s.cost == "physical":
-            E = self._predict.output.map(N + 1)(X) - ca.repmat(p["y_ref"], 1, N + 1)
+            E = self._predict.output.map(N + 1)(X)[weighted, :] - ca.repmat(p["y_ref"][weighted], 1, N + 1)
         else:
-            E = X - ca.repmat(p["x_ref"], 1, N + 1)
+            E = X[weighted, :] - ca.repmat(p["x_ref"][weighted], 1, N + 1)
         dU = U - ca.repmat(p["u_ref"], 1, N)
         # the cost as a sum of squares |r|^2 (its Gauss-Newton Hessian is 2 J_r^T J_r)
-        Qs, Rs = ca.DM(np.sqrt(self._Q)), ca.DM(np.sqrt(self._R))
+        Qs, Rs = ca.DM(np.sqrt(self._Q[weighted])), ca.DM(np.sqrt(self._R))
         r = [ca.vec(ca.repmat(Qs, 1, N) * E[:, :N]), ca.vec(ca.repmat(Rs, 1, N) * dU)]
         if s.terminal == "stage":
             r.append(Qs * E[:, N])
@@ -536,7 +549,12 @@ class MPC:
             if not np.all(np.isfinite(dw)):
                 status = "QP failed: non-finite step"
                 break
-            violation = _primal_violation(w + dw, g + np.array(ca.mtimes(A, dw), float).ravel(), args)
+            # the states recomputed from the inputs close the QP's round-off gaps; a step
+            # whose states they move by more than QP_REPAIR_TOL is a failed QP solve
+            raw, dw = dw, _states_from_inputs(dw, A, g, nx)
+            repair = np.max(np.abs(dw - raw)) / max(1.0, np.max(np.abs(w + dw)))
+            violation = max(_primal_violation(w + dw, g + np.array(ca.mtimes(A, dw), float).ravel(), args),
+                            repair if repair > QP_REPAIR_TOL else 0.0)
             if violation > QP_PRIMAL_TOL:
                 status = f"QP failed: infeasible (violation {violation:.3g})"
                 break
@@ -563,6 +581,31 @@ class MPC:
             guess["lam_x0"] = np.array(out["lam_x"], float).ravel()
             guess["lam_g0"] = np.array(out["lam_g"], float).ravel()
         return guess
+
+
+def _states_from_inputs(dw: np.ndarray, A: ca.DM, g: np.ndarray, nx: int) -> np.ndarray:
+    """The QP step with its state part recomputed from its input part by the linearized dynamics.
+
+    The first ``nx`` constraints (initial state and shooting gaps) are equalities in
+    the first ``nx`` variables (the states) with a lower-triangular Jacobian block:
+    forward substitution satisfies them to round-off, whereas the QP solver's
+    factorization of an ill-conditioned Hessian (cost weights spanning 1e9, as on a
+    large structure's decoded output) leaves gaps of 1e-6 relative.
+
+    Parameters
+    ----------
+    dw : (nw,) ndarray
+        The QP's step (states, then inputs).
+    A : (ng, nw) casadi.DM
+        The constraints' Jacobian.
+    g : (ng,) ndarray
+        The constraints at the iterate.
+    nx : int
+    """
+    A_eq = to_scipy(A)[:nx]
+    rhs = -g[:nx] - A_eq[:, nx:] @ dw[nx:]
+    states = scipy.sparse.linalg.spsolve_triangular(sp.csr_matrix(A_eq[:, :nx]), rhs, lower=True)
+    return np.r_[states, dw[nx:]]
 
 
 def _primal_violation(w: np.ndarray, g_lin: np.ndarray, bounds: dict) -> float:

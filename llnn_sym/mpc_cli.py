@@ -1,7 +1,7 @@
 """``llnn mpc SPEC --scenario NAME``: closed-loop MPC of the TRUE plant with a model.
 
 SPEC names the prediction model (``truth:two-dof``, a run folder, ``pretrained:NAME``
-or an exported ROM folder); the plant is always a true system, integrated by cvodes:
+or an exported ROM folder); the plant is always a true system, integrated by cvodes (generalized-alpha for a large FE structure):
 the scenario's, or ``--plant NAME`` (a built-in name or a user file ``FILE.py[:FACTORY]``,
 which runs that file) with the scenario's weights and ``--q0`` / ``--target``. With ``--json`` the last line of output is one JSON object.
 """
@@ -11,6 +11,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from .closed_loop import FALLBACKS, SCENARIOS, get_scenario, run_scenario
 from .errors import UserError
@@ -130,8 +132,8 @@ def _print_summary(s: dict) -> None:
           f"  (real-time factor {s['real_time_factor']:.3f})")
     print(f"  failed solves  {s['failed_solves']}" + (f"  ({', '.join(s['failed_statuses'])})" if s["failed_statuses"] else ""))
     if "rms_controlled" in s:
-        print(f"  RMS q{s['rms_dof'] + 1}         controlled {s['rms_controlled']:.4f}, "
-              f"uncontrolled {s['rms_uncontrolled']:.4f}")
+        print(f"  RMS {s['rms_coordinate']:<10} controlled {s['rms_controlled']:.4g}, uncontrolled "
+              f"{s['rms_uncontrolled']:.4g} ({s['rms_controlled'] / s['rms_uncontrolled']:.3f} x)")
     if "plot" in s:
         print(f"  plot           {s['plot']}")
 
@@ -146,11 +148,11 @@ def plot_closed_loop(result, scenario: str, path: str) -> None:
     sc = get_scenario(scenario)
     lo, hi = sc.settings.u_min, sc.settings.u_max
     fig, ax = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
-    for i in range(result.q.shape[1]):
+    for i in _plotted_dofs(result, sc):
         (line,) = ax[0].plot(result.t, result.q[:, i], label=f"q{i + 1}")
         ax[0].axhline(sc.target_q[i], ls=":", color=line.get_color())
     ax[0].set_ylabel("true q")
-    ax[0].legend(loc="best", ncol=min(5, result.q.shape[1]))
+    ax[0].legend(loc="best", ncol=5)
     ax[1].step(result.t[:-1], result.u, where="post")
     for b in (lo, hi):
         ax[1].axhline(b, ls="--", color="k", lw=0.8)
@@ -172,3 +174,16 @@ def plot_closed_loop(result, scenario: str, path: str) -> None:
     finally:
         plt.close(fig)
 
+
+#: a closed loop of more DOFs shows only its scored and actuated ones
+PLOT_ALL_DOFS_UP_TO = 10
+
+
+def _plotted_dofs(result, sc) -> list[int]:
+    """All DOFs of a small plant; else the scenario's RMS DOF and the actuated DOFs."""
+    n = result.q.shape[1]
+    if n <= PLOT_ALL_DOFS_UP_TO:
+        return list(range(n))
+    actuated = np.flatnonzero(np.any(np.asarray(sc.input_matrix, float) != 0, axis=1)) if sc.input_matrix else []
+    shown = sorted({int(i) for i in actuated} | ({sc.rms_dof} if sc.rms_dof is not None else set()))
+    return shown[:PLOT_ALL_DOFS_UP_TO] or list(range(PLOT_ALL_DOFS_UP_TO))

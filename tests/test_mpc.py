@@ -215,7 +215,8 @@ def test_infeasible_or_violated_qp_is_a_failed_rti_solve():
 
     mpc._solver = (data, Overshooting(), residual)
     sol = mpc.solve(x0)
-    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation 0.1"), sol.status
+    # its states, 0.1 off the linearized dynamics, are 0.05 of max|w| ~ 2 from the recomputed ones
+    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation 0.05"), sol.status
 
 
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
