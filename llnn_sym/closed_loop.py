@@ -406,11 +406,17 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
     Returns
     -------
     (ClosedLoopResult, dict)
-        The run and its summary; vibration-suppression adds ``rms_dof`` (0-based),
-        ``rms_controlled`` and ``rms_uncontrolled`` (that mass's displacement over
-        the whole run, with the MPC and with no control under the same disturbance).
+        The run and its summary; a scenario with an ``rms_dof`` (vibration-suppression,
+        beam-vibration) adds ``rms_dof`` (0-based), its name ``rms_coordinate``,
+        ``rms_controlled`` and ``rms_uncontrolled`` (that coordinate's RMS over the whole
+        run, with the MPC and with no control under the same disturbance) and
+        ``peak_controlled``, ``peak_uncontrolled`` (its largest magnitude).
     """
     sc = get_scenario(name)
+    if structural_form(model) is not None:
+        raise UserError(f"{model.name} (n = {model.n}) as the MPC's prediction model: the dense symbolic ode "
+                        "of a full-order finite-element model costs O(n^3) to build; predict with a ROM of it "
+                        "(e.g. pretrained:beam-335), the plant stays the true model")
     plant_name = plant or sc.plant
     plant = get_system(plant_name)
     if model.n != plant.n:
@@ -437,6 +443,8 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
         summary["rms_coordinate"] = plant.coordinate_names[sc.rms_dof]
         summary["rms_controlled"] = float(np.sqrt(np.mean(result.q[:, sc.rms_dof] ** 2)))
         summary["rms_uncontrolled"] = float(np.sqrt(np.mean(free[:, sc.rms_dof] ** 2)))
+        summary["peak_controlled"] = float(np.max(np.abs(result.q[:, sc.rms_dof])))
+        summary["peak_uncontrolled"] = float(np.max(np.abs(free[:, sc.rms_dof])))
     return result, summary
 
 

@@ -126,14 +126,18 @@ def _print_summary(s: dict) -> None:
     fmt = lambda v: ", ".join(f"{x:+.4f}" for x in v)  # noqa: E731
     print(f"{s['scenario']}: model {s['model']} ({s['spec']}) on the true {s['plant']}, "
           f"{s['steps']} periods of {s['control_period_s']:g} s")
-    print(f"  final q        [{fmt(s['final_q'])}]")
+    if len(s["final_q"]) <= PLOT_ALL_DOFS_UP_TO:
+        print(f"  final q        [{fmt(s['final_q'])}]")
+    else:
+        print(f"  final max |q|  {max(map(abs, s['final_q'])):.4g} ({len(s['final_q'])} DOFs; all in --json)")
     print(f"  max |u|        {s['max_abs_u']:.4f}")
     print(f"  solve time     median {1e3 * s['solve_time_median_s']:.2f} ms, max {1e3 * s['solve_time_max_s']:.2f} ms"
           f"  (real-time factor {s['real_time_factor']:.3f})")
     print(f"  failed solves  {s['failed_solves']}" + (f"  ({', '.join(s['failed_statuses'])})" if s["failed_statuses"] else ""))
     if "rms_controlled" in s:
         print(f"  RMS {s['rms_coordinate']:<10} controlled {s['rms_controlled']:.4g}, uncontrolled "
-              f"{s['rms_uncontrolled']:.4g} ({s['rms_controlled'] / s['rms_uncontrolled']:.3f} x)")
+              f"{s['rms_uncontrolled']:.4g} ({s['rms_controlled'] / s['rms_uncontrolled']:.3f} x); peak "
+              f"{s['peak_controlled']:.4g} against {s['peak_uncontrolled']:.4g}")
     if "plot" in s:
         print(f"  plot           {s['plot']}")
 
