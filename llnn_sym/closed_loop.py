@@ -78,7 +78,9 @@ class MultiSine:
     def shape(self, n: int) -> np.ndarray:
         """The (n,) load shape b."""
         if self.load is None:
-            return np.eye(n)[self.dof]
+            b = np.zeros(n)
+            b[self.dof] = 1.0
+            return b
         b = np.asarray(self.load, float)
         if b.shape != (n,):
             raise UserError(f"the disturbance's load has {b.size} entries, the plant n = {n}")
@@ -146,17 +148,22 @@ def implicit_step(form: ConstantMassForm, period: float, disturbance: MultiSine 
     u included), :func:`implicit_substeps` steps, Newton atol :data:`IMPLICIT_ATOL`.
     """
     n, substeps = form.n, implicit_substeps(form, period)
-    shape = None if disturbance is None else disturbance.shape(n)
+    signal, shape = _signal_and_shape(disturbance, n)
 
     def step(x, u, t0):
         x, u = np.asarray(x, float).ravel(), np.asarray(u, float).ravel()
-        force = ((lambda t: u[None]) if shape is None else
-                 (lambda t: (u + disturbance.signal(t) * shape)[None]))
-        sol = integrate_implicit(form, force, np.array([t0, t0 + period]), x[None, :n], x[None, n:],
-                                 substeps=substeps, atol=IMPLICIT_ATOL)
+        sol = integrate_implicit(form, lambda t: (u + signal(t) * shape)[None], np.array([t0, t0 + period]),
+                                 x[None, :n], x[None, n:], substeps=substeps, atol=IMPLICIT_ATOL)
         return np.r_[sol.q[0, -1], sol.qdot[0, -1]]
 
     return step
+
+
+def _signal_and_shape(disturbance: MultiSine | None, n: int):
+    """(s(t), b (n,)) of the disturbance s(t) b, zero for none."""
+    if disturbance is None:
+        return (lambda t: 0.0), np.zeros(n)
+    return disturbance.signal, disturbance.shape(n)
 
 
 def free_response(plant: MechanicalSystem, t: np.ndarray, q0, disturbance: MultiSine | None) -> np.ndarray:
@@ -167,8 +174,7 @@ def free_response(plant: MechanicalSystem, t: np.ndarray, q0, disturbance: Multi
     if form is None:
         u = None if disturbance is None else (lambda tk: disturbance.force(tk, n))
         return simulate(plant, t=t, y0=(q0, np.zeros(n)), u=u).q
-    shape = np.zeros(n) if disturbance is None else disturbance.shape(n)
-    signal = (lambda tk: 0.0) if disturbance is None else disturbance.signal
+    signal, shape = _signal_and_shape(disturbance, n)
     sol = integrate_implicit(form, lambda tk: (signal(tk) * shape)[None], t, q0[None], np.zeros((1, n)),
                              substeps=implicit_substeps(form, t[1] - t[0]), atol=IMPLICIT_ATOL)
     return sol.q[0]
