@@ -31,6 +31,15 @@ METHODS = ("auto", *CASADI_METHODS, "generalized-alpha")
 #: generalized-alpha steps per first linear period T1 = 2 pi / omega_1 of a structure (the beams'
 #: data and held-out truths: T1 / 50 per sample x 32 substeps)
 STEPS_PER_PERIOD = 1600
+#: Newton's absolute tolerance of generalized-alpha, in the units of q (1e-9 of a beam's h): an
+#: absolute floor keeps a nearly single-mode motion through q ~ 0 from failing on round-off
+IMPLICIT_ATOL = 1e-12
+
+
+def implicit_substeps(form: ConstantMassForm, interval: float) -> int:
+    """Generalized-alpha steps over ``interval`` s: steps of at most T1 / :data:`STEPS_PER_PERIOD`."""
+    T1 = 2 * np.pi / form.modes(1)[0][0]
+    return max(1, int(np.ceil(interval * STEPS_PER_PERIOD / T1 - 1e-9)))
 #: explicit one-step schemes ``discretize`` writes out symbolically
 EXPLICIT_SCHEMES = ("rk4", "euler")
 
@@ -130,7 +139,7 @@ def simulate(
         ``generalized-alpha``: :func:`llnn_sym.implicit.integrate_implicit` for a full-order
         constant-mass structure (sparse and stiff-stable; uniform ``t``; steps of T1 /
         :data:`STEPS_PER_PERIOD`, or ``options={"substeps": k}`` per output interval; Newton
-        tolerance 1e-10 of max |q|; ``rtol``, ``atol`` are cvodes'). ``auto``: generalized-alpha for
+        tolerance 1e-10 of max |q| + :data:`IMPLICIT_ATOL`; ``rtol``, ``atol`` are cvodes'). ``auto``: generalized-alpha for
         a structure of n >= 100 DOFs (:func:`llnn_sym.structural.structural_form`), cvodes
         otherwise.
     y0 : tuple ``(q0, qdot0)`` of (n,) array_like, optional
@@ -201,8 +210,7 @@ def _simulate_structure(system, form, x_init, grid, u, options: dict) -> Traject
     unknown = sorted(set(options) - {"substeps"})
     if unknown:
         raise UserError(f"method generalized-alpha: unknown option(s) {', '.join(unknown)} (only substeps)")
-    T1 = 2 * np.pi / form.modes(1)[0][0]
-    substeps = int(options.get("substeps") or max(1, int(np.ceil(dt * STEPS_PER_PERIOD / T1))))
+    substeps = int(options.get("substeps") or implicit_substeps(form, dt))
     if hasattr(u, "coefficients") or callable(u):
         u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
         force = lambda tk: np.asarray(u(tk), float).reshape(1, system.n)  # noqa: E731
@@ -213,7 +221,8 @@ def _simulate_structure(system, form, x_init, grid, u, options: dict) -> Traject
         force = lambda tk: u_grid[min(max(index(tk), 0), grid.size - 2)][None]  # noqa: E731
     n = system.n
     try:
-        sol = integrate_implicit(form, force, grid, x_init[None, :n], x_init[None, n:], substeps=substeps)
+        sol = integrate_implicit(form, force, grid, x_init[None, :n], x_init[None, n:], substeps=substeps,
+                                 atol=IMPLICIT_ATOL)
     except ValueError as exc:
         raise UserError(f"method generalized-alpha: {exc}") from None
     x = np.hstack([sol.q[0], sol.qdot[0]])
