@@ -37,26 +37,26 @@ def test_five_dof_matches_its_recorded_accuracy_under_half_the_papers_errors():
     assert np.all(v.e_qdot < 0.5 * np.array(paper["e_qdot"])), v.e_qdot
 
 
-def test_the_beam_is_the_shipped_config_and_has_the_fe_models_linear_modes():
-    """pretrained:beam-335 (n = 1002, m = 4) was trained by training/configs/beam_335.toml as it is;
-    from data alone its linearization at rest has the FE model's first four frequencies (0.10 % at
-    most, recorded in benchmarks/RESULTS.md) and Rayleigh damping ratios (1.7 %)."""
+@pytest.mark.parametrize("name, config", [("beam-335", "beam_335.toml"), ("beam-335-m8", "beam_335_m8.toml")])
+def test_the_beams_are_their_shipped_configs_and_have_the_fe_models_linear_modes(name, config):
+    """pretrained:beam-335 (m = 4, from data) and pretrained:beam-335-m8 (m = 8, gray-box) were trained by
+    their configs as they are; linearized at rest they have the FE model's first four frequencies
+    (0.10 % at most, recorded in benchmarks/RESULTS.md) and Rayleigh damping ratios (1.7 %)."""
     pytest.importorskip("torch")
     from llnn_sym.linearize import linearize, modes
     from llnn_sym.structural import ConstantMassForm
     from training.config import load_config
 
-    shipped, ran = load_config(CONFIGS / "beam_335.toml"), load_config(PRETRAINED_DIR / "beam-335" / "config.toml")
-    assert shipped == ran
-    rom, truth = load_model("pretrained:beam-335"), get_system("beam-335")
+    assert load_config(CONFIGS / config) == load_config(PRETRAINED_DIR / name / "config.toml")
+    rom, truth = load_model(f"pretrained:{name}"), get_system("beam-335")
     got = modes(linearize(rom, np.zeros(2 * rom.m), input_matrix=np.zeros((rom.n, 1)))[0])
     omega = ConstantMassForm.from_system(truth).modes(4)[0]
     zeta = truth.params["rayleigh_a"] / (2 * omega) + truth.params["rayleigh_b"] * omega / 2
-    assert np.max(np.abs(got.wn / omega - 1)) < 0.002
-    assert np.max(np.abs(got.zeta / zeta - 1)) < 0.03
+    assert np.max(np.abs(got.wn[:4] / omega - 1)) < 0.002
+    assert np.max(np.abs(got.zeta[:4] / zeta - 1)) < 0.03
 
 
-@pytest.mark.parametrize("name", ["two-dof", "five-dof", "beam-335"])
+@pytest.mark.parametrize("name", ["two-dof", "five-dof", "beam-335", "beam-335-m8"])
 def test_shipped_folder_is_a_complete_run(name):
     folder = PRETRAINED_DIR / name
     metrics = json.loads((folder / "metrics.json").read_text())
