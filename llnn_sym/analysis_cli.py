@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import UserError
+from .inputs import add_case_arguments
 from .integrate import METHODS
 from .limits import finite, output_file, time_grid
 
@@ -153,15 +154,7 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
                         help="`paper` (the paper's validation case for n = 2 or 5) or an .npz with "
                              "t (N,), f (N, n), q0 (n,) and optionally qdot0 (n,); f is held per interval. "
                              "Without it: --force / --q0 / --qdot0 over --t-end")
-    parser.add_argument("--force", metavar="ITEM", nargs="+", action="extend",
-                        help="the physical force, expressions in t (numpy functions), one for every DOF, n "
-                             "values, or K=EXPR items (K1:K2 a range), the rest zero; e.g. --force "
-                             "503='2.24*(t < 0.5)' (default 0)")
-    parser.add_argument("--q0", metavar="ITEM", nargs="+", action="extend",
-                        help="initial displacement (default 0), items as --force without t, e.g. "
-                             "'0.001*sin(pi*i/n)' or 503=0.001")
-    parser.add_argument("--qdot0", metavar="ITEM", nargs="+", action="extend", help="initial velocity (default 0)")
-    parser.add_argument("--t-end", type=float, default=10.0, help="simulated time without --case (default 10)")
+    add_case_arguments(parser, "simulated time without --case (default 10)")
     parser.add_argument("--method", default="auto", choices=METHODS,
                         help="integrator (default auto: generalized-alpha for a full-order structure of "
                              "n >= 100 DOFs, which is stiff, else cvodes)")

@@ -90,6 +90,25 @@ class Expression:
         return eval(self.parts[part], {"__builtins__": {}}, {**_casadi_names(), **values})  # names checked
 
 
+#: how the items of --force / --q0 / --qdot0 are written (help text)
+ITEMS = ("K=EXPR for DOF K (1-based; K1:K2=EXPR for a range), the other DOFs zero, repeatable; "
+         "or one EXPR for every DOF, in i (the DOF index 1..n) and n; or n comma-separated EXPRs")
+
+
+def add_case_arguments(parser, t_end_help: str = "simulated time [s] (default 10)") -> None:
+    """``--force``, ``--q0``, ``--qdot0`` (items of :func:`parse_force` / :func:`parse_values`) and
+    ``--t-end`` on an argparse parser: a case given on the command line."""
+    parser.add_argument("--force", metavar="ITEM", nargs="+", action="extend",
+                        help=f"the physical force, expressions in t with numpy functions: {ITEMS}; e.g. "
+                             "--force 50='sin(t)' or 503='2.24*(t < 0.3)' (default 0)")
+    parser.add_argument("--q0", metavar="ITEM", nargs="+", action="extend",
+                        help="initial displacement (default 0), items as --force without t, e.g. 0.3,0.4 "
+                             "or '0.1*sin(pi*i/n)' or 7=0.2")
+    parser.add_argument("--qdot0", metavar="ITEM", nargs="+", action="extend",
+                        help="initial velocity (default 0), as --q0")
+    parser.add_argument("--t-end", type=float, default=10.0, help=t_end_help)
+
+
 def parse_force(items, n: int, names: Sequence[str] | None = None, what: str = "--force") -> "Force":
     """A force ``t -> (n,)`` from items in ``t``, ``i`` and ``n`` (see the module docstring).
 

@@ -6,11 +6,8 @@ import json
 from pathlib import Path
 
 from llnn_sym.errors import UserError
+from llnn_sym.inputs import add_case_arguments
 from llnn_sym.specs import truth_for
-
-#: how --force, --q0 and --qdot0 items are written (llnn_sym.inputs), for the help texts
-ITEMS = ("K=EXPR for DOF K (1-based; K1:K2=EXPR for a range), the other DOFs zero, repeatable; "
-         "or one EXPR for every DOF, in i (the DOF index 1..n) and n; or n comma-separated EXPRs")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -20,14 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--case", choices=("paper", "custom"), default=None,
                         help="paper: the paper's validation case of the run's system (default "
                              "without --force or --data); custom: --force and --q0")
-    parser.add_argument("--force", metavar="ITEM", nargs="+", action="extend",
-                        help=f"the force, expressions in t with numpy functions: {ITEMS}; e.g. "
-                             "--force 50='sin(t)' or '0.5*(sin(2*t)+sin(4*t)), sin(2*t)+sin(4*t)'")
-    parser.add_argument("--q0", metavar="ITEM", nargs="+", action="extend",
-                        help="initial displacement (default 0), items as --force without t, e.g. 0.3,0.4 "
-                             "or '0.1*sin(pi*i/n)' or 7=0.2")
-    parser.add_argument("--qdot0", metavar="ITEM", nargs="+", action="extend", help="initial velocity (default 0), as --q0")
-    parser.add_argument("--t-end", type=float, default=10.0, help="simulated time [s] (default 10)")
+    add_case_arguments(parser)
     parser.add_argument("--dt", type=float, default=0.01, help="sampling step [s] (default 0.01)")
     parser.add_argument("--system", help="true system to compare with: a built-in name or FILE.py[:FACTORY] "
                                          "(runs that file); default: the run's data.system, which must be "
