@@ -95,7 +95,8 @@ def default_region(system: MechanicalSystem) -> tuple[np.ndarray, np.ndarray]:
         unit = qmc.Halton(system.n, seed=0).random(256) * 2 - 1
         if system.n <= 8:
             unit = np.vstack([unit, list(itertools.product((-1.0, 1.0), repeat=system.n))])
-        unit = np.vstack([unit, _coherent_directions(system, shift, scale)])
+        else:
+            unit = np.vstack([unit, _coherent_directions(system, shift, scale)])
         z = np.array(system.encode_function.map(unit.shape[0])((shift + 2 * scale * unit).T), float)
         lo, hi = z.min(axis=1), z.max(axis=1)
         pad = 0.1 * (hi - lo)
@@ -105,8 +106,9 @@ def default_region(system: MechanicalSystem) -> tuple[np.ndarray, np.ndarray]:
 
 def _coherent_directions(system: MechanicalSystem, shift: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """(2m, n) unit-rms physical directions +-d_i/rms(d_i), d_i = the decoder's i-th column (over
-    q_scale) at encode(q_shift): a large model's responses lie along them, where a random point of
-    the box q_shift +- 2 q_scale encodes to latent coordinates sqrt(n) times smaller."""
+    q_scale) at encode(q_shift): a large model's (n > 8) responses lie along them, where a random
+    point of the box q_shift +- 2 q_scale encodes to latent coordinates sqrt(n) times smaller (a
+    small model's box has its corners instead)."""
     z0 = np.array(system.encode_function(shift), float).ravel()
     J = np.array(system.input_map_function(z0), float).T / scale[:, None]  # J_dec (n, m) over q_scale
     d = J / np.sqrt(np.mean(J**2, axis=0))
