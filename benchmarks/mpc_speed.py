@@ -156,7 +156,8 @@ def five_dof_rti(steps: int) -> dict:
     from llnn_sym.closed_loop import run_scenario
     from llnn_sym.specs import load_model
 
-    return run_scenario(load_model("pretrained:five-dof"), "vibration-suppression", steps=steps, method="rti")[1]
+    return run_scenario(load_model("pretrained:five-dof"), "vibration-suppression", steps=steps, method="rti",
+                        hessian="gauss-newton")[1]
 
 
 def main() -> None:
