@@ -200,6 +200,8 @@ class MPCSettings:
             raise UserError(f"MPC horizon must be a positive integer, got {self.horizon!r}")
         if not self.period > 0:
             raise UserError(f"MPC period must be > 0 s, got {self.period!r}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise UserError(f"MPC substeps must be a positive integer (RK4 steps per period), got {self.substeps!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise UserError(f"MPC max_iter must be a positive integer, got {self.max_iter!r}")
         if not (np.isfinite(self.period) and 0 < self.tol < 1):

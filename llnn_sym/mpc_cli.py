@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, help="control periods to run (default: the scenario's)")
     parser.add_argument("--horizon", type=int, help="shooting intervals N (default: the scenario's)")
     parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
+    parser.add_argument("--substeps", type=int,
+                        help="RK4 steps per period in the prediction (default: the scenario's); RK4 needs "
+                             "omega_max * period / substeps < 2.8 for the model's fastest mode")
     parser.add_argument("--method", choices=METHODS,
                         help="'ipopt' to convergence or 'rti', one Gauss-Newton SQP step per period "
                              "(default: the scenario's; rti implies --hessian gauss-newton)")
@@ -57,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args) -> dict:
-    out = {k: getattr(args, k) for k in ("horizon", "period", "method", "hessian", "codegen", "max_iter")
+    out = {k: getattr(args, k) for k in ("horizon", "period", "substeps", "method", "hessian", "codegen", "max_iter")
            if getattr(args, k) is not None}
     if out.get("method") == "rti" and "hessian" not in out:
         out["hessian"] = "gauss-newton"  # the only Hessian of the real-time iteration

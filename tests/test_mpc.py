@@ -275,6 +275,8 @@ def test_bad_settings_and_shapes_are_user_errors():
         MPCSettings(hessian="bfgs")
     with pytest.raises(UserError, match="Gauss-Newton scheme"):
         MPCSettings(method="rti")  # the default Hessian is exact
+    with pytest.raises(UserError, match="substeps must be a positive integer"):
+        MPCSettings(substeps=0)
     with pytest.raises(UserError, match="Q has shape"):
         MPC(two_dof(), MPCSettings(Q=(1, 2, 3)), [0, 0])
     with pytest.raises(UserError, match="y_min contains NaN"):
