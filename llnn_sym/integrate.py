@@ -211,7 +211,7 @@ def _simulate_structure(system, form, x_init, grid, u, options: dict) -> Traject
     if unknown:
         raise UserError(f"method generalized-alpha: unknown option(s) {', '.join(unknown)} (only substeps)")
     substeps = int(options.get("substeps") or implicit_substeps(form, dt))
-    if hasattr(u, "coefficients") or callable(u):
+    if callable(u):  # a function of time, a recorded SampledForce or a parsed Force
         u_grid = np.array([np.asarray(u(tk), float).ravel() for tk in grid]).reshape(grid.size, system.n)
         force = lambda tk: np.asarray(u(tk), float).reshape(1, system.n)  # noqa: E731
     else:

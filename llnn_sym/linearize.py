@@ -103,7 +103,8 @@ def state_space_matrices(system: MechanicalSystem):
     """
     form = structural_form(system)
     if form is not None:
-        return lambda x, u, Bu: _structural_matrices(form, x, Bu)
+        lu = scipy.sparse.linalg.splu(form.M.tocsc())  # factored once for every point
+        return lambda x, u, Bu: _structural_matrices(form, lu, x, Bu)
     jac = jacobian_function(system)
 
     def matrices(x, u, Bu):
@@ -113,15 +114,15 @@ def state_space_matrices(system: MechanicalSystem):
     return matrices
 
 
-def _structural_matrices(form: ConstantMassForm, x, Bu: np.ndarray):
-    """A, B, C, D of M q'' + C q' + f_int(q) = u from sparse M, C and K(q) = d2V/dq2.
+def _structural_matrices(form: ConstantMassForm, lu, x, Bu: np.ndarray):
+    """A, B, C, D of M q'' + C q' + f_int(q) = u from sparse M (``lu``: its sparse LU), C and
+    K(q) = d2V/dq2.
 
     The same matrices as :func:`jacobian_function`'s, without the symbolic inverse of M that
     makes that function cost O(n^3) to build (10 min at n = 1002).
     """
     n = form.n
     K = to_scipy(form.system.tangent_function(x[:n])[1])
-    lu = scipy.sparse.linalg.splu(form.M.tocsc())
     A = np.zeros((2 * n, 2 * n))
     A[:n, n:] = np.eye(n)
     A[n:, :n] = -lu.solve(K.toarray())

@@ -35,6 +35,7 @@ from .systems.beam import Beam
 #: first linear periods each case lasts, and output samples per period
 PERIODS, SAMPLES_PER_PERIOD = 5, 50
 #: midspan point loads of the static table, in units of the load whose linear deflection is h
+#: (2.0 is also the release case's)
 STATIC_LEVELS = (0.5, 1.0, 2.0, 4.0)
 #: largest load increment of the continuation (:func:`static_path`), in units of that load
 CONTINUATION_STEP = 0.125
@@ -67,24 +68,22 @@ def static_path(system: MechanicalSystem, load: np.ndarray, levels) -> list[np.n
     return path
 
 
-def unit_load(beam: Beam, truth: MechanicalSystem) -> float:
+def unit_load(beam: Beam, form: ConstantMassForm) -> float:
     """The midspan point load whose linear static deflection peaks at the thickness h."""
-    form = ConstantMassForm.from_system(truth)
     w = scipy.sparse.linalg.spsolve(form.linear_stiffness.tocsc(), beam.point_load(0.5))
     return beam.thickness / float(np.max(np.abs(w[beam.dofs("w")])))
 
 
-def beam_cases(beam: Beam, truth: MechanicalSystem) -> list[BeamCase]:
-    """The two held-out cases (module docstring), PERIODS first periods long."""
-    omega = ConstantMassForm.from_system(truth).modes(2)[0]
+def beam_cases(beam: Beam, form: ConstantMassForm, P: float, release: np.ndarray) -> list[BeamCase]:
+    """The two held-out cases (module docstring), PERIODS first periods long: ``release`` (n,) is the
+    static deflection under the midspan load 2 ``P`` (:func:`static_path`), P = :func:`unit_load`."""
+    omega = form.modes(2)[0]
     T1 = 2 * np.pi / omega[0]
     t = np.linspace(0.0, PERIODS * T1, PERIODS * SAMPLES_PER_PERIOD + 1)
-    P = unit_load(beam, truth)
-    static = static_path(truth, P * beam.point_load(0.5), [2.0])[0]
     tone = np.sin(omega[0] * t) + 0.5 * np.sin(omega[1] * t + 1.0)
     return [
         BeamCase("release", f"free decay from the static deflection under a midspan point load of {2 * P:.3g} N "
-                 "(2 x the load that deflects it by h linearly)", t, np.zeros((t.size, beam.n)), static),
+                 "(2 x the load that deflects it by h linearly)", t, np.zeros((t.size, beam.n)), release),
         BeamCase("two-tone", f"from rest, a point load at x / L = 0.35 of {P:.3g} (sin(w1 t) + 0.5 sin(w2 t + 1)) N",
                  t, np.outer(P * tone, beam.point_load(0.35)), np.zeros(beam.n)),
     ]
@@ -96,8 +95,12 @@ def structure_sections(model: MechanicalSystem, truth: MechanicalSystem, beam: B
 
     ``table(head, rows)``, ``card(key, value, sub)`` and ``escape`` are the report's own helpers.
     """
+    form = ConstantMassForm.from_system(truth)
+    P = unit_load(beam, form)
+    load = P * beam.point_load(0.5)
+    true_static = static_path(truth, load, STATIC_LEVELS)  # its 2 P entry is the release case's start
     case_rows, figures, worst_global = [], [], 0.0
-    for case in beam_cases(beam, truth):
+    for case in beam_cases(beam, form, P, true_static[STATIC_LEVELS.index(2.0)]):
         args = dict(t=case.t, u=case.force, y0=(case.q0, np.zeros(beam.n)))
         true, rom = simulate(truth, **args), simulate(model, **args)
         g, w = global_error(true.q, rom.q), worst_active_error(true.q, rom.q)
@@ -108,15 +111,13 @@ def structure_sections(model: MechanicalSystem, truth: MechanicalSystem, beam: B
         figures.append(f'<img src="{name}" alt="{case.name}">')
     m = model.m
     rom_modes = modes(linearize(model, np.zeros(2 * m), input_matrix=np.zeros((model.n, 1)))[0])
-    omega = ConstantMassForm.from_system(truth).modes(m)[0]
+    omega = form.modes(m)[0]
     a, b = truth.params.get("rayleigh_a", 0.0), truth.params.get("rayleigh_b", 0.0)
     zeta = a / (2 * omega) + b * omega / 2
     mode_rows = [[str(k + 1), f"{omega[k]:.4f}", f"{rom_modes.wn[k]:.4f}", f"{rom_modes.wn[k] / omega[k] - 1:+.3%}",
                   f"{zeta[k]:.4f}", f"{rom_modes.zeta[k]:.4f}"] for k in range(min(m, rom_modes.wn.size))]
-    P, w_dofs, static_rows = unit_load(beam, truth), beam.dofs("w"), []
-    load = P * beam.point_load(0.5)
-    for level, true_q, rom_q in zip(STATIC_LEVELS, static_path(truth, load, STATIC_LEVELS),
-                                    static_path(model, load, STATIC_LEVELS)):
+    w_dofs, static_rows = beam.dofs("w"), []
+    for level, true_q, rom_q in zip(STATIC_LEVELS, true_static, static_path(model, load, STATIC_LEVELS)):
         peak = float(np.max(np.abs(true_q[w_dofs])))
         static_rows.append([f"{level * P:.3g}", f"{level:g} × linear h", f"{peak / beam.thickness:.4f}"] + (
             [f"{np.max(np.abs(rom_q[w_dofs])) / beam.thickness:.4f}",

@@ -285,6 +285,8 @@ def test_rom_folder_spec_loads_and_analyses_like_its_run(tmp_path):
 
 
 def test_large_structures_linearize_from_sparse_matrices_like_the_symbolic_jacobian():
+    import scipy.sparse.linalg
+
     import llnn_sym.linearize as lin
     from llnn_sym import get_system
     from llnn_sym.structural import ConstantMassForm
@@ -295,7 +297,8 @@ def test_large_structures_linearize_from_sparse_matrices_like_the_symbolic_jacob
     x = np.concatenate([1e-3 * rng.standard_normal(beam.n), rng.standard_normal(beam.n)])
     Bu = np.eye(beam.n)[:, [10, 40]]
     exact, _ = linearize(beam, x, input_matrix=Bu)
-    ours = lin._structural_matrices(ConstantMassForm.from_system(beam), x, Bu)
+    form = ConstantMassForm.from_system(beam)
+    ours = lin._structural_matrices(form, scipy.sparse.linalg.splu(form.M.tocsc()), x, Bu)
     for mine, ref in zip(ours, (exact.A, exact.B, exact.C, exact.D)):
         assert np.abs(mine - ref).max() <= 1e-9 * max(np.abs(ref).max(), 1.0)
     big = get_system("beam-40")  # n = 117: the sparse path, frequencies = the FE eigenproblem's

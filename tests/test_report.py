@@ -137,7 +137,7 @@ def test_a_beam_gets_pictures_of_its_deformation_modes_and_static_deflections(tm
     from llnn_sym.galerkin import galerkin_rom
     from llnn_sym.pod import PODBasis
     from llnn_sym.structural import ConstantMassForm
-    from llnn_sym.structure_report import STATIC_LEVELS, beam_cases
+    from llnn_sym.structure_report import STATIC_LEVELS, beam_cases, static_path, unit_load
     from llnn_sym.systems.beam import beam_of
 
     truth = get_system("beam-10")
@@ -151,5 +151,7 @@ def test_a_beam_gets_pictures_of_its_deformation_modes_and_static_deflections(tm
     ratios = [float(x) for x in re.findall(r"<td>([+-]\d+\.\d+)%</td>", section)]
     assert len(ratios) == 4 and max(map(abs, ratios)) < 1e-3  # ROM / FE - 1, in percent
     assert section.count("× linear h") == len(STATIC_LEVELS)
-    cases = beam_cases(beam_of(truth), truth)
+    beam, form = beam_of(truth), ConstantMassForm.from_system(truth)
+    P = unit_load(beam, form)
+    cases = beam_cases(beam, form, P, static_path(truth, P * beam.point_load(0.5), [2.0])[0])
     assert [c.name for c in cases] == ["release", "two-tone"] and np.abs(cases[0].q0).max() > 0
