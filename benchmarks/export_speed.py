@@ -11,11 +11,14 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
   reference ``export.reference``), (b) the CasADi virtual machine, (c) the
   compiled library via ``casadi.external`` (through ``Function.buffer``, and as
   a plain call with DM arguments), (d) the compiled library mapped over 10,000
-  states (per state); (c) also with CasADi's own dense kernel;
+  states (per state); (c) also with CasADi's own dense kernel, and (c'') with V's
+  gradient and Hessian-vector product by CasADi's AD (four sweeps through V)
+  instead of the rebuild's fused value-and-tangent sweeps (two);
 * the wall time of ``llnn export`` (rebuild + torch verification + save +
   codegen + compile + library check) and the size of the C sources;
 * the FLOPs of one ``ode`` evaluation, counted from its instructions (matrix
-  products 2 n m k, every other operation one per element), and the rate (d)
+  products 2 n m k, every other operation one per element), the bytes of constant
+  matrices (the weights) its products read, both for (c) and (c''), and the rate (d)
   achieves;
 * (e) the batched ``ode_batch`` of the library (exported with ``--batch``, default
   1024 states per call, networks as matrix-matrix products) per state, against the
@@ -32,6 +35,7 @@ JSON object (``ode_call_speedup_vs_torch`` = (a) / (c), ``export_compile_s``,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -52,6 +56,12 @@ def best_time(call, number: int, repeat: int = 5, timer=time.thread_time) -> flo
     return min(timeit.repeat(call, number=number, repeat=repeat, timer=timer)) / number
 
 
+def alternating_best(call_a, call_b, number: int, rounds: int = 7) -> tuple[float, float]:
+    """Best per-call CPU times of two calls timed in alternating rounds (load hits both alike)."""
+    times = [(best_time(call_a, number, 1), best_time(call_b, number, 1)) for _ in range(rounds)]
+    return min(a for a, _ in times), min(b for _, b in times)
+
+
 def random_two_dof_run(folder: Path) -> Path:
     """A run folder holding a randomly initialized model of the paper's two-dof size."""
     import torch
@@ -70,8 +80,9 @@ def random_two_dof_run(folder: Path) -> Path:
 
 
 def ode_flops(f: ca.Function) -> dict:
-    """Operation counts of one evaluation of an MX function without call nodes."""
-    matmul = elementwise = 0
+    """Operation counts of one evaluation of an MX function without call nodes, and the bytes
+    of the constant matrices (weights) its products read (``weight_bytes``)."""
+    matmul = elementwise = weight_bytes = 0
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         if op in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_PARAMETER):
@@ -80,11 +91,12 @@ def ode_flops(f: ca.Function) -> dict:
         if op == ca.OP_MTIMES:
             x, y = node.dep(1), node.dep(2)
             matmul += 2 * x.size1() * x.size2() * y.size2()
+            weight_bytes += 8 * sum(d.nnz() for d in (x, y) if d.is_constant())
         elif op not in (ca.OP_RESHAPE, ca.OP_SUBREF, ca.OP_SUBASSIGN, ca.OP_HORZCAT, ca.OP_VERTCAT,
                         ca.OP_GETNONZEROS, ca.OP_SETNONZEROS, ca.OP_ADDNONZEROS, ca.OP_TRANSPOSE,
                         ca.OP_HORZSPLIT, ca.OP_VERTSPLIT, ca.OP_ASSIGN):
             elementwise += node.nnz()
-    return {"matmul": matmul, "elementwise": elementwise, "total": matmul + elementwise}
+    return {"matmul": matmul, "elementwise": elementwise, "total": matmul + elementwise, "weight_bytes": weight_bytes}
 
 
 def torch_ode_callables(run_dir: Path):
@@ -212,17 +224,26 @@ def main(argv=None) -> dict:
     buffer.set_arg(0, memoryview(x_np))
     buffer.set_arg(1, memoryview(u_np))
     buffer.set_res(0, memoryview(xdot_np))
-    ext_s = best_time(evaluate, 5000)
-    np.testing.assert_allclose(xdot_np, np.array(ext(x, u)).ravel(), rtol=1e-15)
     X = ca.DM(np.random.default_rng(0).uniform(-0.5, 0.5, (4, STATES)))
     U = ca.DM(np.random.default_rng(1).uniform(-1, 1, (2, STATES)))
     mapped = ext.map(STATES)
     map_s = best_time(lambda: mapped(X, U), 1, repeat=5) / STATES
     bar.update()
-    plain = generate_c({"ode": rom_functions(rom_from_run(run))["ode"]}, tmp / "plain", name="plain", tune=False)
+    rom = rom_from_run(run)
+    plain = generate_c({"ode": rom_functions(rom)["ode"]}, tmp / "plain", name="plain", tune=False)
     plain_s = best_time(lambda: load_library(plain.library, ["ode"])["ode"](x, u), 300)
+    ad_ode = rom_functions(dataclasses.replace(rom, potential_derivatives=None))["ode"]
+    ad_build = generate_c({"ode": ad_ode}, tmp / "ad", name="ad")
+    ad_ext, ad_out = load_library(ad_build.library, ["ode"])["ode"], np.zeros(4)
+    ad_buffer, ad_evaluate = ad_ext.buffer()
+    ad_buffer.set_arg(0, memoryview(x_np))
+    ad_buffer.set_arg(1, memoryview(u_np))
+    ad_buffer.set_res(0, memoryview(ad_out))
+    ext_s, ad_s = alternating_best(evaluate, ad_evaluate, 5000)
+    np.testing.assert_allclose(xdot_np, np.array(ext(x, u)).ravel(), rtol=1e-15)
+    np.testing.assert_allclose(ad_out, xdot_np, rtol=1e-12)
     bar.update()
-    flops = ode_flops(vm)
+    flops, ad_flops = ode_flops(vm), ode_flops(ad_ode)
     bar.update()
     batched = batched_speed(resolve_run_dir(run), result.c.library, args.batch)
     bar.update()
@@ -239,6 +260,9 @@ def main(argv=None) -> dict:
         "c_external_ode_us": round(ext_s * 1e6, 2),
         "c_external_ode_dm_call_us": round(ext_dm_s * 1e6, 2),
         "c_external_ode_casadi_kernel_us": round(plain_s * 1e6, 2),
+        "c_external_ode_ad_sweeps_us": round(ad_s * 1e6, 2),
+        "fused_sweeps_speedup": round(ad_s / ext_s, 2),
+        "ode_ad_sweeps_flops": ad_flops,
         "c_mapped_ode_us_per_state": round(map_s * 1e6, 2),
         "ode_n_instructions": vm.n_instructions(),
         "ode_flops": flops,

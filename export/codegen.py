@@ -17,16 +17,21 @@ run-time stride and do not vectorize. :func:`generate_c` replaces that one
 kernel's body by an equivalent one (same arguments, same result up to the order
 of summation) that accumulates in registers over contiguous memory, with
 ``omp simd`` reductions that ``-fopenmp-simd`` turns into vector instructions
-(without it the pragmas are ignored). Every compiled library is checked against
+(without it the pragmas are ignored). Where the toolchain has glibc's vector math
+library, the activations' ``erf``, ``exp``, ... are declared to have SIMD variants, so
+CasADi's elementwise loops evaluate 8 of them per call (:func:`vector_math_flags`; libmvec's
+functions are accurate to 4 ulp). Every compiled library is checked against
 the CasADi functions before it is accepted (``export.folder``).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 import shlex
 import shutil
 import subprocess
+import tempfile
 from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -83,7 +88,7 @@ _KERNEL_BODY = """  casadi_int i, j, k;
       z[i] += s;
     }
   } else {
-    /* matrix times matrix (a network layer on a batch of states): blocks of 16 rows x 4 columns
+    /* matrix times matrix (a network layer on a batch of states, or on a value and its tangent): blocks of 16 rows x 4 columns
        of z accumulate in eight vector registers (GCC/clang vector extensions), x's 16-row panel
        stays in L1 */
     casadi_int j0 = 0;
@@ -139,14 +144,27 @@ _KERNEL_BODY = """  casadi_int i, j, k;
 """
 
 
+#: the elementwise math of the activations declared vectorizable (glibc's libmvec has SIMD
+#: variants of each), so that CasADi's elementwise loops call 8 lanes at a time; active only
+#: when compiled with -D:data:`VECTOR_MATH_MACRO` (:func:`vector_math_flags`)
+VECTOR_MATH_MACRO = "LLNN_VECTOR_MATH"
+_VECTOR_MATH_DECLARATIONS = f"""
+#ifdef {VECTOR_MATH_MACRO}
+""" + "".join(f'__attribute__((simd("notinbranch"))) extern double {f}(double);\n'
+              for f in ("erf", "exp", "expm1", "log1p", "tanh")) + "#endif\n"
+_MATH_INCLUDE = "#include <math.h>\n"
+
+
 def tune_dense_product(source: str) -> tuple[str, bool]:
-    """``source`` with the body of ``casadi_mtimes_dense`` replaced; False if it was not found."""
+    """``source`` with the body of ``casadi_mtimes_dense`` replaced and the vector math declared
+    (:data:`VECTOR_MATH_MACRO`); False if the kernel was not found."""
     start = source.find(_KERNEL_SIGNATURE)
     if start < 0:
         return source, False
     body = start + len(_KERNEL_SIGNATURE)
     end = source.index("\n}\n", body) + 3
-    return source[:body] + _KERNEL_BODY + source[end:], True
+    source = source[:body] + _KERNEL_BODY + source[end:]
+    return source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True
 
 
 class CompileError(UserError):
@@ -275,10 +293,34 @@ def compile_build(build: CBuild, name: str = "rom") -> CBuild:
 
 
 def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:
-    """The flag sets to try, in order: ``$CFLAGS`` alone if set, else ``default`` then
-    :data:`PORTABLE_CFLAGS` (the default flags are x86-minded; a compiler that rejects
-    them gets a portable -O2)."""
-    return [os.environ["CFLAGS"]] if "CFLAGS" in os.environ else [default, PORTABLE_CFLAGS]
+    """The flag sets to try, in order: ``$CFLAGS`` alone if set, else ``default`` (with
+    :func:`vector_math_flags` where the toolchain has them) then :data:`PORTABLE_CFLAGS` (the
+    default flags are x86-minded; a compiler that rejects them gets a portable -O2)."""
+    if "CFLAGS" in os.environ:
+        return [os.environ["CFLAGS"]]
+    vector = vector_math_flags(default) if default == DEFAULT_CFLAGS else ""
+    return [f"{default} {vector}".strip(), PORTABLE_CFLAGS]
+
+
+@functools.cache
+def vector_math_flags(flags: str = DEFAULT_CFLAGS) -> str:
+    """``-DLLNN_VECTOR_MATH -fno-math-errno`` if the compiler, with ``flags``, compiles, links
+    (``-lmvec``: glibc >= 2.35 on x86-64) and runs a loop of the declared functions, else ''.
+    Probed once per process."""
+    compiler = find_compiler()
+    if compiler is None:
+        return ""
+    probe = ("#include <stdio.h>\n" + _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS
+             + "int main(void) { double x[64], y[64]; int i; for (i=0; i<64; ++i) x[i] = 0.01*i;\n"
+               "  for (i=0; i<64; ++i) y[i] = erf(x[i]) + exp(x[i]) + expm1(x[i]) + log1p(x[i]) + tanh(x[i]);\n"
+               "  printf(\"%.3f\\n\", y[63]); return 0; }\n")
+    wanted = f"-D{VECTOR_MATH_MACRO} -fno-math-errno"
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "probe.c").write_text(probe)
+        cmd = [compiler, *shlex.split(flags), *shlex.split(wanted), "probe.c", "-o", "probe", "-lmvec", "-lm"]
+        built = subprocess.run(cmd, cwd=tmp, capture_output=True).returncode == 0
+        ran = built and subprocess.run(["./probe"], cwd=tmp, capture_output=True).returncode == 0
+    return wanted if ran else ""
 
 
 def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=(), moderate=()) -> str:
@@ -307,8 +349,9 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
                                  commands))
         failed = next(((f"compiling {s}", r) for s, r in zip(sources, runs) if r.returncode != 0), None)
         if failed is None:
+            vector_math = ["-lmvec"] if f"-D{VECTOR_MATH_MACRO}" in flags else []
             link = [compiler, *shlex.split(flags), "-shared", *(o.name for o in objects),
-                    "-o", Path(library).name, "-lm"]
+                    "-o", Path(library).name, *vector_math, "-lm"]
             run = subprocess.run(link, cwd=folder, capture_output=True, text=True)
             failed = None if run.returncode == 0 else (f"linking {library}", run)
         for o in objects:

@@ -14,7 +14,9 @@ one-state ``ode`` re-reads them for every state). The physics is the one of
 :class:`~llnn_sym.mechanics.MechanicalSystem` (``_bias_expr``, ``_generalized_input``,
 the damping laws), evaluated on :class:`_Columns`: the same interface with energies summed
 over the columns (the states are independent, so the gradient of the sum is the gradient
-of each state's energy) and the mass matrix as m x m entries, each a (1, B) row. The
+of each state's energy), V's gradient and Hessian-vector product by the fused sweeps of
+:meth:`~llnn_sym.nets.MLP.gradient_and_hvp` on all columns at once, and the mass matrix as
+m x m entries, each a (1, B) row. The
 m x m mass solves are a Cholesky factorization and two triangular substitutions written
 out entry by entry, each operation vectorized over the B columns. The columns are evaluated
 :data:`CHUNK` at a time (one chunk function called per chunk), so the (width, chunk)
@@ -65,11 +67,13 @@ class _Columns:
 
     _bias_expr = MechanicalSystem._bias_expr
     _generalized_input = MechanicalSystem._generalized_input
+    _potential_gradient = MechanicalSystem._potential_gradient
+    _stiffness_times = MechanicalSystem._stiffness_times
 
     def __init__(self, system: MechanicalSystem, mass: list[list]):
         self.system, self.mass = system, mass
         self.decoder, self.damping = system.decoder, system.damping
-
+        self.potential_derivatives = system.potential_derivatives  # column by column
     def potential(self, Z):
         """Sum over the columns of V (1, B)."""
         return ca.sum2(self.system.potential(Z))

@@ -64,10 +64,7 @@ class RayleighDamping:
         )[0]
 
     def force(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
-        grad_v = ca.gradient(system.potential(q), q)
-        return self.alpha * system._mass_times(q, qdot, qdot) + self.beta * ca.jtimes(
-            grad_v, q, qdot
-        )
+        return self.alpha * system._mass_times(q, qdot, qdot) + self.beta * system._stiffness_times(q, qdot)
 
 
 def _const(like: Expr, value) -> Expr:
@@ -88,6 +85,10 @@ class MechanicalSystem:
     potential : callable ``V(q) -> (1,1) expr``
     damping : ConstantDamping or RayleighDamping (or any object with
         ``matrix(system, q, qdot)`` and ``force(system, q, qdot)``)
+    potential_derivatives : callable ``(q, v) -> (dV/dq, (d2V/dq2) v)``, optional
+        Both (m, 1), formed together (e.g. in fused sweeps through a network,
+        ``llnn_sym.nets.MLP.gradient_and_hvp``); by automatic differentiation of
+        ``potential`` if omitted.
     kinetic : callable ``T(q, qdot) -> (1,1) expr``, optional
     mass : callable ``M(q) -> (m, m) expr``, optional
         Give exactly one of ``kinetic`` and ``mass``; with ``mass``,
@@ -108,6 +109,7 @@ class MechanicalSystem:
     m: int
     potential: Callable[[Expr], Expr]
     damping: Any
+    potential_derivatives: Callable[[Expr, Expr], tuple[Expr, Expr]] | None = None
     kinetic: Callable[[Expr, Expr], Expr] | None = None
     mass: Callable[[Expr], Expr] | None = None
     n: int | None = None
@@ -159,6 +161,19 @@ class MechanicalSystem:
             return ca.mtimes(self.mass(q), v)
         return ca.jtimes(ca.gradient(self.kinetic(q, qdot), qdot), qdot, v)
 
+    def _potential_gradient(self, q: Expr, qdot: Expr) -> Expr:
+        """dV/dq (m, 1); qdot is the direction the damping term differentiates it along
+        (:meth:`_stiffness_times`), so that fused derivatives are formed once."""
+        if self.potential_derivatives is not None:
+            return self.potential_derivatives(q, qdot)[0]
+        return ca.gradient(self.potential(q), q)
+
+    def _stiffness_times(self, q: Expr, v: Expr) -> Expr:
+        """K(q) v = (d2V/dq2) v (m, 1) without forming K."""
+        if self.potential_derivatives is not None:
+            return self.potential_derivatives(q, v)[1]
+        return ca.jtimes(ca.gradient(self.potential(q), q), q, v)
+
     def _bias_expr(self, q: Expr, qdot: Expr) -> Expr:
         """Everything but the inertial term: (d2T/dqdot dq) qdot - dT/dq + dV/dq + C qdot."""
         T = self._kinetic_expr(q, qdot)
@@ -167,7 +182,7 @@ class MechanicalSystem:
         return (
             mixed
             - ca.gradient(T, q)
-            + ca.gradient(self.potential(q), q)
+            + self._potential_gradient(q, qdot)
             + self.damping.force(self, q, qdot)
         )
 

@@ -56,6 +56,37 @@ ACTIVATIONS: dict[str, Callable[[Expr], Expr]] = {
 }
 
 
+def _gelu_slopes(x: Expr) -> tuple[Expr, Expr]:
+    phi = ca.exp(-0.5 * x * x) * (1 / math.sqrt(2 * math.pi))
+    Phi = 0.5 * (1 + ca.erf(x * (1 / math.sqrt(2))))
+    return Phi + x * phi, phi * (2 - x * x)
+
+
+def _elu_slopes(x: Expr) -> tuple[Expr, Expr]:
+    e = ca.exp(ca.fmin(x, 0))
+    return ca.if_else(x > 0, 1, e, False), ca.if_else(x > 0, 0, e, False)
+
+
+def _softplus_slopes(x: Expr) -> tuple[Expr, Expr]:
+    s = 1 / (1 + ca.exp(-ca.fmin(x, _SOFTPLUS_THRESHOLD)))
+    linear = x > _SOFTPLUS_THRESHOLD
+    return ca.if_else(linear, 1, s, False), ca.if_else(linear, 0, s * (1 - s), False)
+
+
+def _tanh_slopes(x: Expr) -> tuple[Expr, Expr]:
+    t = ca.tanh(x)
+    return 1 - t * t, -2 * t * (1 - t * t)
+
+
+#: name -> x -> (sigma'(x), sigma''(x)), elementwise, in closed form (torch's derivatives)
+SLOPES: dict[str, Callable[[Expr], tuple[Expr, Expr]]] = {
+    "gelu": _gelu_slopes,
+    "elu": _elu_slopes,
+    "softplus": _softplus_slopes,
+    "tanh": _tanh_slopes,
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class MLP:
     """A dense network ``x -> W_k act(... act(W_0 x + b_0) ...) + b_k``.
@@ -105,6 +136,32 @@ class MLP:
             if i < last:
                 h = act(h)
         return h.T
+
+    def gradient_and_hvp(self, x: Expr, v: Expr) -> tuple[Expr, Expr]:
+        """Gradient of a scalar network at the columns of x (in, B) and its Hessian times the
+        columns of v (in, B): (in, B) each, column j for state j.
+
+        Forward over reverse written out, value and tangent side by side in one product per
+        layer, W [x, v], and the gradient and its tangent side by side in one product with
+        W^T on the way back: each weight matrix is read twice per evaluation instead of four
+        times (the separate sweeps of CasADi's AD: value, gradient, and the tangents of both).
+        """
+        act, slopes, count = ACTIVATIONS[self.activation], SLOPES[self.activation], x.shape[1]
+        const = type(x)
+        cols, tape = ca.horzcat(x, v), []
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            both = ca.mtimes(const(ca.DM(w)), cols)
+            h, h_dot = both[:, :count] + ca.repmat(ca.DM(b), 1, count), both[:, count:]
+            s1, s2 = slopes(h)
+            tape.append((s1, s2 * h_dot))
+            cols = ca.horzcat(act(h), s1 * h_dot)
+        g = ca.repmat(const(ca.DM(self.weights[-1].T)), 1, count)  # d output / d last activation
+        g_dot = None  # its tangent, zero
+        for w, (s1, s2_dh) in zip(reversed(self.weights[:-1]), reversed(tape)):
+            tangent = g * s2_dh if g_dot is None else g_dot * s1 + g * s2_dh
+            both = ca.mtimes(const(ca.DM(w.T)), ca.horzcat(g * s1, tangent))
+            g, g_dot = both[:, :count], both[:, count:]
+        return g, g_dot
 
 
 def mlp_from_arrays(

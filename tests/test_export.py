@@ -15,7 +15,7 @@ from safetensors.numpy import save_file  # noqa: E402
 from export.codegen import find_compiler  # noqa: E402
 from export.folder import export_rom  # noqa: E402
 from export.verify import VerificationError  # noqa: E402
-from llnn_sym import ModelFolderError, load_rom, rom_from_run, rom_functions, simulate  # noqa: E402
+from llnn_sym import ModelFolderError, load_rom, rom_from_arrays, rom_from_run, rom_functions, simulate  # noqa: E402
 from llnn_sym.architecture import ModelConfig  # noqa: E402
 from llnn_sym.batched import BATCH_CONTRACT  # noqa: E402
 from llnn_sym.cli import main as llnn  # noqa: E402
@@ -222,3 +222,30 @@ def test_compile_errors_are_reported(tmp_path, monkeypatch):
     monkeypatch.delenv("CFLAGS")
     build = generate_c(f, tmp_path / "c", name="twice")
     assert float(ca.external("twice", str(build.library))(1.5)[0]) == 3.0
+
+
+@needs_cc
+@pytest.mark.parametrize("activation", ["gelu", "elu", "softplus", "tanh"])
+def test_vector_math_library_equals_scalar_math(tmp_path, activation):
+    """The SIMD variants of erf, exp, ... (glibc's libmvec) give the scalar library's ode to
+    round-off, over states that saturate the activations; and they are really called."""
+    from export.codegen import DEFAULT_CFLAGS, compile_library, generate_c, vector_math_flags
+
+    vector = vector_math_flags()
+    if not vector:
+        pytest.skip("no vector math library for this compiler")
+    torch.manual_seed(0)
+    cfg = ModelConfig(n=2, m=2, activation=activation, **TINY)
+    ode = rom_functions(rom_from_arrays(cfg, weight_arrays(LLNN(cfg).double())))["ode"]
+    build = generate_c({"ode": ode}, tmp_path, name="rom", compile=False)
+    for name, flags in (("scalar", DEFAULT_CFLAGS), ("vector", f"{DEFAULT_CFLAGS} {vector}")):
+        compile_library(find_compiler(), [build.source], tmp_path / f"lib{name}.so", [flags])
+    rng = np.random.default_rng(1)
+    x, u = rng.normal(scale=30, size=(4, 300)), rng.normal(size=(2, 300))
+    scalar, vectorized = (np.array(ca.external("ode", str(tmp_path / f"lib{k}.so")).map(300)(x, u))
+                          for k in ("scalar", "vector"))
+    assert np.all(np.isfinite(scalar))
+    np.testing.assert_allclose(vectorized, scalar, rtol=1e-10, atol=1e-13 * np.abs(scalar).max())  # 4 ulp, amplified
+    if shutil.which("nm"):
+        symbols = subprocess.run(["nm", "-D", str(tmp_path / "libvector.so")], capture_output=True, text=True).stdout
+        assert "_ZGV" in symbols

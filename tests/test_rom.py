@@ -1,4 +1,6 @@
 """The CasADi rebuild of an L-LNN against the torch model and against finite differences."""
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ from export.reference import TorchReference  # noqa: E402
 from export.verify import compare, latent_samples, physical_samples  # noqa: E402
 from llnn_sym import ModelFolderError, load_rom, rom_from_arrays, rom_functions  # noqa: E402
 from llnn_sym.architecture import ACTIVATION_NAMES, ModelConfig  # noqa: E402
-from llnn_sym.nets import ACTIVATIONS  # noqa: E402
+from llnn_sym.nets import ACTIVATIONS, MLP  # noqa: E402
 from training.model import ACTIVATIONS as TORCH_ACTIVATIONS  # noqa: E402
 from training.model import LLNN, weight_arrays  # noqa: E402
 
@@ -44,6 +46,46 @@ def test_activations_match_torch_including_thresholds(activation):
     ref = TORCH_ACTIVATIONS[activation]()(torch.as_tensor(x)).numpy()
     got = np.array(ca.Function("a", [s := ca.MX.sym("x", x.size)], [ACTIVATIONS[activation](s)])(x)).ravel()
     np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-16)
+
+
+@pytest.mark.parametrize("sym", [ca.SX, ca.MX])
+@pytest.mark.parametrize("activation", ACTIVATION_NAMES)
+def test_fused_gradient_and_hvp_equal_casadi_ad(activation, sym):
+    """The hand-fused sweeps against CasADi's own AD of the same network, on points that cross
+    every branch (elu's kink, softplus's threshold of 20)."""
+    rng = np.random.default_rng(3)
+    sizes = [3, 9, 9, 1]
+    net = MLP(tuple(rng.normal(size=(b, a)) for a, b in zip(sizes[:-1], sizes[1:])),
+              tuple(rng.normal(size=b) for b in sizes[1:]), activation)
+    x, v = sym.sym("x", 3), sym.sym("v", 3)
+    grad, hvp = net.gradient_and_hvp(x, v)
+    ad = ca.gradient(net(x), x)
+    f = ca.Function("f", [x, v], [grad, hvp, ad, ca.jtimes(ad, x, v)])
+    for scale in (0.3, 3.0, 30.0):
+        got_g, got_h, want_g, want_h = (np.array(o) for o in f(scale * rng.normal(size=3), rng.normal(size=3)))
+        np.testing.assert_allclose(got_g, want_g, rtol=1e-12, atol=1e-13 * np.abs(want_g).max())
+        np.testing.assert_allclose(got_h, want_h, rtol=1e-12, atol=1e-13 * np.abs(want_h).max())
+    X, V = sym.sym("X", 3, 4), sym.sym("V", 3, 4)  # four states as columns, the batched form
+    columns = ca.Function("c", [X, V], list(net.gradient_and_hvp(X, V)))
+    Xv, Vv = rng.normal(size=(3, 4)), rng.normal(size=(3, 4))
+    per_state = np.hstack([np.vstack([np.array(o) for o in f(Xv[:, j], Vv[:, j])[:2]]) for j in range(4)])
+    np.testing.assert_allclose(np.vstack([np.array(o) for o in columns(Xv, Vv)]), per_state, rtol=1e-13, atol=1e-14)
+
+
+@pytest.mark.parametrize("potential_degree", [0, 4])
+def test_rom_ode_with_fused_potential_sweeps_equals_ad(potential_degree):
+    """The rebuilt ROM uses the fused sweeps; without them (CasADi's AD) the ode is the same."""
+    cfg = ModelConfig(n=3, m=2, potential_degree=potential_degree, **TINY)
+    arrays = weight_arrays(LLNN(cfg).double())
+    rng = np.random.default_rng(0)
+    for d in range(1, potential_degree + 1):
+        arrays[f"potential.polynomial.{d}"] = rng.normal(size=(2,) * d)
+    rom = rom_from_arrays(cfg, arrays)
+    assert rom.potential_derivatives is not None
+    fused, ad = rom.ode, dataclasses.replace(rom, potential_derivatives=None).ode
+    x, u = rng.normal(size=(4, 16)), rng.normal(size=(3, 16))
+    want = np.array(ad.map(16)(x, u))
+    np.testing.assert_allclose(np.array(fused.map(16)(x, u)), want, rtol=1e-12, atol=1e-13 * np.abs(want).max())
 
 
 @pytest.mark.parametrize("activation", ACTIVATION_NAMES)
