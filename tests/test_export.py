@@ -249,3 +249,24 @@ def test_vector_math_library_equals_scalar_math(tmp_path, activation):
     if shutil.which("nm"):
         symbols = subprocess.run(["nm", "-D", str(tmp_path / "libvector.so")], capture_output=True, text=True).stdout
         assert "_ZGV" in symbols
+
+
+@needs_cc
+def test_tuned_dense_product_kernel_equals_numpy(tmp_path):
+    """Every branch of the replaced casadi_mtimes_dense (row vector, panels of 32 and 16 rows,
+    one to five columns, leftover rows, few-row dot products) against numpy."""
+    from export.codegen import generate_c
+
+    rng = np.random.default_rng(0)
+    shapes = [(1, 7), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (5, 300)]
+    functions, cases = {}, []
+    for i, (rows, inner) in enumerate(shapes):
+        for cols in (1, 2, 3, 5):
+            W, x = rng.normal(size=(rows, inner)), ca.MX.sym("x", inner, cols)
+            name = f"p{i}_{cols}"
+            functions[name] = ca.Function(name, [x], [ca.mtimes(ca.MX(ca.DM(W)), x)])
+            cases.append((name, W, rng.normal(size=(inner, cols))))
+    library = generate_c(functions, tmp_path, name="products").library
+    for name, W, x in cases:
+        got = np.array(ca.external(name, str(library))(x))
+        np.testing.assert_allclose(got, W @ x, rtol=1e-12, atol=1e-12, err_msg=name)
