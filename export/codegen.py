@@ -95,23 +95,22 @@ _KERNEL_BODY = """  casadi_int i, j, k;
 #if defined(__GNUC__)
     typedef double v8 __attribute__((vector_size(64), aligned(8)));
     if (ncol_y <= 2) {
-      /* one or two columns (a layer on a value and its tangent): 32-row panels, each column of
-         x loaded once for both columns of y, eight accumulators */
+      /* one or two columns (a layer on a value and its tangent): 64-row panels, each column of
+         x loaded once for both columns of y, sixteen accumulators */
       const casadi_real *c0 = y, *c1 = ncol_y > 1 ? y + ncol_x : y;
-      for (; j0+32<=nrow_x; j0+=32) {
+      int q;
+      for (; j0+64<=nrow_x; j0+=64) {
         const casadi_real *xk = x + j0;
-        v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, b0 = {0}, b1 = {0}, b2 = {0}, b3 = {0};
+        v8 a[8] = {{0}}, b[8] = {{0}};
         for (k=0; k<ncol_x; ++k, xk += nrow_x) {
-          v8 p0 = *(const v8*)xk, p1 = *(const v8*)(xk + 8), p2 = *(const v8*)(xk + 16), p3 = *(const v8*)(xk + 24);
-          a0 += p0 * c0[k]; a1 += p1 * c0[k]; a2 += p2 * c0[k]; a3 += p3 * c0[k];
-          b0 += p0 * c1[k]; b1 += p1 * c1[k]; b2 += p2 * c1[k]; b3 += p3 * c1[k];
+          for (q=0; q<8; ++q) {
+            v8 p = *(const v8*)(xk + 8*q);
+            a[q] += p * c0[k];
+            b[q] += p * c1[k];
+          }
         }
-        v8 *z0 = (v8*)(z + j0);
-        z0[0] += a0; z0[1] += a1; z0[2] += a2; z0[3] += a3;
-        if (ncol_y > 1) {
-          v8 *z1 = (v8*)(z + j0 + nrow_x);
-          z1[0] += b0; z1[1] += b1; z1[2] += b2; z1[3] += b3;
-        }
+        for (q=0; q<8; ++q) ((v8*)(z + j0))[q] += a[q];
+        if (ncol_y > 1) for (q=0; q<8; ++q) ((v8*)(z + j0 + nrow_x))[q] += b[q];
       }
     }
     for (; j0+16<=nrow_x; j0+=16) {
