@@ -141,27 +141,36 @@ class MLP:
         """Gradient of a scalar network at the columns of x (in, B) and its Hessian times the
         columns of v (in, B): (in, B) each, column j for state j.
 
-        Forward over reverse written out, value and tangent side by side in one product per
-        layer, W [x, v], and the gradient and its tangent side by side in one product with
-        W^T on the way back: each weight matrix is read twice per evaluation instead of four
-        times (the separate sweeps of CasADi's AD: value, gradient, and the tangents of both).
+        Forward over reverse written out, value and tangent through the same product per
+        layer, W [x, v], and the gradient and its tangent through one product with W^T on
+        the way back (:func:`_pair`): for one state, each weight matrix is read twice per
+        evaluation instead of four times (the separate sweeps of CasADi's AD: value,
+        gradient, and the tangents of both).
         """
         act, slopes, count = ACTIVATIONS[self.activation], SLOPES[self.activation], x.shape[1]
-        const = type(x)
-        cols, tape = ca.horzcat(x, v), []
+        const, tape = type(x), []
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            both = ca.mtimes(const(ca.DM(w)), cols)
-            h, h_dot = both[:, :count] + ca.repmat(ca.DM(b), 1, count), both[:, count:]
+            h, h_dot = _pair(const(ca.DM(w)), x, v)
+            h = h + ca.repmat(ca.DM(b), 1, count)
             s1, s2 = slopes(h)
             tape.append((s1, s2 * h_dot))
-            cols = ca.horzcat(act(h), s1 * h_dot)
+            x, v = act(h), s1 * h_dot
         g = ca.repmat(const(ca.DM(self.weights[-1].T)), 1, count)  # d output / d last activation
         g_dot = None  # its tangent, zero
         for w, (s1, s2_dh) in zip(reversed(self.weights[:-1]), reversed(tape)):
             tangent = g * s2_dh if g_dot is None else g_dot * s1 + g * s2_dh
-            both = ca.mtimes(const(ca.DM(w.T)), ca.horzcat(g * s1, tangent))
-            g, g_dot = both[:, :count], both[:, count:]
+            g, g_dot = _pair(const(ca.DM(w.T)), g * s1, tangent)
         return g, g_dot
+
+
+def _pair(w: Expr, a: Expr, b: Expr) -> tuple[Expr, Expr]:
+    """(w a, w b). One product with [a, b] for single columns, so that w is read once for
+    both; two products for batches, where each weight is read once per batch anyway and
+    joining the (width, B) blocks would cost copies."""
+    if a.shape[1] == 1:
+        both = ca.mtimes(w, ca.horzcat(a, b))
+        return both[:, 0], both[:, 1]
+    return ca.mtimes(w, a), ca.mtimes(w, b)
 
 
 def mlp_from_arrays(
