@@ -19,7 +19,8 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
 * the FLOPs of one ``ode`` evaluation, counted from its instructions (matrix
   products 2 n m k, every other operation one per element), the bytes of constant
   matrices (the weights) its products read, both for (c) and (c''), and the rate (d)
-  achieves;
+  achieves; the time one core needs to read those bytes from cache (a vectorized sum over
+  an array of that size, compiled with the same flags): the bound of a one-state ``ode``;
 * (e) the batched ``ode_batch`` of the library (exported with ``--batch``, default
   1024 states per call, networks as matrix-matrix products) per state, against the
   torch fast path evaluating the same states as one batch, and its FLOP rate
@@ -54,6 +55,43 @@ def best_time(call, number: int, repeat: int = 5, timer=time.thread_time) -> flo
     default; ``timer=time.perf_counter`` for wall time (code that may run on other threads)."""
     call()
     return min(timeit.repeat(call, number=number, repeat=repeat, timer=timer)) / number
+
+
+_READ_KERNEL = """
+typedef double v8 __attribute__((vector_size(64), aligned(64)));
+double sweep(const double* a, long n, long reps) {
+  v8 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0};
+  for (long r = 0; r < reps; ++r)
+    for (long i = 0; i + 32 <= n; i += 32) {
+      s0 += *(const v8*)(a + i); s1 += *(const v8*)(a + i + 8);
+      s2 += *(const v8*)(a + i + 16); s3 += *(const v8*)(a + i + 24);
+    }
+  v8 s = s0 + s1 + s2 + s3;
+  double t = 0;
+  for (int k = 0; k < 8; ++k) t += s[k];
+  return t;
+}
+"""
+
+
+def read_bandwidth(nbytes: int, folder: Path) -> float:
+    """Bytes per second one core reads from an array of ``nbytes`` that stays in cache (the
+    bound of a kernel that streams that many bytes of weights per call), by a vectorized sum
+    compiled with the library's flags; best of 5."""
+    import ctypes
+
+    from export.codegen import compile_library, find_compiler
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "read.c").write_text(_READ_KERNEL)
+    compile_library(find_compiler(), [folder / "read.c"], folder / "libread.so")
+    sweep = ctypes.CDLL(str(folder / "libread.so")).sweep
+    sweep.restype, sweep.argtypes = ctypes.c_double, [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
+    count = nbytes // 256 * 32  # whole 32-double blocks
+    data = np.ones(count + 8)
+    start = data.ctypes.data + (-data.ctypes.data) % 64
+    reps = max(1, int(2e9 // (8 * count)))
+    return 8 * count * reps / best_time(lambda: sweep(start, count, reps), 1)
 
 
 def alternating_best(call_a, call_b, number: int, rounds: int = 7) -> tuple[float, float]:
@@ -244,6 +282,7 @@ def main(argv=None) -> dict:
     np.testing.assert_allclose(ad_out, xdot_np, rtol=1e-12)
     bar.update()
     flops, ad_flops = ode_flops(vm), ode_flops(ad_ode)
+    bandwidth = read_bandwidth(flops["weight_bytes"], tmp / "read")
     bar.update()
     batched = batched_speed(resolve_run_dir(run), result.c.library, args.batch)
     bar.update()
@@ -263,6 +302,8 @@ def main(argv=None) -> dict:
         "c_external_ode_ad_sweeps_us": round(ad_s * 1e6, 2),
         "fused_sweeps_speedup": round(ad_s / ext_s, 2),
         "ode_ad_sweeps_flops": ad_flops,
+        "cache_read_gb_per_s": round(bandwidth / 1e9, 1),
+        "ode_weight_read_bound_us": round(flops["weight_bytes"] / bandwidth * 1e6, 2),
         "c_mapped_ode_us_per_state": round(map_s * 1e6, 2),
         "ode_n_instructions": vm.n_instructions(),
         "ode_flops": flops,
