@@ -63,8 +63,14 @@ class RayleighDamping:
             system.potential(q), q
         )[0]
 
+    @property
+    def differentiates_potential(self) -> bool:
+        """Whether the force needs K(q) qdot (:meth:`MechanicalSystem._potential_gradient`)."""
+        return self.beta != 0
+
     def force(self, system: "MechanicalSystem", q: Expr, qdot: Expr) -> Expr:
-        return self.alpha * system._mass_times(q, qdot, qdot) + self.beta * system._stiffness_times(q, qdot)
+        force = self.alpha * system._mass_times(q, qdot, qdot)
+        return force + self.beta * system._stiffness_times(q, qdot) if self.beta != 0 else force
 
 
 def _const(like: Expr, value) -> Expr:
@@ -85,10 +91,10 @@ class MechanicalSystem:
     potential : callable ``V(q) -> (1,1) expr``
     damping : ConstantDamping or RayleighDamping (or any object with
         ``matrix(system, q, qdot)`` and ``force(system, q, qdot)``)
-    potential_derivatives : callable ``(q, v) -> (dV/dq, (d2V/dq2) v)``, optional
+    potential_derivatives : callable ``(q, v=None) -> (dV/dq, (d2V/dq2) v or None)``, optional
         Both (m, 1), formed together (e.g. in fused sweeps through a network,
-        ``llnn_sym.nets.MLP.gradient_and_hvp``); by automatic differentiation of
-        ``potential`` if omitted.
+        ``llnn_sym.nets.MLP.gradient_and_hvp``); without v the gradient alone. By
+        automatic differentiation of ``potential`` if omitted.
     kinetic : callable ``T(q, qdot) -> (1,1) expr``, optional
     mass : callable ``M(q) -> (m, m) expr``, optional
         Give exactly one of ``kinetic`` and ``mass``; with ``mass``,
@@ -162,11 +168,14 @@ class MechanicalSystem:
         return ca.jtimes(ca.gradient(self.kinetic(q, qdot), qdot), qdot, v)
 
     def _potential_gradient(self, q: Expr, qdot: Expr) -> Expr:
-        """dV/dq (m, 1); qdot is the direction the damping term differentiates it along
-        (:meth:`_stiffness_times`), so that fused derivatives are formed once."""
-        if self.potential_derivatives is not None:
-            return self.potential_derivatives(q, qdot)[0]
-        return ca.gradient(self.potential(q), q)
+        """dV/dq (m, 1). When the damping law differentiates it along qdot (its
+        ``differentiates_potential``: stiffness-proportional Rayleigh damping), it is taken
+        from the same fused derivatives as :meth:`_stiffness_times` (merged into one
+        evaluation), else alone."""
+        if self.potential_derivatives is None:
+            return ca.gradient(self.potential(q), q)
+        both = getattr(self.damping, "differentiates_potential", False)
+        return self.potential_derivatives(q, qdot if both else None)[0]
 
     def _stiffness_times(self, q: Expr, v: Expr) -> Expr:
         """K(q) v = (d2V/dq2) v (m, 1) without forming K."""

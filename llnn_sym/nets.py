@@ -68,9 +68,10 @@ def _elu_slopes(x: Expr) -> tuple[Expr, Expr]:
 
 
 def _softplus_slopes(x: Expr) -> tuple[Expr, Expr]:
-    s = 1 / (1 + ca.exp(-ca.fmin(x, _SOFTPLUS_THRESHOLD)))
+    capped = ca.fmin(x, _SOFTPLUS_THRESHOLD)
+    s, rest = 1 / (1 + ca.exp(-capped)), 1 / (1 + ca.exp(capped))  # sigmoid(x), 1 - sigmoid(x)
     linear = x > _SOFTPLUS_THRESHOLD
-    return ca.if_else(linear, 1, s, False), ca.if_else(linear, 0, s * (1 - s), False)
+    return ca.if_else(linear, 1, s, False), ca.if_else(linear, 0, s * rest, False)
 
 
 def _tanh_slopes(x: Expr) -> tuple[Expr, Expr]:
@@ -137,9 +138,10 @@ class MLP:
                 h = act(h)
         return h.T
 
-    def gradient_and_hvp(self, x: Expr, v: Expr) -> tuple[Expr, Expr]:
+    def gradient_and_hvp(self, x: Expr, v: Expr | None = None) -> tuple[Expr, Expr | None]:
         """Gradient of a scalar network at the columns of x (in, B) and its Hessian times the
-        columns of v (in, B): (in, B) each, column j for state j.
+        columns of v (in, B): (in, B) each, column j for state j; without v the gradient alone
+        (and None).
 
         Forward over reverse written out, value and tangent through the same product per
         layer, W [x, v], and the gradient and its tangent through one product with W^T on
@@ -153,20 +155,22 @@ class MLP:
             h, h_dot = _pair(const(ca.DM(w)), x, v)
             h = h + ca.repmat(ca.DM(b), 1, count)
             s1, s2 = slopes(h)
-            tape.append((s1, s2 * h_dot))
-            x, v = act(h), s1 * h_dot
+            tape.append((s1, None if v is None else s2 * h_dot))
+            x, v = act(h), None if v is None else s1 * h_dot
         g = ca.repmat(const(ca.DM(self.weights[-1].T)), 1, count)  # d output / d last activation
         g_dot = None  # its tangent, zero
         for w, (s1, s2_dh) in zip(reversed(self.weights[:-1]), reversed(tape)):
-            tangent = g * s2_dh if g_dot is None else g_dot * s1 + g * s2_dh
+            tangent = None if s2_dh is None else g * s2_dh if g_dot is None else g_dot * s1 + g * s2_dh
             g, g_dot = _pair(const(ca.DM(w.T)), g * s1, tangent)
         return g, g_dot
 
 
-def _pair(w: Expr, a: Expr, b: Expr) -> tuple[Expr, Expr]:
-    """(w a, w b). One product with [a, b] for single columns, so that w is read once for
-    both; two products for batches, where each weight is read once per batch anyway and
-    joining the (width, B) blocks would cost copies."""
+def _pair(w: Expr, a: Expr, b: Expr | None) -> tuple[Expr, Expr | None]:
+    """(w a, w b), or (w a, None) without b. One product with [a, b] for single columns, so
+    that w is read once for both; two products for batches, where each weight is read once
+    per batch anyway and joining the (width, B) blocks would cost copies."""
+    if b is None:
+        return ca.mtimes(w, a), None
     if a.shape[1] == 1:
         both = ca.mtimes(w, ca.horzcat(a, b))
         return both[:, 0], both[:, 1]

@@ -182,12 +182,13 @@ def rom_from_arrays(
     def potential(z):
         return energy_scale * (pot(z) + polynomial_expr(tensors, z))
 
-    def potential_derivatives(z, v):  # the network's sweeps fused (nets.MLP.gradient_and_hvp)
+    def potential_derivatives(z, v=None):  # the network's sweeps fused (nets.MLP.gradient_and_hvp)
         grad, hvp = pot.gradient_and_hvp(z, v)
         if tensors:
             poly = ca.gradient(polynomial_expr(tensors, z), z)
-            grad, hvp = grad + poly, hvp + ca.jtimes(poly, z, v)
-        return energy_scale * grad, energy_scale * hvp
+            grad = grad + poly
+            hvp = None if v is None else hvp + ca.jtimes(poly, z, v)
+        return energy_scale * grad, None if v is None else energy_scale * hvp
 
     kinetic_energy = mass = None
     if config.kinetic == "structured":

@@ -59,7 +59,10 @@ def test_fused_gradient_and_hvp_equal_casadi_ad(activation, sym):
               tuple(rng.normal(size=b) for b in sizes[1:]), activation)
     x, v = sym.sym("x", 3), sym.sym("v", 3)
     grad, hvp = net.gradient_and_hvp(x, v)
+    alone, none = net.gradient_and_hvp(x)
+    assert none is None
     ad = ca.gradient(net(x), x)
+    np.testing.assert_allclose(np.array(ca.Function("g", [x], [alone - ad])(rng.normal(size=3))), 0, atol=1e-13)
     f = ca.Function("f", [x, v], [grad, hvp, ad, ca.jtimes(ad, x, v)])
     for scale in (0.3, 3.0, 30.0):
         got_g, got_h, want_g, want_h = (np.array(o) for o in f(scale * rng.normal(size=3), rng.normal(size=3)))
@@ -72,10 +75,10 @@ def test_fused_gradient_and_hvp_equal_casadi_ad(activation, sym):
     np.testing.assert_allclose(np.vstack([np.array(o) for o in columns(Xv, Vv)]), per_state, rtol=1e-13, atol=1e-14)
 
 
-@pytest.mark.parametrize("potential_degree", [0, 4])
-def test_rom_ode_with_fused_potential_sweeps_equals_ad(potential_degree):
+@pytest.mark.parametrize("potential_degree,damping", [(0, "hessian"), (4, "hessian"), (4, "reference")])
+def test_rom_ode_with_fused_potential_sweeps_equals_ad(potential_degree, damping):
     """The rebuilt ROM uses the fused sweeps; without them (CasADi's AD) the ode is the same."""
-    cfg = ModelConfig(n=3, m=2, potential_degree=potential_degree, **TINY)
+    cfg = ModelConfig(n=3, m=2, potential_degree=potential_degree, damping=damping, **TINY)
     arrays = weight_arrays(LLNN(cfg).double())
     rng = np.random.default_rng(0)
     for d in range(1, potential_degree + 1):
