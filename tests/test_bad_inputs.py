@@ -73,8 +73,9 @@ def bad(tmp_path_factory):
     _edit_weights(run, root / "nanrun", lambda w: {k: v * np.nan if k.startswith("potential") else v
                                                    for k, v in w.items()})
     _edit_weights(run, root / "negbeta", lambda w: {**w, "damping.beta": np.array(-0.5)})
-    # anti-damping (alpha = -50, read by the torch-free rebuild of the run): NaN within a second
-    _edit_weights(run, root / "blowup", lambda w: {**w, "damping.alpha": np.array(-50.0)})
+    # anti-damping (alpha = -500, read by the torch-free rebuild of the run): not finite within 0.2 s
+    # (at -50 RK4's states grow to ~1e43 by t = 10, where the rank-deficient learned mass stops the growth)
+    _edit_weights(run, root / "blowup", lambda w: {**w, "damping.alpha": np.array(-500.0)})
     _edit_rom_json(root / "rom", root / "rom_alpha", alpha="abc")
     _edit_rom_json(root / "rom", root / "rom_n3", n=3)
     _edit_rom_json(root / "rom", root / "rom_qs", q_scale=[1.0, 1.0, 1.0])
