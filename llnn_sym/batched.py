@@ -30,6 +30,7 @@ import casadi as ca
 import numpy as np
 
 from .architecture import ModelConfig
+from .integrate import explicit_steps
 from .mechanics import _INNER, ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays
 from .rom import cholesky_entries, renamed, rom_from_arrays
@@ -113,8 +114,8 @@ def cholesky_solve(M: list[list], b):
     return ca.vertcat(*a)
 
 
-def batched_functions(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> dict[str, ca.Function]:
-    """The functions of :data:`BATCH_CONTRACT` for ``batch`` states, as MX functions.
+def batched_ode(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> ca.Function:
+    """``ode_batch(x (2m, batch), u (n, batch)) -> xdot (2m, batch)`` as an MX function.
 
     The states are evaluated ``chunk`` columns at a time (one function called per chunk), so
     the intermediate (width, chunk) matrices stay in cache; ``chunk >= batch``: one flat graph.
@@ -145,33 +146,51 @@ def batched_functions(config: ModelConfig, arrays, batch: int, chunk: int = CHUN
         name = "ode_batch" if size == batch else f"ode_chunk{size}"
         return renamed(ca.Function(name, [X, U], [inner(X[:m, :], X[m:, :], U)]), name, BATCH_CONTRACT["ode_batch"])
 
-    X, U = ca.MX.sym("x", 2 * m, batch), ca.MX.sym("u", n, batch)
     if chunk >= batch:
-        ode = chunk_ode(batch)
-    else:  # consecutive chunks of columns through one (or, for a remainder, two) compiled chunk function(s)
-        edges = list(range(0, batch, chunk)) + [batch]
-        kernels = {size: chunk_ode(size) for size in {b - a for a, b in zip(edges[:-1], edges[1:])}}
-        parts = [kernels[b - a](X[:, a:b], U[:, a:b]) for a, b in zip(edges[:-1], edges[1:])]
-        ode = ca.Function("ode_batch", [X, U], [ca.horzcat(*parts)], *map(list, BATCH_CONTRACT["ode_batch"]))
+        return chunk_ode(batch)
+    # consecutive chunks of columns through one (or, for a remainder, two) compiled chunk function(s)
+    X, U = ca.MX.sym("x", 2 * m, batch), ca.MX.sym("u", n, batch)
+    edges = list(range(0, batch, chunk)) + [batch]
+    kernels = {size: chunk_ode(size) for size in {b - a for a, b in zip(edges[:-1], edges[1:])}}
+    parts = [kernels[b - a](X[:, a:b], U[:, a:b]) for a, b in zip(edges[:-1], edges[1:])]
+    return ca.Function("ode_batch", [X, U], [ca.horzcat(*parts)], *map(list, BATCH_CONTRACT["ode_batch"]))
 
-    # one forward direction per input row, seeded in every column: row k of the state
-    directions = 2 * m + n
-    seeds_x = ca.horzcat(*[ca.DM.eye(2 * m + n)[:2 * m, [k] * batch] for k in range(directions)])
-    seeds_u = ca.horzcat(*[ca.DM.eye(2 * m + n)[2 * m:, [k] * batch] for k in range(directions)])
-    xdot = ode(X, U)
-    tangents = ode.forward(directions)(X, U, xdot, seeds_x, seeds_u)  # (2m, directions B)
-    per_direction = ca.horzsplit(tangents, batch)
-    by_state = lambda ds: ca.reshape(ca.vertcat(*ds), 2 * m, len(ds) * batch)  # noqa: E731
-    jacobian = renamed(ca.Function("ode_jacobian_batch", [X, U],
-                                   [by_state(per_direction[:2 * m]), by_state(per_direction[2 * m:])]),
+
+def column_jacobians(Y: ca.MX, X: ca.MX, U: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """The Jacobians of an expression acting on each column on its own, all columns at once.
+
+    Y (c, B) is an expression of the symbols X (a, B) and U (b, B), its column j a function of
+    column j of X and U alone. It is differentiated forward in the same graph (the tangents
+    reuse its intermediate values) in a + b directions, direction k seeding row k of every
+    column (structurally sparse seeds: a tangent that cannot depend on a direction is not
+    computed).
+
+    Returns
+    -------
+    (dY_dX (c, a B), dY_dU (c, b B))
+        Columns a j .. a j + a - 1 (b j .. b j + b - 1) are the Jacobian of column j of Y
+        with respect to column j of X (of U).
+    """
+    a, b, batch = X.size1(), U.size1(), X.size2()
+    eye = ca.DM.eye(a + b)
+    seeds = [[ca.vertcat(ca.vec(eye[:a, [k] * batch]), ca.vec(eye[a:, [k] * batch]))] for k in range(a + b)]
+    tangents = [ca.reshape(t[0], Y.size1(), batch)
+                for t in ca.forward([ca.vec(Y)], [ca.vertcat(ca.vec(X), ca.vec(U))], seeds)]
+    by_state = lambda ds: ca.reshape(ca.vertcat(*ds), Y.size1(), len(ds) * batch)  # noqa: E731
+    return by_state(tangents[:a]), by_state(tangents[a:])
+
+
+def batched_functions(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> dict[str, ca.Function]:
+    """The functions of :data:`BATCH_CONTRACT` for ``batch`` states, as MX functions
+    (``ode_batch`` by :func:`batched_ode`, which raises the ValueError of a bad batch or model)."""
+    ode = batched_ode(config, arrays, batch, chunk)
+    m, n = config.m, config.n
+    X, U = ca.MX.sym("x", 2 * m, batch), ca.MX.sym("u", n, batch)
+    jacobian = renamed(ca.Function("ode_jacobian_batch", [X, U], list(column_jacobians(ode(X, U), X, U))),
                        "ode_jacobian_batch", BATCH_CONTRACT["ode_jacobian_batch"])
 
     dt = ca.MX.sym("dt")
-    k1 = ode(X, U)
-    k2 = ode(X + dt / 2 * k1, U)
-    k3 = ode(X + dt / 2 * k2, U)
-    k4 = ode(X + dt * k3, U)
-    rk4 = ca.Function("rk4_step_batch", [X, U, dt], [X + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)],
+    rk4 = ca.Function("rk4_step_batch", [X, U, dt], [explicit_steps(ode, X, U, dt)],
                       list(BATCH_CONTRACT["rk4_step_batch"][0]), list(BATCH_CONTRACT["rk4_step_batch"][1]),
                       {"cse": True})
     return {"ode_batch": ode, "ode_jacobian_batch": jacobian, "rk4_step_batch": rk4}

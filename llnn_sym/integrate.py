@@ -311,6 +311,31 @@ def _simulate_pieces(system, x_init, grid, coefficients, method, opts) -> np.nda
     return np.vstack([x_init, xf.T])
 
 
+def explicit_steps(f, x, u, dt: float, method: str = "rk4", steps: int = 1):
+    """x after ``steps`` equal steps of an explicit scheme over dt of xdot = f(x, u), u held.
+
+    Parameters
+    ----------
+    f : callable ``f(x, u) -> xdot``
+        On one state (2m,), (n,) or on B states as columns (2m, B), (n, B) (a batched ode).
+    x, u : casadi expressions
+    dt : float
+    method : {"rk4", "euler"}
+    steps : int
+    """
+    h = dt / steps
+    for _ in range(steps):
+        if method == "euler":
+            x = x + h * f(x, u)
+        else:
+            k1 = f(x, u)
+            k2 = f(x + h / 2 * k1, u)
+            k3 = f(x + h / 2 * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return x
+
+
 def discretize(
     system: MechanicalSystem, dt: float, method: str = "rk4", steps: int = 1
 ) -> ca.Function:
@@ -337,18 +362,7 @@ def discretize(
     S = system.S
     x, u = S.sym("x", 2 * system.m), S.sym("u", system.n)
     if method in EXPLICIT_SCHEMES:
-        f, h = system.ode, dt / steps
-        xk = x
-        for _ in range(steps):
-            if method == "euler":
-                xk = xk + h * f(xk, u)
-            else:
-                k1 = f(xk, u)
-                k2 = f(xk + h / 2 * k1, u)
-                k3 = f(xk + h / 2 * k2, u)
-                k4 = f(xk + h * k3, u)
-                xk = xk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        x_next = xk
+        x_next = explicit_steps(system.ode, x, u, dt, method, steps)
     elif method in METHODS:
         F = ca.integrator("discrete_step", method, {"x": x, "p": u, "ode": system.ode(x, u)}, 0.0, dt)
         x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)  # integrators take MX only

@@ -102,6 +102,10 @@ class MechanicalSystem:
     coordinate_names, physical_names : tuple of str, optional
     params : dict
         Physical parameters, for metadata only.
+    ode_batch : callable ``B -> casadi.Function``, optional
+        For a model that has one (a network ROM, :func:`llnn_sym.batched.batched_ode`): the
+        ``ode`` of B states at once, ``(x (2m, B), u (n, B)) -> xdot (2m, B)``, as matrix-matrix
+        products (the MPC's shooting nodes use it).
     """
 
     name: str
@@ -117,6 +121,7 @@ class MechanicalSystem:
     coordinate_names: tuple[str, ...] | None = None
     physical_names: tuple[str, ...] | None = None
     params: dict = dataclasses.field(default_factory=dict)
+    ode_batch: Callable[[int], Any] | None = None
 
     def __post_init__(self):
         if (self.kinetic is None) == (self.mass is None):

@@ -51,13 +51,12 @@ from pathlib import Path
 import casadi as ca
 import control
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg
+import scipy.linalg
 
 from .errors import UserError
-from .integrate import discretize
+from .batched import column_jacobians
+from .integrate import EXPLICIT_SCHEMES, discretize, explicit_steps
 from .mechanics import MechanicalSystem
-from .structural import to_scipy
 
 #: IPOPT return statuses that count as a usable solution
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -291,6 +290,7 @@ class MPC:
         self.B = actuation_matrix(model, input_matrix)
         self.n_u = self.B.shape[1]
         self._predict = model if settings.model_sym is None else model.with_sym(settings.model_sym)
+        self._own_discrete = discrete is None
         self.discrete = discrete if discrete is not None else discretize(
             self._predict, settings.period, settings.scheme, settings.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u
@@ -320,11 +320,7 @@ class MPC:
             p[name], i = P_all[i:i + size], i + size
         P_root = ca.reshape(p["P"], 2 * m, 2 * m)  # S with S^T S = P
 
-        # the period map of the controller's inputs, F(x, B v): its derivatives are taken
-        # with respect to the n_u inputs, not the n physical forces (n = 1002 for a beam)
-        x1, v1 = ca.MX.sym("x", 2 * m), ca.MX.sym("v", nu)
-        F = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(ca.sparsify(ca.DM(self.B)), v1))])
-        x_next = F.map(N)(X[:, :-1], U)
+        shoot = self._shooting()
         # only the weighted cost coordinates enter the residual (a decoded physical output
         # of a large structure is 2n long, of which a few coordinates are weighted)
         weighted = np.flatnonzero(self._Q > 0)
@@ -343,17 +339,24 @@ class MPC:
         r = ca.vertcat(*r)
         J = ca.sumsqr(r)
 
-        g = [X[:, 0] - p["x0"], ca.vec(x_next - X[:, 1:])]
         self._y_bounds = None
         if s.y_min is not None or s.y_max is not None:
             lo = _vector(-np.inf if s.y_min is None else s.y_min, 2 * n, "y_min")
             hi = _vector(np.inf if s.y_max is None else s.y_max, 2 * n, "y_max")
-            g.append(ca.vec(self._predict.output.map(N)(X[:, 1:])))
             self._y_bounds = (np.tile(lo, N), np.tile(hi, N))
-        w, g = ca.vertcat(ca.vec(X), ca.vec(U)), ca.vertcat(*g)
-        sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
+
+        def constraints(x_next):
+            """g: the initial state, the shooting gaps (x_next (2m, N) the period map's), the output bounds."""
+            g = [X[:, 0] - p["x0"], ca.vec(x_next - X[:, 1:])]
+            if self._y_bounds is not None:
+                g.append(ca.vec(self._predict.output.map(N)(X[:, 1:])))
+            return ca.vertcat(*g)
+
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
         if s.method == "rti":
-            return self._rti_functions(w, P_all, r, g), sizes
+            return self._rti_functions(w, P_all, r, self._linearized_constraints(shoot, X, U, P_all, constraints))
+        g = constraints(shoot(X[:, :-1], U))
+        sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
         nlp = {"x": w, "p": P_all, "f": J, "g": g}
         opts = {
             "expand": s.expand,
@@ -383,17 +386,56 @@ class MPC:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
         return solver, sizes
 
-    def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, g: ca.MX) -> tuple:
-        """(qp_data, qp, residual) of the real-time iteration.
+    def _shooting(self) -> ca.Function:
+        """``shoot(X (2m, N), V (n_u, N)) -> X_next (2m, N)``: the period map F(x, B v) on the N nodes.
+
+        Its derivatives are taken with respect to the controller's n_u inputs v, not the n
+        physical forces (n = 1002 for a beam). With a batched ode (``model.ode_batch``, a
+        network ROM's, not a compiled library's model) and ``discretize``'s explicit scheme as
+        the period map (no ``discrete`` given), every RK4 stage is one call on all N nodes, the networks'
+        layers matrix-matrix products; otherwise the one-period map, mapped over the nodes.
+        """
+        s, N = self.settings, self.settings.horizon
+        X, V = ca.MX.sym("X", 2 * self.model.m, N), ca.MX.sym("V", self.n_u, N)
+        B = ca.sparsify(ca.DM(self.B))
+        if self._own_discrete and s.scheme in EXPLICIT_SCHEMES and self._predict.ode_batch is not None and not self._library_model:
+            ode = self._predict.ode_batch(N)
+            inlined = lambda x, u: ode.call([x, u], True, False)[0]  # noqa: E731 (one flat graph)
+            x_next = explicit_steps(inlined, X, ca.mtimes(B, V), s.period, s.scheme, s.substeps)
+        else:
+            x1, v1 = ca.MX.sym("x", X.size1()), ca.MX.sym("v", V.size1())
+            x_next = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(B, v1))]).map(N)(X, V)
+        return ca.Function("shooting", [X, V], [x_next], ["X", "V"], ["X_next"])
+
+    @staticmethod
+    def _linearized_constraints(shoot: ca.Function, X: ca.MX, U: ca.MX, p: ca.MX, constraints) -> tuple[ca.MX, ca.MX]:
+        """(g, A = dg/dw) at w = [vec X; vec U] from one function of the N nodes: the period map
+        and its forward derivative in the same graph (``shoot`` inlined; :func:`llnn_sym.batched.column_jacobians`).
+        A is the Jacobian of ``constraints`` with the period map replaced by its linearization.
+        """
+        N, nx, nu = X.size2() - 1, X.size1(), U.size1()
+        Xk, V = ca.MX.sym("X", nx, N), ca.MX.sym("V", nu, N)
+        x_next = shoot.call([Xk, V], True, False)[0]
+        linearized = ca.Function("rti_shooting", [Xk, V], [x_next, *column_jacobians(x_next, Xk, V)],
+                                 ["X", "V"], ["X_next", "dX_next_dX", "dX_next_dV"], {"cse": True})
+        x_next, Jx, Jv = linearized(X[:, :-1], U)  # node k: columns nx k .. (nu k ..) of Jx (Jv)
+        Ax, Av = ca.MX.sym("Ax", Jx.sparsity()), ca.MX.sym("Av", Jv.sparsity())
+        linear = ca.horzcat(*[ca.mtimes(Ax[:, nx * k:nx * (k + 1)], X[:, k]) + ca.mtimes(Av[:, nu * k:nu * (k + 1)], U[:, k])
+                              for k in range(N)])
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        assemble = ca.Function("rti_constraint_jacobian", [w, p, Ax, Av], [ca.jacobian(constraints(linear), w)])
+        return constraints(x_next), assemble(w, p, Jx, Jv)
+
+    def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, constraints: tuple[ca.MX, ca.MX]) -> tuple:
+        """((qp_data, qp, residual), sizes) of the real-time iteration.
 
         ``qp_data(w, p) -> (H, grad, g, A)``: the Gauss-Newton QP at the iterate w,
-        H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A;
+        H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A (``constraints``);
         ``qp``: the :data:`QP_SOLVER` on those sparsities, for the step dw;
         ``residual(w, p) -> r``, the cost is |r|^2.
         """
         H, grad = _gauss_newton(r, w)
-        data = ca.Function("rti_qp_data", [w, p], [H, grad, g, ca.jacobian(g, w)],
-                           ["w", "p"], ["H", "grad", "g", "A"])
+        data = ca.Function("rti_qp_data", [w, p], [H, grad, *constraints], ["w", "p"], ["H", "grad", "g", "A"])
         if self.settings.expand:
             data = data.expand()
         if self.settings.codegen == "c" and not self._library_model:
@@ -403,7 +445,8 @@ class MPC:
         prox = 0.0 if np.all(self._Q > 0) else 1e-6
         qp = ca.conic("rti_qp", QP_SOLVER, {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
                       {"error_on_fail": False, "daqp": {"eps_prox": prox}})
-        return data, qp, ca.Function("residual", [w, p], [r])
+        sizes = dict(nx=self.model.m * 2 * (self.settings.horizon + 1), ng=constraints[0].numel())
+        return (data, qp, ca.Function("residual", [w, p], [r])), sizes
 
     @property
     def _library_model(self) -> bool:
@@ -553,9 +596,10 @@ class MPC:
                 break
             # the states recomputed from the inputs close the QP's round-off gaps; a step
             # whose states they move by more than QP_REPAIR_TOL is a failed QP solve
-            raw, dw = dw, _states_from_inputs(dw, A, g, nx)
+            A_dense = A.full()
+            raw, dw = dw, _states_from_inputs(dw, A_dense, g, nx)
             repair = np.max(np.abs(dw - raw)) / max(1.0, np.max(np.abs(w + dw)))
-            violation = max(_primal_violation(w + dw, g + np.array(ca.mtimes(A, dw), float).ravel(), args),
+            violation = max(_primal_violation(w + dw, g + A_dense @ dw, args),
                             repair if repair > QP_REPAIR_TOL else 0.0)
             if violation > QP_PRIMAL_TOL:
                 status = f"QP failed: infeasible (violation {violation:.3g})"
@@ -585,7 +629,7 @@ class MPC:
         return guess
 
 
-def _states_from_inputs(dw: np.ndarray, A: ca.DM, g: np.ndarray, nx: int) -> np.ndarray:
+def _states_from_inputs(dw: np.ndarray, A: np.ndarray, g: np.ndarray, nx: int) -> np.ndarray:
     """The QP step with its state part recomputed from its input part by the linearized dynamics.
 
     The first ``nx`` constraints (initial state and shooting gaps) are equalities in
@@ -598,16 +642,14 @@ def _states_from_inputs(dw: np.ndarray, A: ca.DM, g: np.ndarray, nx: int) -> np.
     ----------
     dw : (nw,) ndarray
         The QP's step (states, then inputs).
-    A : (ng, nw) casadi.DM
-        The constraints' Jacobian.
+    A : (ng, nw) ndarray
+        The constraints' Jacobian (dense: a horizon's QP is small).
     g : (ng,) ndarray
         The constraints at the iterate.
     nx : int
     """
-    A_eq = to_scipy(A)[:nx]
-    rhs = -g[:nx] - A_eq[:, nx:] @ dw[nx:]
-    states = scipy.sparse.linalg.spsolve_triangular(sp.csr_matrix(A_eq[:, :nx]), rhs, lower=True)
-    return np.r_[states, dw[nx:]]
+    rhs = -g[:nx] - A[:nx, nx:] @ dw[nx:]
+    return np.r_[scipy.linalg.solve_triangular(A[:nx, :nx], rhs, lower=True), dw[nx:]]
 
 
 def _primal_violation(w: np.ndarray, g_lin: np.ndarray, bounds: dict) -> float:

@@ -221,6 +221,10 @@ def rom_from_arrays(
             kinetic_scale=kinetic_scale,
         ),
     )
+    from .batched import batch_unsupported, batched_ode  # built on this module
+
+    if batch_unsupported(config) is None:
+        system = dataclasses.replace(system, ode_batch=lambda batch: batched_ode(config, arrays, batch))
     if config.damping != "hessian":  # the Rayleigh matrix frozen at z0 = encode(0)
         z0 = system.encode_function(ca.DM.zeros(n))
         C0 = np.array(system.damping_function(z0, ca.DM.zeros(m)))
