@@ -320,7 +320,6 @@ class MPC:
             p[name], i = P_all[i:i + size], i + size
         P_root = ca.reshape(p["P"], 2 * m, 2 * m)  # S with S^T S = P
 
-        shoot = self._shooting()
         # only the weighted cost coordinates enter the residual (a decoded physical output
         # of a large structure is 2n long, of which a few coordinates are weighted)
         weighted = np.flatnonzero(self._Q > 0)
@@ -354,8 +353,8 @@ class MPC:
 
         w = ca.vertcat(ca.vec(X), ca.vec(U))
         if s.method == "rti":
-            return self._rti_functions(w, P_all, r, self._linearized_constraints(shoot, X, U, P_all, constraints))
-        g = constraints(shoot(X[:, :-1], U))
+            return self._rti_functions(w, P_all, r, self._linearized_constraints(X, U, P_all, constraints))
+        g = constraints(self._shooting()(X[:, :-1], U))
         sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
         nlp = {"x": w, "p": P_all, "f": J, "g": g}
         opts = {
@@ -386,45 +385,65 @@ class MPC:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
         return solver, sizes
 
+    @property
+    def _batched(self) -> bool:
+        """Whether the N nodes go through the model's batched ode (``model.ode_batch``, a network
+        ROM's, not a compiled library's) in ``discretize``'s explicit scheme (no ``discrete`` given)."""
+        return (self._own_discrete and self.settings.scheme in EXPLICIT_SCHEMES
+                and self._predict.ode_batch is not None and not self._library_model)
+
     def _shooting(self) -> ca.Function:
         """``shoot(X (2m, N), V (n_u, N)) -> X_next (2m, N)``: the period map F(x, B v) on the N nodes.
 
         Its derivatives are taken with respect to the controller's n_u inputs v, not the n
-        physical forces (n = 1002 for a beam). With a batched ode (``model.ode_batch``, a
-        network ROM's, not a compiled library's model) and ``discretize``'s explicit scheme as
-        the period map (no ``discrete`` given), every RK4 stage is one call on all N nodes, the networks'
-        layers matrix-matrix products; otherwise the one-period map, mapped over the nodes.
+        physical forces (n = 1002 for a beam). :attr:`_batched`: every stage of the scheme is
+        one call on all N nodes, the networks' layers matrix-matrix products; otherwise the
+        one-period map, mapped over the nodes.
         """
         s, N = self.settings, self.settings.horizon
         X, V = ca.MX.sym("X", 2 * self.model.m, N), ca.MX.sym("V", self.n_u, N)
         B = ca.sparsify(ca.DM(self.B))
-        if self._own_discrete and s.scheme in EXPLICIT_SCHEMES and self._predict.ode_batch is not None and not self._library_model:
-            ode = self._predict.ode_batch(N)
-            inlined = lambda x, u: ode.call([x, u], True, False)[0]  # noqa: E731 (one flat graph)
-            x_next = explicit_steps(inlined, X, ca.mtimes(B, V), s.period, s.scheme, s.substeps)
+        if self._batched:
+            x_next = explicit_steps(self._predict.ode_batch(N), X, ca.mtimes(B, V), s.period, s.scheme, s.substeps)
         else:
             x1, v1 = ca.MX.sym("x", X.size1()), ca.MX.sym("v", V.size1())
             x_next = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(B, v1))]).map(N)(X, V)
         return ca.Function("shooting", [X, V], [x_next], ["X", "V"], ["X_next"])
 
-    @staticmethod
-    def _linearized_constraints(shoot: ca.Function, X: ca.MX, U: ca.MX, p: ca.MX, constraints) -> tuple[ca.MX, ca.MX]:
-        """(g, A = dg/dw) at w = [vec X; vec U] from one function of the N nodes: the period map
-        and its forward derivative in the same graph (``shoot`` inlined; :func:`llnn_sym.batched.column_jacobians`).
-        A is the Jacobian of ``constraints`` with the period map replaced by its linearization.
+    def _linearization(self) -> ca.Function:
+        """``lin(X (2m, N), V (n_u, N)) -> (X_next (2m, N), J (2m, (2m + n_u) N))``: the period map
+        on the N nodes and its Jacobians, node k's [dF/dx, dF/dv] in columns (2m + n_u) k ...
+
+        :attr:`_batched`: by the chain rule through the scheme's stages, each stage ONE call
+        on all nodes that returns the ode and its Jacobians in the coordinate directions
+        (:func:`_stage_jacobians`; a direction that does not reach the networks, such as the
+        input's, costs nothing there); otherwise the one-period map's Jacobian, mapped.
         """
+        s, N, nx, nu = self.settings, self.settings.horizon, 2 * self.model.m, self.n_u
+        X, V = ca.MX.sym("X", nx, N), ca.MX.sym("V", nu, N)
+        B = ca.sparsify(ca.DM(self.B))
+        if self._batched:
+            stage = _stage_jacobians(self._predict.ode_batch(N), B)
+            start = _Sensitive(X, ca.repmat(ca.DM.eye(nx + nu)[:nx, :], 1, N), stage)
+            end = explicit_steps(_Sensitive.rate, start, V, s.period, s.scheme, s.substeps)
+            x_next, J = end.value, end.sensitivity
+        else:
+            x1, v1 = ca.MX.sym("x", nx), ca.MX.sym("v", nu)
+            xn = self.discrete(x1, ca.mtimes(B, v1))
+            step = ca.Function("linearized_step", [x1, v1], [xn, ca.jacobian(xn, ca.vertcat(x1, v1))])
+            x_next, J = step.map(N)(X, V)
+        return ca.Function("rti_shooting", [X, V], [x_next, J], ["X", "V"], ["X_next", "J"])
+
+    def _linearized_constraints(self, X: ca.MX, U: ca.MX, p: ca.MX, constraints) -> tuple[ca.MX, ca.MX]:
+        """(g, A = dg/dw) at w = [vec X; vec U] from ONE call of :meth:`_linearization`: A is the
+        Jacobian of ``constraints`` with the period map replaced by its linearization there."""
         N, nx, nu = X.size2() - 1, X.size1(), U.size1()
-        Xk, V = ca.MX.sym("X", nx, N), ca.MX.sym("V", nu, N)
-        x_next = shoot.call([Xk, V], True, False)[0]
-        linearized = ca.Function("rti_shooting", [Xk, V], [x_next, *column_jacobians(x_next, Xk, V)],
-                                 ["X", "V"], ["X_next", "dX_next_dX", "dX_next_dV"], {"cse": True})
-        x_next, Jx, Jv = linearized(X[:, :-1], U)  # node k: columns nx k .. (nu k ..) of Jx (Jv)
-        Ax, Av = ca.MX.sym("Ax", Jx.sparsity()), ca.MX.sym("Av", Jv.sparsity())
-        linear = ca.horzcat(*[ca.mtimes(Ax[:, nx * k:nx * (k + 1)], X[:, k]) + ca.mtimes(Av[:, nu * k:nu * (k + 1)], U[:, k])
-                              for k in range(N)])
+        x_next, J = self._linearization()(X[:, :-1], U)
+        Js, d = ca.MX.sym("J", J.sparsity()), nx + nu
+        linear = ca.horzcat(*[ca.mtimes(Js[:, d * k:d * (k + 1)], ca.vertcat(X[:, k], U[:, k])) for k in range(N)])
         w = ca.vertcat(ca.vec(X), ca.vec(U))
-        assemble = ca.Function("rti_constraint_jacobian", [w, p, Ax, Av], [ca.jacobian(constraints(linear), w)])
-        return constraints(x_next), assemble(w, p, Jx, Jv)
+        assemble = ca.Function("rti_constraint_jacobian", [w, p, Js], [ca.jacobian(constraints(linear), w)])
+        return constraints(x_next), assemble(w, p, J)
 
     def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, constraints: tuple[ca.MX, ca.MX]) -> tuple:
         """((qp_data, qp, residual), sizes) of the real-time iteration.
@@ -627,6 +646,43 @@ class MPC:
             guess["lam_x0"] = np.array(out["lam_x"], float).ravel()
             guess["lam_g0"] = np.array(out["lam_g"], float).ravel()
         return guess
+
+
+def _stage_jacobians(ode_batch: ca.Function, B: ca.DM) -> ca.Function:
+    """``stage(X (2m, N), V (n_u, N)) -> (f, f_x (2m, 2m N), f_v (2m, n_u N))``: the batched ode
+    at the forces B v and its Jacobians per column, in one flat graph (the ode inlined, its
+    forward derivative sharing its values: :func:`llnn_sym.batched.column_jacobians`)."""
+    X, V = ca.MX.sym("X", ode_batch.size1_in(0), ode_batch.size2_in(0)), ca.MX.sym("V", B.size2(), ode_batch.size2_in(0))
+    f = ode_batch.call([X, ca.mtimes(B, V)], True, False)[0]
+    return ca.Function("stage_jacobians", [X, V], [f, *column_jacobians(f, X, V)], {"cse": True})
+
+
+class _Sensitive:
+    """States of the N nodes with their sensitivities to each node's own (x, v), under the
+    arithmetic :func:`llnn_sym.integrate.explicit_steps` does (sums, products with numbers).
+
+    ``value`` (2m, N); ``sensitivity`` (2m, d N), d = 2m + n_u, node k's d(state)/d(x_k, v_k)
+    in columns d k ..; ``stage`` the :func:`_stage_jacobians` of the model.
+    """
+
+    def __init__(self, value: ca.MX, sensitivity: ca.MX, stage: ca.Function):
+        self.value, self.sensitivity, self.stage = value, sensitivity, stage
+
+    def __add__(self, other: "_Sensitive") -> "_Sensitive":
+        return _Sensitive(self.value + other.value, self.sensitivity + other.sensitivity, self.stage)
+
+    def __rmul__(self, c: float) -> "_Sensitive":
+        return _Sensitive(c * self.value, c * self.sensitivity, self.stage)
+
+    def rate(self, V: ca.MX) -> "_Sensitive":
+        """xdot = ode(x, B v) with d(xdot) = f_x d(x) + f_v d(v), per node."""
+        f, fx, fv = self.stage(self.value, V)
+        nx, nu, N = f.size1(), V.size1(), f.size2()
+        d, S = nx + nu, self.sensitivity
+        zero = ca.DM(nx, nx)
+        blocks = [ca.mtimes(fx[:, nx * k:nx * (k + 1)], S[:, d * k:d * (k + 1)]) + ca.horzcat(zero, fv[:, nu * k:nu * (k + 1)])
+                  for k in range(N)]
+        return _Sensitive(f, ca.horzcat(*blocks), self.stage)
 
 
 def _states_from_inputs(dw: np.ndarray, A: np.ndarray, g: np.ndarray, nx: int) -> np.ndarray:

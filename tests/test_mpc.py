@@ -327,3 +327,49 @@ def test_mpc_on_a_small_random_rom_runs_the_true_plant_within_bounds():
     assert summary["model"] == "rom" and summary["steps"] == 5
     assert np.all(np.abs(result.u) <= 2.0)
     assert np.all(np.isfinite(result.y))
+
+
+@pytest.mark.parametrize("damping, substeps", [("hessian", 1), ("reference", 2)])
+def test_rti_batched_shooting_nodes_give_the_one_state_qp_and_step(tmp_path, damping, substeps):
+    """The RTI's QP from the batched nodes (one call per RK4 stage, chain rule through the
+    stages) equals the QP of the one-state period map and its Jacobian built independently
+    here (g and dg/dw by casadi.jacobian of F.map), and so does the step; the fallback for a
+    given ``discrete`` (the one-state map) agrees too."""
+    from llnn_sym.architecture import ModelConfig
+    from llnn_sym.integrate import discretize
+    from llnn_sym.rom import read_weights, rom_from_arrays, write_random_run
+
+    cfg = ModelConfig(n=3, m=2, damping=damping, encoder_width=6, decoder_width=6, potential_depth=2,
+                      potential_width=8, kinetic_width=8)
+    rom = rom_from_arrays(cfg, read_weights(write_random_run(tmp_path / "run", cfg, seed=4)), "MX")
+    assert rom.ode_batch is not None
+    N, period, B = 5, 0.1, np.array([[1.0], [0.0], [0.5]])
+    settings = MPCSettings(horizon=N, period=period, substeps=substeps, R=0.1, u_min=-1.0, u_max=1.0,
+                           y_min=-5.0, y_max=5.0, method="rti", hessian="gauss-newton")
+    F = discretize(rom, period, "rk4", substeps)
+    fast = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B)
+    mapped = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B, discrete=F)
+    assert fast._batched and not mapped._batched
+    x0 = np.array(rom.lift([0.2, -0.1, 0.1], [0.0, 0.3, -0.2]), float).ravel()
+    p = fast._parameters(x0)
+    w = np.r_[0.1 * RNG.normal(size=fast._sizes["nx"]) + np.tile(x0, N + 1), 0.5 * RNG.normal(size=N)]
+
+    X, U = ca.MX.sym("X", 4, N + 1), ca.MX.sym("U", 1, N)
+    wv = ca.vertcat(ca.vec(X), ca.vec(U))
+    g = ca.vertcat(X[:, 0] - x0, ca.vec(F.map(N)(X[:, :-1], ca.mtimes(ca.DM(B), U)) - X[:, 1:]),
+                   ca.vec(rom.output.map(N)(X[:, 1:])))
+    g_ref, A_ref = (np.array(v, float) for v in ca.Function("ref", [wv], [g, ca.jacobian(g, wv)])(w))
+    for mpc in (fast, mapped):
+        H, grad, g_got, A = (np.array(ca.DM(v), float) for v in mpc._solver[0](w, p))
+        np.testing.assert_allclose(g_got, g_ref, rtol=0, atol=1e-12 * np.abs(g_ref).max())
+        np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12 * np.abs(A_ref).max())
+    H_map, grad_map = (np.array(ca.DM(v), float) for v in mapped._solver[0](w, p)[:2])
+    np.testing.assert_allclose(H, H_map, rtol=0, atol=1e-12 * np.abs(H_map).max())
+    np.testing.assert_allclose(grad, grad_map, rtol=0, atol=1e-12 * np.abs(grad_map).max())
+    steps = []
+    for mpc in (fast, mapped):
+        mpc._guess = {"x0": w}
+        steps.append(mpc.solve(x0))
+    assert steps[0].success and steps[0].status == "rti step"
+    np.testing.assert_allclose(steps[0].U, steps[1].U, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(steps[0].X, steps[1].X, rtol=0, atol=1e-10)
