@@ -19,9 +19,10 @@ times depend on the network's size, not on how well it was trained.
     python benchmarks/mpc_speed.py [--steps 10] [--horizon N] [--run RUN_DIR] [--five-dof K] [--json]
 
 ``--five-dof K`` also runs K periods of the vibration-suppression scenario with
-``pretrained:five-dof`` as the RTI model on the true five-dof plant. With ``--json`` the
-last line carries ``rti_step_ms_vm``, ``rti_step_ms_compiled`` (median RTI step, CasADi VM
-and compiled C) and, with ``--five-dof``, ``five_dof_rti_real_time_factor``.
+``pretrained:five-dof`` as the RTI model on the true five-dof plant, through the CasADi VM and
+from compiled C. With ``--json`` the last line carries ``rti_step_ms_vm``,
+``rti_step_ms_compiled`` (median RTI step, CasADi VM and compiled C) and, with ``--five-dof``,
+``five_dof_rti_real_time_factor`` (VM) and ``five_dof_rti_real_time_factor_compiled``.
 """
 from __future__ import annotations
 
@@ -151,13 +152,13 @@ def time_variant(label, model, settings, steps, discrete=None) -> dict:
                 final_q=s["final_q"])
 
 
-def five_dof_rti(steps: int) -> dict:
+def five_dof_rti(steps: int, codegen: str) -> dict:
     """The vibration-suppression scenario's summary with pretrained:five-dof as the RTI model."""
     from llnn_sym.closed_loop import run_scenario
     from llnn_sym.specs import load_model
 
     return run_scenario(load_model("pretrained:five-dof"), "vibration-suppression", steps=steps, method="rti",
-                        hessian="gauss-newton")[1]
+                        hessian="gauss-newton", codegen=codegen)[1]
 
 
 def main() -> None:
@@ -203,12 +204,14 @@ def main() -> None:
     if not args.no_extras:
         ratios["callback_over_casadi_ipopt_lbfgs"] = (median["torch-callback, IPOPT L-BFGS"]
                                                      / median["casadi-rom, IPOPT L-BFGS"])
-    five = five_dof_rti(args.five_dof) if args.five_dof else None
+    five = {codegen: five_dof_rti(args.five_dof, codegen) for codegen in ("none", "c")} if args.five_dof else None
     out = dict(benchmark="mpc_speed", scenario="snap-through", model="random" if not args.run else args.run,
                horizon=base.horizon, period_s=base.period, steps=args.steps, variants=rows,
                median_ratios=ratios, torch_threads=1,
                rti_step_ms_vm=1e3 * median["casadi-rom, RTI"], rti_step_ms_compiled=1e3 * median["casadi-rom, RTI, compiled C"],
-               five_dof_rti_real_time_factor=five and five["real_time_factor"], five_dof=five,
+               five_dof_rti_real_time_factor=five and five["none"]["real_time_factor"],
+               five_dof_rti_real_time_factor_compiled=five and five["c"]["real_time_factor"],
+               five_dof=five and five["none"], five_dof_compiled=five and five["c"],
                machine=f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread")
     for r in rows:
         print(f"{r['variant']:42s} median {r['solve_time_median_s'] * 1e3:9.1f} ms  max "
@@ -216,11 +219,11 @@ def main() -> None:
               f"iters {r['iterations_median']:5.0f}  build {r['build_s']:6.1f} s  failed {r['failed_solves']}")
     for key, value in ratios.items():
         print(f"median solve time ratio {key}: {value:.2f}x")
-    if five:
-        print(f"five-dof vibration-suppression, pretrained:five-dof RTI: median {five['solve_time_median_s'] * 1e3:.1f} "
-              f"ms per {five['control_period_s']} s period (real-time factor {five['real_time_factor']:.3f}), RMS "
-              f"{five['rms_controlled']:.4f} vs {five['rms_uncontrolled']:.4f} uncontrolled, "
-              f"{five['failed_solves']} failed")
+    for codegen, run in (five or {}).items():
+        print(f"five-dof vibration-suppression, pretrained:five-dof RTI{', compiled C' if codegen == 'c' else ''}: median "
+              f"{run['solve_time_median_s'] * 1e3:.1f} ms per {run['control_period_s']} s period (real-time factor "
+              f"{run['real_time_factor']:.3f}), RMS {run['rms_controlled']:.4f} vs {run['rms_uncontrolled']:.4f} "
+              f"uncontrolled, {run['failed_solves']} failed")
     if args.json:
         print(json.dumps(out))
 

@@ -76,10 +76,6 @@ QP_FAILURES = {"-1": "infeasible", "-2": "cycling", "-3": "unbounded", "-4": "it
 #: largest violation of a QP step's bounds or linearized constraints, relative to
 #: max(1, |bound|), that still counts as feasible
 QP_PRIMAL_TOL = 1e-8
-#: largest change of a QP step's states, relative to max(1, |w|), by recomputing them from its
-#: inputs through the linearized dynamics that is still round-off (DAQP's on beam-335's
-#: QPs: <= 1e-8 with the stage terminal cost, 7e-6 with an LQR cost-to-go of condition 1e9)
-QP_REPAIR_TOL = 1e-5
 
 
 def actuation_matrix(system: MechanicalSystem, input_matrix=None) -> np.ndarray:
@@ -454,18 +450,19 @@ class MPC:
         ``residual(w, p) -> r``, the cost is |r|^2.
         """
         H, grad = _gauss_newton(r, w)
-        data = ca.Function("rti_qp_data", [w, p], [H, grad, *constraints], ["w", "p"], ["H", "grad", "g", "A"])
+        data = ca.Function("rti_qp_data", [w, p], [ca.densify(v) for v in (H, grad, *constraints)],
+                           ["w", "p"], ["H", "grad", "g", "A"])
         if self.settings.expand:
             data = data.expand()
         if self.settings.codegen == "c" and not self._library_model:
             data = ca.external(data.name(), self._compile({data.name(): data}))
-        # H is positive definite when every cost coordinate is weighted; with a zero weight
-        # it is only semidefinite, which DAQP solves by proximal-point iterations
-        prox = 0.0 if np.all(self._Q > 0) else 1e-6
-        qp = ca.conic("rti_qp", QP_SOLVER, {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
-                      {"error_on_fail": False, "daqp": {"eps_prox": prox}})
-        sizes = dict(nx=self.model.m * 2 * (self.settings.horizon + 1), ng=constraints[0].numel())
-        return (data, qp, ca.Function("residual", [w, p], [r])), sizes
+        # the condensed QP (:func:`_condensed`) in the N n_u inputs: dense, its Hessian positive
+        # definite (R > 0), its constraints the states' bounds and the rows of g past the dynamics
+        inputs, ng = self.settings.horizon * self.n_u, constraints[0].numel()
+        qp = ca.conic("rti_qp", QP_SOLVER, {"h": ca.Sparsity.dense(inputs, inputs), "a": ca.Sparsity.dense(ng, inputs)},
+                      {"error_on_fail": False})
+        sizes = dict(nx=self.model.m * 2 * (self.settings.horizon + 1), ng=ng)
+        return (_DenseCall(data), qp, ca.Function("residual", [w, p], [r])), sizes
 
     @property
     def _library_model(self) -> bool:
@@ -599,27 +596,24 @@ class MPC:
         for steps in range(1, 2 if warm else s.max_iter + 1):
             try:
                 H, grad, g, A = data(w, p)
-                g = np.array(g, float).ravel()
-                sol = qp(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w,
-                         lba=args["lbg"] - g, uba=args["ubg"] - g)
+                if not all(np.all(np.isfinite(v)) for v in (H, grad, g, A)):
+                    status = "QP failed: non-finite model values"
+                    break
+                condensed, M, c = _condensed(H, grad, g, A, w, args, nx)
+                sol = qp(**condensed)
             except RuntimeError as exc:
                 status = f"solver error: {str(exc).strip().splitlines()[-1]}"
                 break
-            dw = np.array(sol["x"], float).ravel()
-            if not qp.stats()["success"]:
-                code = str(qp.stats()["return_status"])
+            stats = qp.stats()
+            if not stats["success"]:
+                code = str(stats["return_status"])
                 status = f"QP failed: {QP_FAILURES.get(code, code)}"
                 break
+            dw = M @ np.array(sol["x"], float).ravel() + c
             if not np.all(np.isfinite(dw)):
                 status = "QP failed: non-finite step"
                 break
-            # the states recomputed from the inputs close the QP's round-off gaps; a step
-            # whose states they move by more than QP_REPAIR_TOL is a failed QP solve
-            A_dense = A.full()
-            raw, dw = dw, _states_from_inputs(dw, A_dense, g, nx)
-            repair = np.max(np.abs(dw - raw)) / max(1.0, np.max(np.abs(w + dw)))
-            violation = max(_primal_violation(w + dw, g + A_dense @ dw, args),
-                            repair if repair > QP_REPAIR_TOL else 0.0)
+            violation = _primal_violation(w + dw, g + A @ dw, args)
             if violation > QP_PRIMAL_TOL:
                 status = f"QP failed: infeasible (violation {violation:.3g})"
                 break
@@ -685,27 +679,69 @@ class _Sensitive:
         return _Sensitive(f, ca.horzcat(*blocks), self.stage)
 
 
-def _states_from_inputs(dw: np.ndarray, A: np.ndarray, g: np.ndarray, nx: int) -> np.ndarray:
-    """The QP step with its state part recomputed from its input part by the linearized dynamics.
+class _DenseCall:
+    """Calls a Function of dense inputs and outputs through its buffer (no casadi.DM in between):
+    the inputs copied into, the outputs read from numpy arrays it keeps.
 
-    The first ``nx`` constraints (initial state and shooting gaps) are equalities in
-    the first ``nx`` variables (the states) with a lower-triangular Jacobian block:
-    forward substitution satisfies them to round-off, whereas the QP solver's
-    factorization of an ill-conditioned Hessian (cost weights spanning 1e9, as on a
-    large structure's decoded output) leaves gaps of 1e-6 relative.
+    ``call(*args)`` returns the outputs as ndarrays, a matrix (rows, cols) or a vector (rows,)
+    where the output is one column; they are overwritten by the next call.
+    """
+
+    def __init__(self, f: ca.Function):
+        self.function = f
+        self._buffer, self._evaluate = f.buffer()
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]  # column-major
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for a, value in zip(self._args, args):
+            a[:] = np.ravel(value, order="F")
+        self._evaluate()
+        return [r[0] if r.shape[0] == 1 else r.T for r in self._res]
+
+
+def _condensed(H: np.ndarray, grad: np.ndarray, g: np.ndarray, A: np.ndarray, w: np.ndarray, bounds: dict,
+               nx: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The QP of a step dw (min 1/2 dw^T H dw + grad^T dw, bounds on w + dw and g + A dw) in its
+    inputs dU alone: dw = M dU + c, the states eliminated by the linearized dynamics.
+
+    The first ``nx`` constraints (initial state and shooting gaps) are equalities in the
+    first ``nx`` variables (the states) with a lower-triangular Jacobian block T: forward
+    substitution gives the states dX = -T^-1 (g_eq + A_u dU) exactly, and the dense QP in the
+    N n_u inputs keeps the states' bounds and the remaining constraints as general rows.
 
     Parameters
     ----------
-    dw : (nw,) ndarray
-        The QP's step (states, then inputs).
-    A : (ng, nw) ndarray
-        The constraints' Jacobian (dense: a horizon's QP is small).
+    H : (nw, nw) ndarray
+    grad, w : (nw,) ndarray
+        Gradient of the cost and the iterate (states, then inputs).
     g : (ng,) ndarray
         The constraints at the iterate.
+    A : (ng, nw) ndarray
+        Their Jacobian.
+    bounds : dict
+        ``lbx, ubx`` (nw,) and ``lbg, ubg`` (ng,), possibly infinite.
     nx : int
+
+    Returns
+    -------
+    (dict, M (nw, nU), c (nw,))
+        The condensed QP's ``h, g, a, lbx, ubx, lba, uba`` and the map back to dw.
     """
-    rhs = -g[:nx] - A[:nx, nx:] @ dw[nx:]
-    return np.r_[scipy.linalg.solve_triangular(A[:nx, :nx], rhs, lower=True), dw[nx:]]
+    inputs = A.shape[1] - nx
+    Gh = scipy.linalg.solve_triangular(A[:nx, :nx], -np.column_stack([A[:nx, nx:], g[:nx]]), lower=True)
+    M, c = np.vstack([Gh[:, :inputs], np.eye(inputs)]), np.r_[Gh[:, inputs], np.zeros(inputs)]
+    HM = H @ M
+    rows = np.vstack([M[:nx], A[nx:] @ M])  # the states, then the constraints past the dynamics
+    at = np.r_[w[:nx] + c[:nx], g[nx:] + A[nx:] @ c]
+    return dict(h=0.5 * (M.T @ HM + HM.T @ M), g=M.T @ (H @ c + grad), a=rows,
+                lbx=bounds["lbx"][nx:] - w[nx:], ubx=bounds["ubx"][nx:] - w[nx:],
+                lba=np.r_[bounds["lbx"][:nx], bounds["lbg"][nx:]] - at,
+                uba=np.r_[bounds["ubx"][:nx], bounds["ubg"][nx:]] - at), M, c
 
 
 def _primal_violation(w: np.ndarray, g_lin: np.ndarray, bounds: dict) -> float:

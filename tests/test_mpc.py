@@ -201,22 +201,23 @@ def test_infeasible_or_violated_qp_is_a_failed_rti_solve():
     result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=3)
     assert not result.success.any()
     np.testing.assert_array_equal(result.u, 0.0)  # "hold" from rest
-    # a QP solver that claims success for a step violating the bounds (as qrqp did)
+    # a QP solver that claims success for a step violating the bounds (as qrqp did); the
+    # condensed QP's variables are the inputs, the first of which sits at u_min = -2
     mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
     data, qp, residual = mpc._solver
 
     class Overshooting:
         def __call__(self, **kw):
             sol = qp(**kw)
-            return {**sol, "x": sol["x"] + 0.1}
+            return {**sol, "x": sol["x"] - 0.5}
 
         def stats(self):
             return qp.stats()
 
     mpc._solver = (data, Overshooting(), residual)
     sol = mpc.solve(x0)
-    # its states, 0.1 off the linearized dynamics, are 0.05 of max|w| ~ 2 from the recomputed ones
-    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation 0.05"), sol.status
+    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation "), sol.status
+    assert float(sol.status.split("violation ")[1].rstrip(")")) >= 0.5 / 2  # u = -2.5, relative to |u_min|
 
 
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
@@ -373,3 +374,24 @@ def test_rti_batched_shooting_nodes_give_the_one_state_qp_and_step(tmp_path, dam
     assert steps[0].success and steps[0].status == "rti step"
     np.testing.assert_allclose(steps[0].U, steps[1].U, rtol=0, atol=1e-10)
     np.testing.assert_allclose(steps[0].X, steps[1].X, rtol=0, atol=1e-10)
+
+
+def test_condensed_rti_qp_has_the_step_of_the_full_qp():
+    """The RTI's QP in the inputs alone (states eliminated by the linearized dynamics) gives
+    the step of the full QP in states and inputs solved as it is (DAQP), bounds active."""
+    from llnn_sym.mpc import _condensed
+
+    plant = two_dof()
+    mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
+    x0 = np.array([0.2, -0.1, 0.0, 0.3])
+    args = dict(p=mpc._parameters(x0), **mpc._bound_args, **mpc._cold_guess(x0))
+    w = args["x0"] + 0.05 * RNG.normal(size=args["x0"].size)
+    H, grad, g, A = mpc._solver[0](w, args["p"])
+    full = ca.conic("full", "daqp", {"h": ca.Sparsity.dense(*H.shape), "a": ca.Sparsity.dense(*A.shape)})
+    ref = np.array(full(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w, lba=args["lbg"] - g,
+                        uba=args["ubg"] - g)["x"], float).ravel()
+    condensed, M, c = _condensed(H, grad, g, A, w, args, mpc._sizes["nx"])
+    du = np.array(ca.conic("small", "daqp", {"h": ca.Sparsity.dense(*condensed["h"].shape),
+                                             "a": ca.Sparsity.dense(*condensed["a"].shape)})(**condensed)["x"]).ravel()
+    assert np.any(np.isclose(np.abs((w + ref)[mpc._sizes["nx"]:]), 2.0))  # an input bound is active
+    np.testing.assert_allclose(M @ du + c, ref, rtol=0, atol=1e-8 * np.abs(ref).max())
