@@ -24,7 +24,11 @@ Two methods solve it:
 ``method="rti"``    the real-time iteration (Diehl et al. 2005, acados' SQP_RTI):
                     ONE Gauss-Newton SQP step per period from the shifted plan, a
                     convex QP (CasADi's dual active-set ``daqp``) on the model
-                    linearized along it, full step. A cold start (the first period,
+                    linearized along it, full step. The linearization is one
+                    function of all N nodes (with a ROM's batched ode, one call per
+                    RK4 stage on all nodes, the Jacobians by the chain rule through
+                    the stages); the QP is condensed to the N n_u inputs (the states
+                    eliminated by the linearized dynamics). A cold start (the first period,
                     or after a failure) iterates to convergence. The plan converges
                     over the periods while the closed loop runs, for a fraction of
                     IPOPT's cost. Every QP step is checked against the QP's own
