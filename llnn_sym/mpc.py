@@ -24,7 +24,11 @@ Two methods solve it:
 ``method="rti"``    the real-time iteration (Diehl et al. 2005, acados' SQP_RTI):
                     ONE Gauss-Newton SQP step per period from the shifted plan, a
                     convex QP (CasADi's dual active-set ``daqp``) on the model
-                    linearized along it, full step. A cold start (the first period,
+                    linearized along it, full step. The linearization is one
+                    function of all N nodes (with a ROM's batched ode, one call per
+                    RK4 stage on all nodes, the Jacobians by the chain rule through
+                    the stages); the QP is condensed to the N n_u inputs (the states
+                    eliminated by the linearized dynamics). A cold start (the first period,
                     or after a failure) iterates to convergence. The plan converges
                     over the periods while the closed loop runs, for a fraction of
                     IPOPT's cost. Every QP step is checked against the QP's own
@@ -51,13 +55,12 @@ from pathlib import Path
 import casadi as ca
 import control
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg
+import scipy.linalg
 
 from .errors import UserError
-from .integrate import discretize
+from .batched import column_jacobians
+from .integrate import EXPLICIT_SCHEMES, discretize, explicit_steps
 from .mechanics import MechanicalSystem
-from .structural import to_scipy
 
 #: IPOPT return statuses that count as a usable solution
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -77,10 +80,6 @@ QP_FAILURES = {"-1": "infeasible", "-2": "cycling", "-3": "unbounded", "-4": "it
 #: largest violation of a QP step's bounds or linearized constraints, relative to
 #: max(1, |bound|), that still counts as feasible
 QP_PRIMAL_TOL = 1e-8
-#: largest change of a QP step's states, relative to max(1, |w|), by recomputing them from its
-#: inputs through the linearized dynamics that is still round-off (DAQP's on beam-335's
-#: QPs: <= 1e-8 with the stage terminal cost, 7e-6 with an LQR cost-to-go of condition 1e9)
-QP_REPAIR_TOL = 1e-5
 
 
 def actuation_matrix(system: MechanicalSystem, input_matrix=None) -> np.ndarray:
@@ -291,6 +290,7 @@ class MPC:
         self.B = actuation_matrix(model, input_matrix)
         self.n_u = self.B.shape[1]
         self._predict = model if settings.model_sym is None else model.with_sym(settings.model_sym)
+        self._own_discrete = discrete is None
         self.discrete = discrete if discrete is not None else discretize(
             self._predict, settings.period, settings.scheme, settings.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u
@@ -320,11 +320,6 @@ class MPC:
             p[name], i = P_all[i:i + size], i + size
         P_root = ca.reshape(p["P"], 2 * m, 2 * m)  # S with S^T S = P
 
-        # the period map of the controller's inputs, F(x, B v): its derivatives are taken
-        # with respect to the n_u inputs, not the n physical forces (n = 1002 for a beam)
-        x1, v1 = ca.MX.sym("x", 2 * m), ca.MX.sym("v", nu)
-        F = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(ca.sparsify(ca.DM(self.B)), v1))])
-        x_next = F.map(N)(X[:, :-1], U)
         # only the weighted cost coordinates enter the residual (a decoded physical output
         # of a large structure is 2n long, of which a few coordinates are weighted)
         weighted = np.flatnonzero(self._Q > 0)
@@ -343,17 +338,24 @@ class MPC:
         r = ca.vertcat(*r)
         J = ca.sumsqr(r)
 
-        g = [X[:, 0] - p["x0"], ca.vec(x_next - X[:, 1:])]
         self._y_bounds = None
         if s.y_min is not None or s.y_max is not None:
             lo = _vector(-np.inf if s.y_min is None else s.y_min, 2 * n, "y_min")
             hi = _vector(np.inf if s.y_max is None else s.y_max, 2 * n, "y_max")
-            g.append(ca.vec(self._predict.output.map(N)(X[:, 1:])))
             self._y_bounds = (np.tile(lo, N), np.tile(hi, N))
-        w, g = ca.vertcat(ca.vec(X), ca.vec(U)), ca.vertcat(*g)
-        sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
+
+        def constraints(x_next):
+            """g: the initial state, the shooting gaps (x_next (2m, N) the period map's), the output bounds."""
+            g = [X[:, 0] - p["x0"], ca.vec(x_next - X[:, 1:])]
+            if self._y_bounds is not None:
+                g.append(ca.vec(self._predict.output.map(N)(X[:, 1:])))
+            return ca.vertcat(*g)
+
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
         if s.method == "rti":
-            return self._rti_functions(w, P_all, r, g), sizes
+            return self._rti_functions(w, P_all, r, self._linearized_constraints(X, U, P_all, constraints))
+        g = constraints(self._shooting()(X[:, :-1], U))
+        sizes = dict(nx=2 * m * (N + 1), ng=g.numel())
         nlp = {"x": w, "p": P_all, "f": J, "g": g}
         opts = {
             "expand": s.expand,
@@ -383,27 +385,88 @@ class MPC:
             solver = ca.nlpsol("mpc", "ipopt", nlp, opts)
         return solver, sizes
 
-    def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, g: ca.MX) -> tuple:
-        """(qp_data, qp, residual) of the real-time iteration.
+    @property
+    def _batched(self) -> bool:
+        """Whether the N nodes go through the model's batched ode (``model.ode_batch``, a network
+        ROM's, not a compiled library's) in ``discretize``'s explicit scheme (no ``discrete`` given)."""
+        return (self._own_discrete and self.settings.scheme in EXPLICIT_SCHEMES
+                and self._predict.ode_batch is not None and not self._library_model)
+
+    def _shooting(self) -> ca.Function:
+        """``shoot(X (2m, N), V (n_u, N)) -> X_next (2m, N)``: the period map F(x, B v) on the N nodes.
+
+        Its derivatives are taken with respect to the controller's n_u inputs v, not the n
+        physical forces (n = 1002 for a beam). :attr:`_batched`: every stage of the scheme is
+        one call on all N nodes, the networks' layers matrix-matrix products; otherwise the
+        one-period map, mapped over the nodes.
+        """
+        s, N = self.settings, self.settings.horizon
+        X, V = ca.MX.sym("X", 2 * self.model.m, N), ca.MX.sym("V", self.n_u, N)
+        B = ca.sparsify(ca.DM(self.B))
+        if self._batched:
+            x_next = explicit_steps(self._predict.ode_batch(N), X, ca.mtimes(B, V), s.period, s.scheme, s.substeps)
+        else:
+            x1, v1 = ca.MX.sym("x", X.size1()), ca.MX.sym("v", V.size1())
+            x_next = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(B, v1))]).map(N)(X, V)
+        return ca.Function("shooting", [X, V], [x_next], ["X", "V"], ["X_next"])
+
+    def _linearization(self) -> ca.Function:
+        """``lin(X (2m, N), V (n_u, N)) -> (X_next (2m, N), J (2m, (2m + n_u) N))``: the period map
+        on the N nodes and its Jacobians, node k's [dF/dx, dF/dv] in columns (2m + n_u) k ...
+
+        :attr:`_batched`: by the chain rule through the scheme's stages, each stage ONE call
+        on all nodes that returns the ode and its Jacobians in the coordinate directions
+        (:func:`_stage_jacobians`; a direction that does not reach the networks, such as the
+        input's, costs nothing there); otherwise the one-period map's Jacobian, mapped.
+        """
+        s, N, nx, nu = self.settings, self.settings.horizon, 2 * self.model.m, self.n_u
+        X, V = ca.MX.sym("X", nx, N), ca.MX.sym("V", nu, N)
+        B = ca.sparsify(ca.DM(self.B))
+        if self._batched:
+            stage = _stage_jacobians(self._predict.ode_batch(N), B)
+            start = _Sensitive(X, ca.repmat(ca.DM.eye(nx + nu)[:nx, :], 1, N), stage)
+            end = explicit_steps(_Sensitive.rate, start, V, s.period, s.scheme, s.substeps)
+            x_next, J = end.value, end.sensitivity
+        else:
+            x1, v1 = ca.MX.sym("x", nx), ca.MX.sym("v", nu)
+            xn = self.discrete(x1, ca.mtimes(B, v1))
+            step = ca.Function("linearized_step", [x1, v1], [xn, ca.jacobian(xn, ca.vertcat(x1, v1))])
+            x_next, J = step.map(N)(X, V)
+        return ca.Function("rti_shooting", [X, V], [x_next, J], ["X", "V"], ["X_next", "J"])
+
+    def _linearized_constraints(self, X: ca.MX, U: ca.MX, p: ca.MX, constraints) -> tuple[ca.MX, ca.MX]:
+        """(g, A = dg/dw) at w = [vec X; vec U] from ONE call of :meth:`_linearization`: A is the
+        Jacobian of ``constraints`` with the period map replaced by its linearization there."""
+        N, nx, nu = X.size2() - 1, X.size1(), U.size1()
+        x_next, J = self._linearization()(X[:, :-1], U)
+        Js, d = ca.MX.sym("J", J.sparsity()), nx + nu
+        linear = ca.horzcat(*[ca.mtimes(Js[:, d * k:d * (k + 1)], ca.vertcat(X[:, k], U[:, k])) for k in range(N)])
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        assemble = ca.Function("rti_constraint_jacobian", [w, p, Js], [ca.jacobian(constraints(linear), w)])
+        return constraints(x_next), assemble(w, p, J)
+
+    def _rti_functions(self, w: ca.MX, p: ca.MX, r: ca.MX, constraints: tuple[ca.MX, ca.MX]) -> tuple:
+        """((qp_data, qp, residual), sizes) of the real-time iteration.
 
         ``qp_data(w, p) -> (H, grad, g, A)``: the Gauss-Newton QP at the iterate w,
-        H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A;
+        H = 2 J_r^T J_r, grad = 2 J_r^T r, the constraints g and their Jacobian A (``constraints``);
         ``qp``: the :data:`QP_SOLVER` on those sparsities, for the step dw;
         ``residual(w, p) -> r``, the cost is |r|^2.
         """
         H, grad = _gauss_newton(r, w)
-        data = ca.Function("rti_qp_data", [w, p], [H, grad, g, ca.jacobian(g, w)],
+        data = ca.Function("rti_qp_data", [w, p], [ca.densify(v) for v in (H, grad, *constraints)],
                            ["w", "p"], ["H", "grad", "g", "A"])
         if self.settings.expand:
             data = data.expand()
         if self.settings.codegen == "c" and not self._library_model:
             data = ca.external(data.name(), self._compile({data.name(): data}))
-        # H is positive definite when every cost coordinate is weighted; with a zero weight
-        # it is only semidefinite, which DAQP solves by proximal-point iterations
-        prox = 0.0 if np.all(self._Q > 0) else 1e-6
-        qp = ca.conic("rti_qp", QP_SOLVER, {"h": data.sparsity_out("H"), "a": data.sparsity_out("A")},
-                      {"error_on_fail": False, "daqp": {"eps_prox": prox}})
-        return data, qp, ca.Function("residual", [w, p], [r])
+        # the condensed QP (:func:`_condensed`) in the N n_u inputs: dense, its Hessian positive
+        # definite (R > 0), its constraints the states' bounds and the rows of g past the dynamics
+        inputs, ng = self.settings.horizon * self.n_u, constraints[0].numel()
+        qp = ca.conic("rti_qp", QP_SOLVER, {"h": ca.Sparsity.dense(inputs, inputs), "a": ca.Sparsity.dense(ng, inputs)},
+                      {"error_on_fail": False})
+        sizes = dict(nx=self.model.m * 2 * (self.settings.horizon + 1), ng=ng)
+        return (_DenseCall(data), qp, ca.Function("residual", [w, p], [r])), sizes
 
     @property
     def _library_model(self) -> bool:
@@ -537,26 +600,24 @@ class MPC:
         for steps in range(1, 2 if warm else s.max_iter + 1):
             try:
                 H, grad, g, A = data(w, p)
-                g = np.array(g, float).ravel()
-                sol = qp(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w,
-                         lba=args["lbg"] - g, uba=args["ubg"] - g)
+                if not all(np.all(np.isfinite(v)) for v in (H, grad, g, A)):
+                    status = "QP failed: non-finite model values"
+                    break
+                condensed, M, c = _condensed(H, grad, g, A, w, args, nx)
+                sol = qp(**condensed)
             except RuntimeError as exc:
                 status = f"solver error: {str(exc).strip().splitlines()[-1]}"
                 break
-            dw = np.array(sol["x"], float).ravel()
-            if not qp.stats()["success"]:
-                code = str(qp.stats()["return_status"])
+            stats = qp.stats()
+            if not stats["success"]:
+                code = str(stats["return_status"])
                 status = f"QP failed: {QP_FAILURES.get(code, code)}"
                 break
+            dw = M @ np.array(sol["x"], float).ravel() + c
             if not np.all(np.isfinite(dw)):
                 status = "QP failed: non-finite step"
                 break
-            # the states recomputed from the inputs close the QP's round-off gaps; a step
-            # whose states they move by more than QP_REPAIR_TOL is a failed QP solve
-            raw, dw = dw, _states_from_inputs(dw, A, g, nx)
-            repair = np.max(np.abs(dw - raw)) / max(1.0, np.max(np.abs(w + dw)))
-            violation = max(_primal_violation(w + dw, g + np.array(ca.mtimes(A, dw), float).ravel(), args),
-                            repair if repair > QP_REPAIR_TOL else 0.0)
+            violation = _primal_violation(w + dw, g + A @ dw, args)
             if violation > QP_PRIMAL_TOL:
                 status = f"QP failed: infeasible (violation {violation:.3g})"
                 break
@@ -585,29 +646,106 @@ class MPC:
         return guess
 
 
-def _states_from_inputs(dw: np.ndarray, A: ca.DM, g: np.ndarray, nx: int) -> np.ndarray:
-    """The QP step with its state part recomputed from its input part by the linearized dynamics.
+def _stage_jacobians(ode_batch: ca.Function, B: ca.DM) -> ca.Function:
+    """``stage(X (2m, N), V (n_u, N)) -> (f, f_x (2m, 2m N), f_v (2m, n_u N))``: the batched ode
+    at the forces B v and its Jacobians per column, in one flat graph (the ode inlined, its
+    forward derivative sharing its values: :func:`llnn_sym.batched.column_jacobians`)."""
+    X, V = ca.MX.sym("X", ode_batch.size1_in(0), ode_batch.size2_in(0)), ca.MX.sym("V", B.size2(), ode_batch.size2_in(0))
+    f = ode_batch.call([X, ca.mtimes(B, V)], True, False)[0]
+    return ca.Function("stage_jacobians", [X, V], [f, *column_jacobians(f, X, V)], {"cse": True})
 
-    The first ``nx`` constraints (initial state and shooting gaps) are equalities in
-    the first ``nx`` variables (the states) with a lower-triangular Jacobian block:
-    forward substitution satisfies them to round-off, whereas the QP solver's
-    factorization of an ill-conditioned Hessian (cost weights spanning 1e9, as on a
-    large structure's decoded output) leaves gaps of 1e-6 relative.
+
+class _Sensitive:
+    """States of the N nodes with their sensitivities to each node's own (x, v), under the
+    arithmetic :func:`llnn_sym.integrate.explicit_steps` does (sums, products with numbers).
+
+    ``value`` (2m, N); ``sensitivity`` (2m, d N), d = 2m + n_u, node k's d(state)/d(x_k, v_k)
+    in columns d k ..; ``stage`` the :func:`_stage_jacobians` of the model.
+    """
+
+    def __init__(self, value: ca.MX, sensitivity: ca.MX, stage: ca.Function):
+        self.value, self.sensitivity, self.stage = value, sensitivity, stage
+
+    def __add__(self, other: "_Sensitive") -> "_Sensitive":
+        return _Sensitive(self.value + other.value, self.sensitivity + other.sensitivity, self.stage)
+
+    def __rmul__(self, c: float) -> "_Sensitive":
+        return _Sensitive(c * self.value, c * self.sensitivity, self.stage)
+
+    def rate(self, V: ca.MX) -> "_Sensitive":
+        """xdot = ode(x, B v) with d(xdot) = f_x d(x) + f_v d(v), per node."""
+        f, fx, fv = self.stage(self.value, V)
+        nx, nu, N = f.size1(), V.size1(), f.size2()
+        d, S = nx + nu, self.sensitivity
+        zero = ca.DM(nx, nx)
+        blocks = [ca.mtimes(fx[:, nx * k:nx * (k + 1)], S[:, d * k:d * (k + 1)]) + ca.horzcat(zero, fv[:, nu * k:nu * (k + 1)])
+                  for k in range(N)]
+        return _Sensitive(f, ca.horzcat(*blocks), self.stage)
+
+
+class _DenseCall:
+    """Calls a Function of dense inputs and outputs through its buffer (no casadi.DM in between):
+    the inputs copied into, the outputs read from numpy arrays it keeps.
+
+    ``call(*args)`` returns the outputs as ndarrays, a matrix (rows, cols) or a vector (rows,)
+    where the output is one column; they are overwritten by the next call.
+    """
+
+    def __init__(self, f: ca.Function):
+        self.function = f
+        self._buffer, self._evaluate = f.buffer()
+        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
+        self._res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]  # column-major
+        for i, a in enumerate(self._args):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, r in enumerate(self._res):
+            self._buffer.set_res(i, memoryview(r))
+
+    def __call__(self, *args) -> list[np.ndarray]:
+        for a, value in zip(self._args, args):
+            a[:] = np.ravel(value, order="F")
+        self._evaluate()
+        return [r[0] if r.shape[0] == 1 else r.T for r in self._res]
+
+
+def _condensed(H: np.ndarray, grad: np.ndarray, g: np.ndarray, A: np.ndarray, w: np.ndarray, bounds: dict,
+               nx: int) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The QP of a step dw (min 1/2 dw^T H dw + grad^T dw, bounds on w + dw and g + A dw) in its
+    inputs dU alone: dw = M dU + c, the states eliminated by the linearized dynamics.
+
+    The first ``nx`` constraints (initial state and shooting gaps) are equalities in the
+    first ``nx`` variables (the states) with a lower-triangular Jacobian block T: forward
+    substitution gives the states dX = -T^-1 (g_eq + A_u dU) exactly, and the dense QP in the
+    N n_u inputs keeps the states' bounds and the remaining constraints as general rows.
 
     Parameters
     ----------
-    dw : (nw,) ndarray
-        The QP's step (states, then inputs).
-    A : (ng, nw) casadi.DM
-        The constraints' Jacobian.
+    H : (nw, nw) ndarray
+    grad, w : (nw,) ndarray
+        Gradient of the cost and the iterate (states, then inputs).
     g : (ng,) ndarray
         The constraints at the iterate.
+    A : (ng, nw) ndarray
+        Their Jacobian.
+    bounds : dict
+        ``lbx, ubx`` (nw,) and ``lbg, ubg`` (ng,), possibly infinite.
     nx : int
+
+    Returns
+    -------
+    (dict, M (nw, nU), c (nw,))
+        The condensed QP's ``h, g, a, lbx, ubx, lba, uba`` and the map back to dw.
     """
-    A_eq = to_scipy(A)[:nx]
-    rhs = -g[:nx] - A_eq[:, nx:] @ dw[nx:]
-    states = scipy.sparse.linalg.spsolve_triangular(sp.csr_matrix(A_eq[:, :nx]), rhs, lower=True)
-    return np.r_[states, dw[nx:]]
+    inputs = A.shape[1] - nx
+    Gh = scipy.linalg.solve_triangular(A[:nx, :nx], -np.column_stack([A[:nx, nx:], g[:nx]]), lower=True)
+    M, c = np.vstack([Gh[:, :inputs], np.eye(inputs)]), np.r_[Gh[:, inputs], np.zeros(inputs)]
+    HM = H @ M
+    rows = np.vstack([M[:nx], A[nx:] @ M])  # the states, then the constraints past the dynamics
+    at = np.r_[w[:nx] + c[:nx], g[nx:] + A[nx:] @ c]
+    return dict(h=0.5 * (M.T @ HM + HM.T @ M), g=M.T @ (H @ c + grad), a=rows,
+                lbx=bounds["lbx"][nx:] - w[nx:], ubx=bounds["ubx"][nx:] - w[nx:],
+                lba=np.r_[bounds["lbx"][:nx], bounds["lbg"][nx:]] - at,
+                uba=np.r_[bounds["ubx"][:nx], bounds["ubg"][nx:]] - at), M, c
 
 
 def _primal_violation(w: np.ndarray, g_lin: np.ndarray, bounds: dict) -> float:

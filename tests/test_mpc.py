@@ -201,22 +201,23 @@ def test_infeasible_or_violated_qp_is_a_failed_rti_solve():
     result = run_closed_loop(mpc, plant, [0.0, 0.0], steps=3)
     assert not result.success.any()
     np.testing.assert_array_equal(result.u, 0.0)  # "hold" from rest
-    # a QP solver that claims success for a step violating the bounds (as qrqp did)
+    # a QP solver that claims success for a step violating the bounds (as qrqp did); the
+    # condensed QP's variables are the inputs, the first of which sits at u_min = -2
     mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
     data, qp, residual = mpc._solver
 
     class Overshooting:
         def __call__(self, **kw):
             sol = qp(**kw)
-            return {**sol, "x": sol["x"] + 0.1}
+            return {**sol, "x": sol["x"] - 0.5}
 
         def stats(self):
             return qp.stats()
 
     mpc._solver = (data, Overshooting(), residual)
     sol = mpc.solve(x0)
-    # its states, 0.1 off the linearized dynamics, are 0.05 of max|w| ~ 2 from the recomputed ones
-    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation 0.05"), sol.status
+    assert not sol.success and sol.status.startswith("QP failed: infeasible (violation "), sol.status
+    assert float(sol.status.split("violation ")[1].rstrip(")")) >= 0.5 / 2  # u = -2.5, relative to |u_min|
 
 
 def test_vibration_suppression_cuts_the_rms_of_mass_5():
@@ -327,3 +328,70 @@ def test_mpc_on_a_small_random_rom_runs_the_true_plant_within_bounds():
     assert summary["model"] == "rom" and summary["steps"] == 5
     assert np.all(np.abs(result.u) <= 2.0)
     assert np.all(np.isfinite(result.y))
+
+
+@pytest.mark.parametrize("damping, substeps", [("hessian", 1), ("reference", 2)])
+def test_rti_batched_shooting_nodes_give_the_one_state_qp_and_step(tmp_path, damping, substeps):
+    """The RTI's QP from the batched nodes (one call per RK4 stage, chain rule through the
+    stages) equals the QP of the one-state period map and its Jacobian built independently
+    here (g and dg/dw by casadi.jacobian of F.map), and so does the step; the fallback for a
+    given ``discrete`` (the one-state map) agrees too."""
+    from llnn_sym.architecture import ModelConfig
+    from llnn_sym.integrate import discretize
+    from llnn_sym.rom import read_weights, rom_from_arrays, write_random_run
+
+    cfg = ModelConfig(n=3, m=2, damping=damping, encoder_width=6, decoder_width=6, potential_depth=2,
+                      potential_width=8, kinetic_width=8)
+    rom = rom_from_arrays(cfg, read_weights(write_random_run(tmp_path / "run", cfg, seed=4)), "MX")
+    assert rom.ode_batch is not None
+    N, period, B = 5, 0.1, np.array([[1.0], [0.0], [0.5]])
+    settings = MPCSettings(horizon=N, period=period, substeps=substeps, R=0.1, u_min=-1.0, u_max=1.0,
+                           y_min=-5.0, y_max=5.0, method="rti", hessian="gauss-newton")
+    F = discretize(rom, period, "rk4", substeps)
+    fast = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B)
+    mapped = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B, discrete=F)
+    assert fast._batched and not mapped._batched
+    x0 = np.array(rom.lift([0.2, -0.1, 0.1], [0.0, 0.3, -0.2]), float).ravel()
+    p = fast._parameters(x0)
+    w = np.r_[0.1 * RNG.normal(size=fast._sizes["nx"]) + np.tile(x0, N + 1), 0.5 * RNG.normal(size=N)]
+
+    X, U = ca.MX.sym("X", 4, N + 1), ca.MX.sym("U", 1, N)
+    wv = ca.vertcat(ca.vec(X), ca.vec(U))
+    g = ca.vertcat(X[:, 0] - x0, ca.vec(F.map(N)(X[:, :-1], ca.mtimes(ca.DM(B), U)) - X[:, 1:]),
+                   ca.vec(rom.output.map(N)(X[:, 1:])))
+    g_ref, A_ref = (np.array(v, float) for v in ca.Function("ref", [wv], [g, ca.jacobian(g, wv)])(w))
+    for mpc in (fast, mapped):
+        H, grad, g_got, A = (np.array(ca.DM(v), float) for v in mpc._solver[0](w, p))
+        np.testing.assert_allclose(g_got, g_ref, rtol=0, atol=1e-12 * np.abs(g_ref).max())
+        np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12 * np.abs(A_ref).max())
+    H_map, grad_map = (np.array(ca.DM(v), float) for v in mapped._solver[0](w, p)[:2])
+    np.testing.assert_allclose(H, H_map, rtol=0, atol=1e-12 * np.abs(H_map).max())
+    np.testing.assert_allclose(grad, grad_map, rtol=0, atol=1e-12 * np.abs(grad_map).max())
+    steps = []
+    for mpc in (fast, mapped):
+        mpc._guess = {"x0": w}
+        steps.append(mpc.solve(x0))
+    assert steps[0].success and steps[0].status == "rti step"
+    np.testing.assert_allclose(steps[0].U, steps[1].U, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(steps[0].X, steps[1].X, rtol=0, atol=1e-10)
+
+
+def test_condensed_rti_qp_has_the_step_of_the_full_qp():
+    """The RTI's QP in the inputs alone (states eliminated by the linearized dynamics) gives
+    the step of the full QP in states and inputs solved as it is (DAQP), bounds active."""
+    from llnn_sym.mpc import _condensed
+
+    plant = two_dof()
+    mpc = MPC(plant, MPCSettings(**BOUNDED, method="rti", hessian="gauss-newton"), [-1.0, -1.0])
+    x0 = np.array([0.2, -0.1, 0.0, 0.3])
+    args = dict(p=mpc._parameters(x0), **mpc._bound_args, **mpc._cold_guess(x0))
+    w = args["x0"] + 0.05 * RNG.normal(size=args["x0"].size)
+    H, grad, g, A = mpc._solver[0](w, args["p"])
+    full = ca.conic("full", "daqp", {"h": ca.Sparsity.dense(*H.shape), "a": ca.Sparsity.dense(*A.shape)})
+    ref = np.array(full(h=H, g=grad, a=A, lbx=args["lbx"] - w, ubx=args["ubx"] - w, lba=args["lbg"] - g,
+                        uba=args["ubg"] - g)["x"], float).ravel()
+    condensed, M, c = _condensed(H, grad, g, A, w, args, mpc._sizes["nx"])
+    du = np.array(ca.conic("small", "daqp", {"h": ca.Sparsity.dense(*condensed["h"].shape),
+                                             "a": ca.Sparsity.dense(*condensed["a"].shape)})(**condensed)["x"]).ravel()
+    assert np.any(np.isclose(np.abs((w + ref)[mpc._sizes["nx"]:]), 2.0))  # an input bound is active
+    np.testing.assert_allclose(M @ du + c, ref, rtol=0, atol=1e-8 * np.abs(ref).max())
