@@ -150,6 +150,32 @@ def test_rollout_error_is_algorithm_2_on_the_series_and_selects_the_saved_weight
     assert rollout_error(model, val, 0.5) == pytest.approx(metrics["best_val_rollout"], rel=1e-9)
 
 
+def test_rollout_start_skips_the_early_rollouts_but_not_the_last_epoch(tmp_path, two_dof_data):
+    cfg = tiny_config(epochs=7, rollout_seconds=0.5, rollout_every=2, rollout_start=4)
+    result = train(cfg, tmp_path, two_dof_data, progress=False)
+    assert [r["epoch"] for r in result.history if r["val_rollout"] is not None] == [4, 6, 7]
+    assert json.loads((tmp_path / "metrics.json").read_text())["best_epoch"] in (4, 6, 7)
+    with pytest.raises(ConfigError, match="train.rollout_start must be an integer >= 0"):
+        TrainConfig(rollout_start=-1)
+
+
+def test_compiled_loss_and_fused_adam_are_reproducible_and_follow_the_eager_run(tmp_path, two_dof_data):
+    """train.compile: one graph for the full batches (the last, smaller one runs eagerly), the
+    same weights on a second run, and the eager run's losses to float64 rounding."""
+    eager = train(tiny_config(epochs=1, fused_adam=True), tmp_path / "eager", two_dof_data, progress=False)
+    runs = [train(tiny_config(epochs=1, compile=True, fused_adam=True), tmp_path / str(i), two_dof_data,
+                  progress=False) for i in range(2)]
+    wa, wb = (load_file(str(tmp_path / str(i) / "model.safetensors")) for i in range(2))
+    for k in wa:
+        np.testing.assert_array_equal(wa[k], wb[k])
+    for a, b in zip(eager.history, runs[0].history):
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-9)
+        assert b["val_loss"] == pytest.approx(a["val_loss"], rel=1e-9)
+    plain = train(tiny_config(epochs=1), tmp_path / "plain", two_dof_data, progress=False)
+    for a, b in zip(plain.history, eager.history):  # the fused Adam step: the same update
+        assert b["val_loss"] == pytest.approx(a["val_loss"], rel=1e-9)
+
+
 def test_rollout_error_of_a_blown_up_model_is_inf_and_silent(two_dof_data):
     torch.manual_seed(0)  # an initialization whose scaled V explodes with an overflow (checked)
     model = LLNN(ModelConfig(**TINY_MODEL)).to(torch.float64)
@@ -230,6 +256,7 @@ def test_bad_config_keys_and_values_name_the_key(tmp_path):
         good + "[train]\nlr = 'fast'\n": r"train.lr = 'fast' must be of type float",
         good + "[train]\nbatch_size = 0\n": r"train.batch_size must be an integer >= 1",
         good + "[train]\ndtype = 'float16'\n": r"train.dtype = 'float16'",
+        good + "[train]\ncompile = 1\n": r"train.compile = 1 must be of type bool",
         "[model]\nn = 2\nm = 2\ndamping = 'modal'\n":
             r"model.damping = 'modal'; expected one of hessian, reference",
         good + "[data]\nsmooth = 20\n": r"data.smooth must be 0 \(off\) or an odd number",

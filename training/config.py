@@ -98,6 +98,10 @@ class TrainConfig:
         (Algorithm 2's latent ODE, RK4 on the data's grid) from the start of every
         validation series for this many seconds, and the weights of the lowest mean
         relative q/qdot error are saved (:func:`training.rollout.rollout_error`).
+    rollout_start : int
+        The first epoch that may be rolled out (0, default: every ``rollout_every``-th from the
+        start; the last epoch always is). With a decaying rate the early epochs are never the
+        best, and each rollout costs about an epoch of two-dof training.
     ema_decay : float
         0 (default): off. In [0, 1): an exponential moving average of the weights,
         ``ema = decay * ema + (1 - decay) * weights`` after every optimizer step, is
@@ -174,6 +178,16 @@ class TrainConfig:
         torch intra-op threads (0: torch's default). 1 is the default: these nets are
         small, and on a shared 2-core CPU one thread ran a training step 5-15x faster
         than two.
+    compile : bool
+        Run the training loss and its backward through ``torch.compile`` (inductor; needs a C++
+        compiler). Full batches only: the last, smaller batch of an epoch and the validation loss
+        run eagerly, so one graph is compiled. The compiled kernels fuse the elementwise work
+        of the Taylor-mode loss (2.4-2.9x the samples/s of eager at batch 256-2048 on two-dof
+        sizes); compiling costs ~60-70 s cold, ~5 s from inductor's on-disk cache.
+        Deterministic for a given seed and thread count, but not bitwise the eager run.
+    fused_adam : bool
+        Adam's fused kernel (``torch.optim.Adam(fused=True)``): one call for all parameters,
+        3-4x cheaper than the per-tensor loop; rounding differs from it in the last bits.
     """
 
     lambda_: float = 1.0
@@ -205,6 +219,9 @@ class TrainConfig:
     fit_balance: bool = False
     fit_known: str = "none"
     threads: int = 1
+    compile: bool = False
+    fused_adam: bool = False
+    rollout_start: int = 0
 
     def __post_init__(self):
         _check_range(self, "train", "lambda_", 0.0, math.inf)
@@ -219,7 +236,7 @@ class TrainConfig:
             raise ConfigError(f"train.ema_decay must be in [0, 1) (0: off), got {self.ema_decay!r}")
         for key in ("batch_size", "epochs", "checkpoint_every", "rollout_every"):
             _check_positive_int(self, "train", key)
-        for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads"):
+        for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads", "rollout_start"):
             _check_int(self, "train", key, 0)
         if self.dtype not in DTYPES:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")

@@ -40,7 +40,7 @@ from llnn_sym.folders import check_writable_folder
 from . import run_folder as rf
 from .config import RunConfig
 from .datasets import Dataset, generate, smooth
-from .loss import LossScales, loss_terms
+from .loss import LossScales, LossTerms, loss_terms
 from .model import LLNN, _inv_softplus, linear_layers, load_weight_arrays, weight_arrays
 from .rollout import rollout
 
@@ -403,7 +403,7 @@ def train(
     damping = [model.alpha_raw, model.beta_raw] + ([model.damping_factor] if cfg.model.damping == "quadratic" else [])
     networks = [p for p in model.parameters() if p.requires_grad and all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
-                                 lr=tc.lr)
+                                 lr=tc.lr, fused=tc.fused_adam or None)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=tc.scheduler_factor, patience=tc.scheduler_patience, min_lr=tc.min_lr
     )
@@ -458,6 +458,7 @@ def train(
         return best
 
     N = train_t[0].shape[0]
+    batch_loss = _batch_loss(model, tc, scales)
     stop_reason = "epochs"
     bar = tqdm(total=tc.epochs, initial=state["epoch"], desc="train", unit="epoch",
                disable=not progress, dynamic_ncols=True)
@@ -478,8 +479,7 @@ def train(
             sums = np.zeros(3)
             for i in range(0, N, tc.batch_size):
                 idx = perm[i: i + tc.batch_size]
-                terms = loss_terms(model, *(x[idx] for x in train_t), tc.lambda_, scales,
-                                   projection=tc.projection)
+                terms = batch_loss(*(x[idx] for x in train_t))
                 if not torch.isfinite(terms.total):
                     raise TrainingDiverged(
                         f"the training loss became {terms.total.item()} in epoch {epoch}; "
@@ -507,7 +507,7 @@ def train(
                        beta=judged.beta.item(), elapsed_s=state["elapsed"])
             score = val[0]
             if tc.rollout_seconds:  # every rollout_every epochs, and always at the last one
-                rolled = epoch % tc.rollout_every == 0 or epoch == tc.epochs
+                rolled = (epoch % tc.rollout_every == 0 and epoch >= tc.rollout_start) or epoch == tc.epochs
                 result = rollout(judged, val_ds, tc.rollout_seconds, tc.selection) if rolled else None
                 score = result.value if rolled else math.inf
                 row["val_rollout"] = score if rolled else None
@@ -533,6 +533,25 @@ def train(
     best = LLNN(cfg.model).to(dtype)
     load_weight_arrays(best, weights)
     return TrainResult(best, metrics, state["history"], run_dir)
+
+
+def _batch_loss(model: LLNN, tc, scales: LossScales) -> Callable[..., LossTerms]:
+    """``(q, qdot, qddot, f) -> LossTerms`` of a training batch (B, n) each: :func:`loss_terms`,
+    through ``torch.compile`` for batches of ``train.batch_size`` when ``train.compile`` is set
+    (a smaller last batch runs eagerly rather than compiling a second graph)."""
+    def terms(q, qdot, qddot, f):
+        return loss_terms(model, q, qdot, qddot, f, tc.lambda_, scales, projection=tc.projection)
+
+    if not tc.compile:
+        return terms
+
+    def as_tuple(*batch):
+        t = terms(*batch)
+        return t.total, t.recon, t.force
+
+    compiled = torch.compile(as_tuple, dynamic=False)
+    return lambda *batch: (LossTerms(*compiled(*batch)) if batch[0].shape[0] == tc.batch_size
+                           else terms(*batch))
 
 
 class _Average:
