@@ -180,11 +180,13 @@ class TrainConfig:
         than two.
     compile : bool
         Run the training loss and its backward through ``torch.compile`` (inductor; needs a C++
-        compiler). Full batches only: the last, smaller batch of an epoch and the validation loss
-        run eagerly, so one graph is compiled. The compiled kernels fuse the elementwise work
-        of the Taylor-mode loss (2.4-2.9x the samples/s of eager at batch 256-2048 on two-dof
-        sizes); compiling costs ~60-70 s cold, ~5 s from inductor's on-disk cache.
-        Deterministic for a given seed and thread count, but not bitwise the eager run.
+        compiler), and the validation loss through a second, shape-dynamic graph. Training
+        compiles for full batches only: the last, smaller batch of an epoch runs eagerly rather
+        than compiling another graph. The compiled kernels fuse the elementwise work of the
+        Taylor-mode loss (2.4-2.9x the samples/s of eager at batch 256-2048 on two-dof sizes;
+        a two-dof epoch ~4x faster); compiling costs ~2 min cold (first run on a machine),
+        ~5-10 s from inductor's on-disk cache. Reproducible for a given seed and thread count,
+        but not bitwise the eager run.
     fused_adam : bool
         Adam's fused kernel (``torch.optim.Adam(fused=True)``): one call for all parameters,
         3-4x cheaper than the per-tensor loop; rounding differs from it in the last bits.

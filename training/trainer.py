@@ -313,14 +313,15 @@ def system_matrices(name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return form.M.toarray(), form.C.toarray()
 
 
-def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
-    """Mean loss terms over a whole split, without gradients (the fast path needs none)."""
+def _evaluate(loss: Callable[..., LossTerms], tensors, chunk: int = 8192):
+    """Mean loss terms over a whole split, without gradients (the fast path needs none);
+    ``loss`` is :func:`_batch_loss`'s."""
     total = recon = force = 0.0
     N = tensors[0].shape[0]
     with torch.no_grad():
         for i in range(0, N, chunk):
             part = [x[i: i + chunk] for x in tensors]
-            t = loss_terms(model, *part, cfg.train.lambda_, scales, projection=cfg.train.projection)
+            t = loss(*part)
             w = part[0].shape[0] / N
             total, recon, force = total + w * t.total.item(), recon + w * t.recon.item(), force + w * t.force.item()
     return total, recon, force
@@ -458,7 +459,7 @@ def train(
         return best
 
     N = train_t[0].shape[0]
-    batch_loss = _batch_loss(model, tc, scales)
+    batch_loss, val_loss = _batch_loss(model, tc, scales), _batch_loss(judged, tc, scales, dynamic=True)
     stop_reason = "epochs"
     bar = tqdm(total=tc.epochs, initial=state["epoch"], desc="train", unit="epoch",
                disable=not progress, dynamic_ncols=True)
@@ -492,7 +493,7 @@ def train(
                     ema.update(model)
                 w = idx.numel() / N
                 sums += w * np.array([terms.total.item(), terms.recon.item(), terms.force.item()])
-            val = _evaluate(judged, val_t, cfg, scales)
+            val = _evaluate(val_loss, val_t)
             if not math.isfinite(val[0]):
                 raise TrainingDiverged(
                     f"the validation loss became {val[0]} in epoch {epoch}; {_kept(saved['epoch'], run_dir)}"
@@ -535,10 +536,11 @@ def train(
     return TrainResult(best, metrics, state["history"], run_dir)
 
 
-def _batch_loss(model: LLNN, tc, scales: LossScales) -> Callable[..., LossTerms]:
-    """``(q, qdot, qddot, f) -> LossTerms`` of a training batch (B, n) each: :func:`loss_terms`,
-    through ``torch.compile`` for batches of ``train.batch_size`` when ``train.compile`` is set
-    (a smaller last batch runs eagerly rather than compiling a second graph)."""
+def _batch_loss(model: LLNN, tc, scales: LossScales, dynamic: bool = False) -> Callable[..., LossTerms]:
+    """``(q, qdot, qddot, f) -> LossTerms`` of a batch (B, n) each: :func:`loss_terms`, through
+    ``torch.compile`` when ``train.compile`` is set. ``dynamic=False`` (training): compiled for
+    batches of ``train.batch_size`` only, a smaller last batch runs eagerly rather than compiling
+    a second graph; ``dynamic=True`` (the validation split's chunks): one graph for any batch size."""
     def terms(q, qdot, qddot, f):
         return loss_terms(model, q, qdot, qddot, f, tc.lambda_, scales, projection=tc.projection)
 
@@ -549,8 +551,8 @@ def _batch_loss(model: LLNN, tc, scales: LossScales) -> Callable[..., LossTerms]
         t = terms(*batch)
         return t.total, t.recon, t.force
 
-    compiled = torch.compile(as_tuple, dynamic=False)
-    return lambda *batch: (LossTerms(*compiled(*batch)) if batch[0].shape[0] == tc.batch_size
+    compiled = torch.compile(as_tuple, dynamic=dynamic)
+    return lambda *batch: (LossTerms(*compiled(*batch)) if dynamic or batch[0].shape[0] == tc.batch_size
                            else terms(*batch))
 
 
