@@ -11,12 +11,16 @@ paper's Figs. 4-5, and when half of those is reached (the stretch goal). Stops
 at the stretch goal, at the config's own stopping rules, or after --max-minutes.
 Each of ``--seeds`` (train.seed; default the config's) is one training, one after the other.
 With --json the last line is a JSON summary: ``seconds_to_paper`` (one per seed, null where
-not reached), ``seconds_to_half_paper`` and each seed's run under ``runs``.
+not reached), ``seconds_to_half_paper``, ``load_average`` (the 1-minute load when each seed
+started and when the last ended) and each seed's run under ``runs``. Every check also records
+``cpu_s``, this process's CPU seconds by then (without the checks'): on a shared machine the
+wall time depends on the other jobs, the CPU time much less.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -41,8 +45,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     seeds = [int(k) for k in args.seeds.split(",")] if args.seeds else [None]
     out = Path(args.out or tempfile.mkdtemp(prefix="time_to_accuracy_"))
-    runs = [one_seed(args, seed, out / f"seed-{seed if seed is not None else 'config'}") for seed in seeds]
-    summary = dict(seeds=seeds, runs=runs,
+    runs, load = [], []
+    for seed in seeds:
+        load.append(os.getloadavg()[0])
+        runs.append(one_seed(args, seed, out / f"seed-{seed if seed is not None else 'config'}"))
+    summary = dict(seeds=seeds, runs=runs, load_average=[*load, os.getloadavg()[0]],
                    seconds_to_paper=[r["reached_paper"] and r["reached_paper"]["wall_s"] for r in runs],
                    seconds_to_half_paper=[r["reached_half_paper"] and r["reached_half_paper"]["wall_s"] for r in runs])
     if args.json:
@@ -59,27 +66,29 @@ def one_seed(args, seed: int | None, run_dir: Path) -> dict:
     overrides = [*args.overrides, *([f"train.seed={seed}"] if seed is not None else [])]
     cfg = load_config(args.config, [*overrides, f"train.time_budget_s={args.max_minutes * 60}"])
     case = paper_case(cfg.data.system)
-    t0 = time.perf_counter()
+    t0, p0 = time.perf_counter(), time.process_time()
     data = dataset_for(cfg, None)
     gen_s = time.perf_counter() - t0
     checks, reached = [], {}
-    check_s = 0.0
+    check_s = check_cpu = 0.0
 
     def callback(epoch, model):
-        nonlocal check_s
+        nonlocal check_s, check_cpu
         if epoch % args.check_every:
             return False
-        c0 = time.perf_counter()
+        c0, q0 = time.perf_counter(), time.process_time()
         res = validate(model, cfg.data.system, case)
         check_s += time.perf_counter() - c0
+        check_cpu += time.process_time() - q0
         wall = time.perf_counter() - t0 - check_s
-        checks.append(dict(epoch=epoch, wall_s=wall, e_q=res.e_q.tolist(), e_v=res.e_v.tolist()))
-        print(f"epoch {epoch}: {wall:.0f} s, e_q {np.round(res.e_q, 4)}, e_qdot {np.round(res.e_v, 4)}",
-              flush=True)
+        cpu = time.process_time() - p0 - check_cpu
+        checks.append(dict(epoch=epoch, wall_s=wall, cpu_s=cpu, e_q=res.e_q.tolist(), e_v=res.e_v.tolist()))
+        print(f"epoch {epoch}: {wall:.0f} s ({cpu:.0f} s CPU), e_q {np.round(res.e_q, 4)}, "
+              f"e_qdot {np.round(res.e_v, 4)}", flush=True)
         for name, factor in (("paper", 1.0), ("half_paper", 0.5)):
             if name not in reached and np.all(res.e_q <= factor * PAPER_E_Q) and np.all(
                     res.e_v <= factor * PAPER_E_V):
-                reached[name] = dict(epoch=epoch, wall_s=wall)
+                reached[name] = dict(epoch=epoch, wall_s=wall, cpu_s=cpu)
         return "half_paper" in reached
 
     result = train(cfg, run_dir, data, callback=callback)
