@@ -40,7 +40,7 @@ from llnn_sym.folders import check_writable_folder
 from . import run_folder as rf
 from .config import RunConfig
 from .datasets import Dataset, generate, smooth
-from .loss import LossScales, loss_terms
+from .loss import LossScales, LossTerms, loss_terms
 from .model import LLNN, _inv_softplus, linear_layers, load_weight_arrays, weight_arrays
 from .rollout import rollout
 
@@ -313,14 +313,15 @@ def system_matrices(name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return form.M.toarray(), form.C.toarray()
 
 
-def _evaluate(model, tensors, cfg: RunConfig, scales: LossScales, chunk: int = 8192):
-    """Mean loss terms over a whole split, without gradients (the fast path needs none)."""
+def _evaluate(loss: Callable[..., LossTerms], tensors, chunk: int = 8192):
+    """Mean loss terms over a whole split, without gradients (the fast path needs none);
+    ``loss`` is :func:`_batch_loss`'s."""
     total = recon = force = 0.0
     N = tensors[0].shape[0]
     with torch.no_grad():
         for i in range(0, N, chunk):
             part = [x[i: i + chunk] for x in tensors]
-            t = loss_terms(model, *part, cfg.train.lambda_, scales, projection=cfg.train.projection)
+            t = loss(*part)
             w = part[0].shape[0] / N
             total, recon, force = total + w * t.total.item(), recon + w * t.recon.item(), force + w * t.force.item()
     return total, recon, force
@@ -403,7 +404,7 @@ def train(
     damping = [model.alpha_raw, model.beta_raw] + ([model.damping_factor] if cfg.model.damping == "quadratic" else [])
     networks = [p for p in model.parameters() if p.requires_grad and all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
-                                 lr=tc.lr)
+                                 lr=tc.lr, fused=tc.fused_adam or None)
     scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
         optimizer, factor=tc.scheduler_factor, patience=tc.scheduler_patience, min_lr=tc.min_lr
     )
@@ -458,6 +459,7 @@ def train(
         return best
 
     N = train_t[0].shape[0]
+    batch_loss, val_loss = _batch_loss(model, tc, scales), _batch_loss(judged, tc, scales, dynamic=True)
     stop_reason = "epochs"
     bar = tqdm(total=tc.epochs, initial=state["epoch"], desc="train", unit="epoch",
                disable=not progress, dynamic_ncols=True)
@@ -478,8 +480,7 @@ def train(
             sums = np.zeros(3)
             for i in range(0, N, tc.batch_size):
                 idx = perm[i: i + tc.batch_size]
-                terms = loss_terms(model, *(x[idx] for x in train_t), tc.lambda_, scales,
-                                   projection=tc.projection)
+                terms = batch_loss(*(x[idx] for x in train_t))
                 if not torch.isfinite(terms.total):
                     raise TrainingDiverged(
                         f"the training loss became {terms.total.item()} in epoch {epoch}; "
@@ -492,7 +493,7 @@ def train(
                     ema.update(model)
                 w = idx.numel() / N
                 sums += w * np.array([terms.total.item(), terms.recon.item(), terms.force.item()])
-            val = _evaluate(judged, val_t, cfg, scales)
+            val = _evaluate(val_loss, val_t)
             if not math.isfinite(val[0]):
                 raise TrainingDiverged(
                     f"the validation loss became {val[0]} in epoch {epoch}; {_kept(saved['epoch'], run_dir)}"
@@ -507,7 +508,7 @@ def train(
                        beta=judged.beta.item(), elapsed_s=state["elapsed"])
             score = val[0]
             if tc.rollout_seconds:  # every rollout_every epochs, and always at the last one
-                rolled = epoch % tc.rollout_every == 0 or epoch == tc.epochs
+                rolled = (epoch % tc.rollout_every == 0 and epoch >= tc.rollout_start) or epoch == tc.epochs
                 result = rollout(judged, val_ds, tc.rollout_seconds, tc.selection) if rolled else None
                 score = result.value if rolled else math.inf
                 row["val_rollout"] = score if rolled else None
@@ -533,6 +534,26 @@ def train(
     best = LLNN(cfg.model).to(dtype)
     load_weight_arrays(best, weights)
     return TrainResult(best, metrics, state["history"], run_dir)
+
+
+def _batch_loss(model: LLNN, tc, scales: LossScales, dynamic: bool = False) -> Callable[..., LossTerms]:
+    """``(q, qdot, qddot, f) -> LossTerms`` of a batch (B, n) each: :func:`loss_terms`, through
+    ``torch.compile`` when ``train.compile`` is set. ``dynamic=False`` (training): compiled for
+    batches of ``train.batch_size`` only, a smaller last batch runs eagerly rather than compiling
+    a second graph; ``dynamic=True`` (the validation split's chunks): one graph for any batch size."""
+    def terms(q, qdot, qddot, f):
+        return loss_terms(model, q, qdot, qddot, f, tc.lambda_, scales, projection=tc.projection)
+
+    if not tc.compile:
+        return terms
+
+    def as_tuple(*batch):
+        t = terms(*batch)
+        return t.total, t.recon, t.force
+
+    compiled = torch.compile(as_tuple, dynamic=dynamic)
+    return lambda *batch: (LossTerms(*compiled(*batch)) if dynamic or batch[0].shape[0] == tc.batch_size
+                           else terms(*batch))
 
 
 class _Average:
