@@ -413,7 +413,7 @@ def run_scenario(model: MechanicalSystem, name: str, *, steps: int | None = None
     mpc = MPC(model, opts, target_q, input_matrix=B)
     result = run_closed_loop(mpc, plant, q0, steps=steps or sc.steps, disturbance=sc.disturbance,
                              fallback=fallback, progress=progress)
-    summary = dict(scenario=name, model=model.name, plant=plant.name, **result.summary())
+    summary = dict(scenario=name, model=model.name, plant=plant.name, substeps=mpc.substeps, **result.summary())
     if q0 is not sc.q0 or target_q is not sc.target_q:
         summary.update(q0=list(map(float, q0)), target_q=list(map(float, target_q)))
     if sc.rms_dof is not None:

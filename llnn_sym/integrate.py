@@ -336,6 +336,27 @@ def explicit_steps(f, x, u, dt: float, method: str = "rk4", steps: int = 1):
     return x
 
 
+#: the amplification factor R(z) of one explicit step on xdot = lambda x, z = lambda h
+STABILITY_POLYNOMIALS = {"rk4": (1, 1, 1 / 2, 1 / 6, 1 / 24), "euler": (1, 1)}
+
+
+def stable_steps(eigenvalues, dt: float, method: str = "rk4", periods: int = 1, max_growth: float = 1.0,
+                 max_steps: int = 100_000) -> int:
+    """The fewest equal steps of an explicit scheme over dt under which no decaying mode
+    e^(lambda t) of a linearization grows by more than ``max_growth`` over ``periods``
+    intervals dt: |R(lambda dt / k)|^(k periods) <= max_growth for all ``eigenvalues``
+    (R: :data:`STABILITY_POLYNOMIALS`; with the defaults, plain stability: RK4 holds an
+    undamped mode up to omega h = 2.83). Modes that grow in the model itself are not counted."""
+    lam = np.asarray(eigenvalues, complex).ravel()
+    lam = lam[lam.real <= 0]
+    coeffs = STABILITY_POLYNOMIALS[method][::-1]
+    for k in range(1, max_steps + 1):
+        if lam.size == 0 or np.max(np.abs(np.polyval(coeffs, lam * dt / k))) ** (k * periods) <= max_growth:
+            return k
+    raise UserError(f"no step count up to {max_steps} keeps {method} stable over {dt:g} s "
+                    f"(fastest mode |lambda| = {np.max(np.abs(lam)):.3g} 1/s)")
+
+
 def discretize(
     system: MechanicalSystem, dt: float, method: str = "rk4", steps: int = 1
 ) -> ca.Function:

@@ -59,7 +59,8 @@ import scipy.linalg
 
 from .errors import UserError
 from .batched import column_jacobians
-from .integrate import EXPLICIT_SCHEMES, discretize, explicit_steps
+from .integrate import EXPLICIT_SCHEMES, discretize, explicit_steps, stable_steps
+from .linearize import state_space_matrices
 from .mechanics import MechanicalSystem
 
 #: IPOPT return statuses that count as a usable solution
@@ -70,6 +71,11 @@ HESSIANS = ("exact", "gauss-newton", "limited-memory")
 METHODS = ("ipopt", "rti")
 CODEGEN = ("none", "c")
 WARM_STARTS = ("primal-dual", "primal", "none")
+#: the most a decaying mode of the prediction model may grow over the horizon through the explicit
+#: scheme alone when the substeps are chosen automatically: pretrained:beam-335 on beam-vibration
+#: (RK4, omega_4 h = 2.9: 4.9x over 20 periods) controls better at one step (RMS 0.072x) than at
+#: two (0.154x), in 0.4x the time; its m = 8 sibling needs four (one step: 1e53x)
+PREDICTION_GROWTH = 10.0
 #: the functions IPOPT calls (besides the oracle ``nlp``), generated as C by ``codegen="c"``
 NLP_FUNCTIONS = ("nlp_f", "nlp_g", "nlp_grad", "nlp_grad_f", "nlp_jac_g", "nlp_hess_l")
 #: the RTI's QP solver (a casadi ``conic`` plugin shipped in the casadi wheel)
@@ -113,7 +119,10 @@ class MPCSettings:
     period : float
         Control period = shooting interval length (s).
     scheme, substeps
-        ``discretize(model, period, scheme, substeps)``.
+        ``discretize(model, period, scheme, substeps)``; substeps None (default): the
+        fewest under which no mode of the model linearized at the target grows by more than
+        :data:`PREDICTION_GROWTH` over the horizon through the scheme
+        (:func:`~llnn_sym.integrate.stable_steps`; the MPC's ``substeps`` is the number used).
     cost : {"physical", "latent"}
         Track decoded [q; qdot] (2n,) or the model state x (2m,).
     Q : float or (2n,) / (2m,) array_like
@@ -162,7 +171,7 @@ class MPCSettings:
     horizon: int = 30
     period: float = 0.1
     scheme: str = "rk4"
-    substeps: int = 1
+    substeps: int | None = None
     cost: str = "physical"
     Q: object = 1.0
     R: object = 0.01
@@ -199,8 +208,9 @@ class MPCSettings:
             raise UserError(f"MPC horizon must be a positive integer, got {self.horizon!r}")
         if not self.period > 0:
             raise UserError(f"MPC period must be > 0 s, got {self.period!r}")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise UserError(f"MPC substeps must be a positive integer (RK4 steps per period), got {self.substeps!r}")
+        if not (self.substeps is None or isinstance(self.substeps, int) and self.substeps >= 1):
+            raise UserError(f"MPC substeps must be a positive integer (RK4 steps per period) or None "
+                            f"(automatic), got {self.substeps!r}")
         if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
             raise UserError(f"MPC max_iter must be a positive integer, got {self.max_iter!r}")
         if not (np.isfinite(self.period) and 0 < self.tol < 1):
@@ -291,8 +301,10 @@ class MPC:
         self.n_u = self.B.shape[1]
         self._predict = model if settings.model_sym is None else model.with_sym(settings.model_sym)
         self._own_discrete = discrete is None
+        self.substeps = settings.substeps or (self._stable_substeps(target_q, target_qdot, target_u)
+                                              if discrete is None else 1)
         self.discrete = discrete if discrete is not None else discretize(
-            self._predict, settings.period, settings.scheme, settings.substeps)
+            self._predict, settings.period, settings.scheme, self.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u
         self._cost_dim = 2 * n if s.cost == "physical" else 2 * m
         self._Q = _vector(s.Q, self._cost_dim, "Q")
@@ -306,6 +318,21 @@ class MPC:
         self._bound_args = self._bounds()
         self._guess: dict | None = None
         self.set_target(target_q, target_qdot, target_u)
+
+    def _stable_substeps(self, q, qdot, u) -> int:
+        """Automatic substeps: the fewest explicit steps per period under which no mode of the
+        model linearized at the target (``target_q``, ...) grows by more than
+        :data:`PREDICTION_GROWTH` over the horizon (:func:`stable_steps`)."""
+        if self.settings.scheme not in EXPLICIT_SCHEMES:
+            return 1
+        n = self.model.n
+        q = _vector(q, n, "target q")
+        qdot = np.zeros(n) if qdot is None else _vector(qdot, n, "target qdot")
+        u = np.zeros(self.n_u) if u is None else _vector(u, self.n_u, "target u")
+        x = np.array(self.model.lift(q, qdot), float).ravel()
+        A = state_space_matrices(self._predict)(x, self.B @ u, self.B)[0]
+        return stable_steps(np.linalg.eigvals(A), self.settings.period, self.settings.scheme,
+                            self.settings.horizon, PREDICTION_GROWTH)
 
     # ------------------------------------------------------------------ NLP
     def _build(self):
@@ -404,7 +431,7 @@ class MPC:
         X, V = ca.MX.sym("X", 2 * self.model.m, N), ca.MX.sym("V", self.n_u, N)
         B = ca.sparsify(ca.DM(self.B))
         if self._batched:
-            x_next = explicit_steps(self._predict.ode_batch(N), X, ca.mtimes(B, V), s.period, s.scheme, s.substeps)
+            x_next = explicit_steps(self._predict.ode_batch(N), X, ca.mtimes(B, V), s.period, s.scheme, self.substeps)
         else:
             x1, v1 = ca.MX.sym("x", X.size1()), ca.MX.sym("v", V.size1())
             x_next = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(B, v1))]).map(N)(X, V)
@@ -425,7 +452,7 @@ class MPC:
         if self._batched:
             stage = _stage_jacobians(self._predict.ode_batch(N), B)
             start = _Sensitive(X, ca.repmat(ca.DM.eye(nx + nu)[:nx, :], 1, N), stage)
-            end = explicit_steps(_Sensitive.rate, start, V, s.period, s.scheme, s.substeps)
+            end = explicit_steps(_Sensitive.rate, start, V, s.period, s.scheme, self.substeps)
             x_next, J = end.value, end.sensitivity
         else:
             x1, v1 = ca.MX.sym("x", nx), ca.MX.sym("v", nu)

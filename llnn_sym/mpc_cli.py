@@ -35,8 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--horizon", type=int, help="shooting intervals N (default: the scenario's)")
     parser.add_argument("--period", type=float, help="control period in s (default: the scenario's)")
     parser.add_argument("--substeps", type=int,
-                        help="RK4 steps per period in the prediction (default: the scenario's); RK4 needs "
-                             "omega_max * period / substeps < 2.8 for the model's fastest mode")
+                        help="RK4 steps per period in the prediction (default: the fewest under which no mode "
+                             "of the model, linearized at the target, grows more than 10x over the horizon "
+                             "through RK4, which holds an undamped mode up to omega * period / substeps = 2.8)")
     parser.add_argument("--method", choices=METHODS,
                         help="'ipopt' to convergence or 'rti', one Gauss-Newton SQP step per period "
                              "(default: the scenario's; rti implies --hessian gauss-newton)")
@@ -128,7 +129,7 @@ def main(args) -> int:
 def _print_summary(s: dict) -> None:
     fmt = lambda v: ", ".join(f"{x:+.4f}" for x in v)  # noqa: E731
     print(f"{s['scenario']}: model {s['model']} ({s['spec']}) on the true {s['plant']}, "
-          f"{s['steps']} periods of {s['control_period_s']:g} s")
+          f"{s['steps']} periods of {s['control_period_s']:g} s, {s['substeps']} RK4 step(s) per period")
     if len(s["final_q"]) <= PLOT_ALL_DOFS_UP_TO:
         print(f"  final q        [{fmt(s['final_q'])}]")
     else:

@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from llnn_sym import ConstantDamping, MechanicalSystem, UserError, five_dof, two_dof
-from llnn_sym.integrate import discretize, simulate
+from llnn_sym.integrate import discretize, simulate, stable_steps
 from llnn_sym.systems import chain_matrix
 
 T = np.linspace(0.0, 10.0, 501)
@@ -133,3 +133,36 @@ def test_large_structures_simulate_by_generalized_alpha_like_cvodes():
     assert np.linalg.norm(ours.q - ref.q) / np.linalg.norm(ref.q) < 5e-3
     with pytest.raises(UserError, match="uniform"):
         simulate(beam, t=np.r_[0.0, 0.1, 0.3], y0=rest, method="generalized-alpha")
+
+
+def test_stable_steps_are_the_rk4_and_euler_stability_limits():
+    """RK4 holds an undamped mode up to omega h = 2 sqrt 2 = 2.83; Euler a decay up to |lambda| h = 2."""
+    assert stable_steps([2.82j, -2.82j], 1.0) == 1
+    assert stable_steps([2.84j], 1.0) == 2
+    assert stable_steps([10.5j], 1.0) == 4  # 10.5 / 3 = 3.5 is past the limit, 10.5 / 4 inside
+    assert stable_steps([-10.0], 0.3, "euler") == 2  # |1 - 3| > 1, |1 - 1.5| <= 1
+    assert stable_steps([0.5, 1.0j], 1.0) == 1  # a mode that grows in the model itself is not the scheme's
+    lam = [-0.147 + 2.934j]  # |R(lambda)| = 1.083: 4.9x over 20 periods
+    assert stable_steps(lam, 1.0) == 2
+    assert stable_steps(lam, 1.0, periods=20, max_growth=10.0) == 1
+    assert stable_steps(lam, 1.0, periods=20, max_growth=4.0) == 2
+
+
+def test_mpc_chooses_the_substeps_that_keep_a_stiff_mode_stable():
+    """A 100 rad/s oscillator sampled at 0.05 s (omega h = 5): one RK4 step grows it 21x per
+    period; the MPC's automatic substeps keep its prediction from growing over the horizon."""
+    from llnn_sym.mpc import MPC, MPCSettings
+
+    stiff = MechanicalSystem(name="stiff", m=1, potential=lambda q: 0.5 * 1e4 * q**2, mass=lambda q: ca.DM(1.0),
+                             damping=ConstantDamping(np.array([[1.0]])))
+
+    def growth_per_period(mpc):  # spectral radius of the (linear) one-period map
+        x = ca.MX.sym("x", 2)
+        A = np.array(ca.Function("J", [x], [ca.jacobian(mpc.discrete(x, 0.0), x)])(np.zeros(2)))
+        return np.max(np.abs(np.linalg.eigvals(A)))
+
+    auto = MPC(stiff, MPCSettings(horizon=10, period=0.05, method="rti", hessian="gauss-newton"), [0.0])
+    told = MPC(stiff, MPCSettings(horizon=10, period=0.05, method="rti", hessian="gauss-newton", substeps=1), [0.0])
+    assert auto.substeps == 2 and told.substeps == 1
+    assert growth_per_period(told) > 20
+    assert growth_per_period(auto) ** 10 <= 10 and growth_per_period(auto) < 1
