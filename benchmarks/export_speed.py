@@ -27,7 +27,8 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
   (FLOPs of ``ode_batch`` counted the same way).
 
 Per-call times are the calling thread's CPU time (``time.thread_time``, best of
-5), single-threaded on both sides (``torch.set_num_threads(1)``; one state per
+5; the pairs whose ratios are reported, one-state C and torch, fused and AD sweeps, batched C
+and torch, best of 7 rounds timed alternately), single-threaded on both sides (``torch.set_num_threads(1)``; one state per
 call gains nothing from threads), so other load on a shared machine does not
 inflate them; the export time is wall time. With ``--json`` the last line is one
 JSON object (``ode_call_speedup_vs_torch`` = (a) / (c), ``export_compile_s``,
@@ -94,10 +95,11 @@ def read_bandwidth(nbytes: int, folder: Path) -> float:
     return 8 * count * reps / best_time(lambda: sweep(start, count, reps), 1)
 
 
-def alternating_best(call_a, call_b, number: int, rounds: int = 7) -> tuple[float, float]:
-    """Best per-call CPU times of two calls timed in alternating rounds (load hits both alike)."""
-    times = [(best_time(call_a, number, 1), best_time(call_b, number, 1)) for _ in range(rounds)]
-    return min(a for a, _ in times), min(b for _, b in times)
+def alternating_best(calls, rounds: int = 7) -> list[float]:
+    """Best per-call CPU time of each ``(call, number)`` in ``calls``, timed in alternating rounds
+    so that load from other processes hits each alike (the ratios are then of one moment)."""
+    times = [[best_time(call, number, 1) for call, number in calls] for _ in range(rounds)]
+    return [min(column) for column in zip(*times)]
 
 
 def random_two_dof_run(folder: Path) -> Path:
@@ -195,12 +197,11 @@ def batched_speed(run_dir: Path, library: Path, batch: int) -> dict:
     buffer.set_arg(0, memoryview(x_rows))  # row j of these is column j of CasADi's column-major x, u, xdot
     buffer.set_arg(1, memoryview(u_rows))
     buffer.set_res(0, memoryview(xdot_rows))
-    c_s = best_time(evaluate, 20)
     model = torch_model(config, arrays).eval()
     fast = torch_fast_ode(model)
     xt, ut = torch.tensor(X.T), torch.tensor(U.T)
     with torch.no_grad():
-        torch_s = best_time(lambda: fast(xt, ut), 3)
+        c_s, torch_s = alternating_best([(evaluate, 20), (lambda: fast(xt, ut), 3)])
         np.testing.assert_allclose(xdot_rows, fast(xt, ut).numpy(), rtol=1e-9, atol=1e-9 * np.abs(xdot_rows).max())
     # the same graph unchunked (llnn_sym.batched evaluates it in chunks, one call each): no call nodes
     flops = ode_flops(batched_functions(config, arrays, batch, chunk=batch)["ode_batch"])
@@ -250,7 +251,8 @@ def main(argv=None) -> dict:
 
     x, u = ca.DM([0.1, -0.2, 0.3, 0.1]), ca.DM([0.5, -0.3])
     with torch.no_grad():
-        torch_times = {name: best_time(f, 20) for name, f in torch_ode_callables(resolve_run_dir(run))}
+        torch_calls = dict(torch_ode_callables(resolve_run_dir(run)))
+        torch_times = {"autograd reference": best_time(torch_calls["autograd reference"], 20)}
     bar.update()
     vm = ca.Function.load(str(result.rom_dir / "ode.casadi"))
     vm_s = best_time(lambda: vm(x, u), 200)
@@ -277,7 +279,11 @@ def main(argv=None) -> dict:
     ad_buffer.set_arg(0, memoryview(x_np))
     ad_buffer.set_arg(1, memoryview(u_np))
     ad_buffer.set_res(0, memoryview(ad_out))
-    ext_s, ad_s = alternating_best(evaluate, ad_evaluate, 5000)
+    calls = [(evaluate, 5000), (ad_evaluate, 5000)]
+    fast_torch = torch_calls.get("training.loss fast path")
+    with torch.no_grad():
+        ext_s, ad_s, *fast_s = alternating_best(calls + ([(fast_torch, 20)] if fast_torch else []))
+    torch_times.update({"training.loss fast path": fast_s[0]} if fast_s else {})
     np.testing.assert_allclose(xdot_np, np.array(ext(x, u)).ravel(), rtol=1e-15)
     np.testing.assert_allclose(ad_out, xdot_np, rtol=1e-12)
     bar.update()
