@@ -127,7 +127,7 @@ def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
 
 def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
                    ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3,
-                   balance: bool = False, known_mass=None, known_damping=None) -> dict:
+                   balance: bool = False, known_mass=None, known_damping=None, trim: float = 0.0) -> dict:
     """Least-squares M (m, m), D (m, m) and T_1..T_degree of M zddot + D zdot + grad V_poly = force.
 
     With ``damping = "quadratic"`` the damping term is G(z)^T P G(z) zdot (llnn_sym.manifold,
@@ -158,6 +158,12 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     known_damping : array_like, optional
         Hold the damping at this matrix: D (m, m), or P (m+p, m+p) with ``damping =
         "quadratic"``. Known terms are not fitted; the rest is fitted to what they leave.
+    trim : float
+        Trimmed least squares, 0 <= trim < 1: after the fit, drop this fraction of the samples
+        (those whose m equations have the largest residual norm, in the fit's own weighting)
+        and fit again on the rest. For data that do not satisfy the model's equations with a
+        heavy-tailed misfit (a beam on a quadratic manifold: 5 % of the samples hold 69 % of
+        the squared residual), a few samples otherwise set the potential.
 
     Returns
     -------
@@ -167,6 +173,8 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     """
     if not 2 <= degree <= 4:
         raise ValueError(f"the polynomial degree must be 2 to 4, got {degree}")
+    if not 0.0 <= trim < 1.0:
+        raise ValueError(f"trim must be in [0, 1), got {trim}")
     z, zdot, zddot, force = (np.asarray(a, float) for a in (z, zdot, zddot, force))
     N, m = z.shape
     if N > samples:
@@ -204,6 +212,12 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
         penalty = np.diag(np.sqrt(weights))[weights > 0]
         scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([rhs, np.zeros(penalty.shape[0])])
     coef = np.linalg.lstsq(scaled, rhs, rcond=1e-12)[0] / norms
+    if trim > 0:
+        misfit = np.linalg.norm((b - known - A @ coef).reshape(N, m), axis=1)
+        keep = misfit <= np.quantile(misfit, 1.0 - trim)
+        return fit_lagrangian(z[keep], zdot[keep], zddot[keep], force[keep], degree, samples=N, ridge=ridge,
+                              damping=damping, damping_ridge=damping_ridge, balance=balance,
+                              known_mass=known_mass, known_damping=known_damping)
     residual = float(np.linalg.norm(b - known - A @ coef) / max(np.linalg.norm(b), 1e-300))
     mass_values = _upper(known_mass, m, "known_mass") if known_mass is not None else coef[:k_fit]
     damping_values = (_upper(known_damping, kd_size, "known_damping") if known_damping is not None

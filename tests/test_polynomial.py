@@ -209,3 +209,34 @@ def test_an_uncentered_start_with_the_fe_mass_and_damping_passes_through_zero(tm
     np.testing.assert_allclose(fitted.W(torch.zeros(1, 2, dtype=torch.float64))[0].detach().numpy(), M_lat,
                                rtol=1e-6, atol=1e-9 * np.abs(M_lat).max())
     np.testing.assert_allclose(fitted.damping_P().detach().numpy(), P, rtol=1e-6, atol=1e-8 * np.abs(P).max())
+
+
+def test_a_trimmed_fit_recovers_a_quartic_potential_that_a_few_corrupted_samples_bias():
+    """train.fit_trim: 5 % of the samples with a large force error (the heavy-tailed misfit of
+    data off the model's equations) pull the plain fit away; dropping 10 % recovers V exactly."""
+    rng = np.random.default_rng(1)
+    tensors, M, D = random_lagrangian(2, rng)
+    z = ca.SX.sym("z", 2)
+    grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
+    Z, Zd, Zdd = (rng.normal(size=(400, 2)) for _ in range(3))
+    F = Zdd @ M + Zd @ D + np.array(grad.map(400)(Z.T)).T
+    F[:20] += 50.0 * rng.normal(size=(20, 2))
+    kw = dict(known_mass=M, known_damping=D, balance=True)
+    plain = fit_lagrangian(Z, Zd, Zdd, F, 4, **kw)
+    trimmed = fit_lagrangian(Z, Zd, Zdd, F, 4, trim=0.1, **kw)
+    assert np.abs(plain["tensors"][1] - tensors[1]).max() > 0.1
+    assert trimmed["residual"] < 1e-12
+    for got, want in zip(trimmed["tensors"], tensors):
+        np.testing.assert_allclose(got, want, atol=1e-10)
+    with pytest.raises(ValueError, match="trim must be in"):
+        fit_lagrangian(Z, Zd, Zdd, F, 4, trim=1.0)
+
+
+def test_fit_trim_and_fit_samples_are_checked():
+    model = ModelConfig(n=4, m=2)
+    with pytest.raises(ConfigError, match="train.fit_trim must be in"):
+        TrainConfig(fit_trim=0.5)
+    with pytest.raises(ConfigError, match="fit_samples"):
+        TrainConfig(fit_samples=-1)
+    with pytest.raises(ConfigError, match="train.fit_trim = 0.1 trims the least-squares start"):
+        RunConfig(model=model, train=TrainConfig(fit_trim=0.1))

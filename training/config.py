@@ -164,6 +164,15 @@ class TrainConfig:
         Needs ``train.pod``. On beam-17 at m = 8 the start fitted from data alone was 25-105 %
         off on held-out cases, with the FE mass and damping 1.7-5.7 %: the data do not
         determine the damping of the slaved axial motion (benchmarks/RESULTS.md, "Beam-17 at m = 8").
+    fit_samples : int
+        At most this many training samples (a seeded random subset) enter that fit; 0: all.
+    fit_trim : float
+        Trimmed least squares for that fit, in [0, 0.5): drop this fraction of the samples with
+        the largest misfit and fit again (:func:`llnn_sym.polynomial.fit_lagrangian`, ``trim``).
+        On the beam at n = 1002, m = 8 the misfit is heavy-tailed (5 % of the samples hold 69 %
+        of the squared residual) and which 5000-sample subset the fit sees moved modal-decay
+        from 4 % to 13 %; all samples with ``fit_trim = 0.1``: 1.2 % (benchmarks/RESULTS.md,
+        "The beam at m = 8: trajectory fits and a trimmed fit").
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
         per-DOF relative q and qdot errors over the active DOFs (rms >= 1 % of the
@@ -204,6 +213,8 @@ class TrainConfig:
     fit_ridge: float = 0.0
     fit_balance: bool = False
     fit_known: str = "none"
+    fit_samples: int = 5000
+    fit_trim: float = 0.0
     threads: int = 1
 
     def __post_init__(self):
@@ -215,11 +226,14 @@ class TrainConfig:
         _check_range(self, "train", "time_budget_s", 0.0, math.inf)
         _check_range(self, "train", "rollout_seconds", 0.0, math.inf)
         _check_range(self, "train", "fit_ridge", 0.0, math.inf)
+        if not (isinstance(self.fit_trim, (int, float)) and 0.0 <= self.fit_trim < 0.5):
+            raise ConfigError(f"train.fit_trim must be in [0, 0.5) (the fraction of samples the fit drops), "
+                              f"got {self.fit_trim!r}")
         if not (isinstance(self.ema_decay, (int, float)) and 0.0 <= self.ema_decay < 1.0):
             raise ConfigError(f"train.ema_decay must be in [0, 1) (0: off), got {self.ema_decay!r}")
         for key in ("batch_size", "epochs", "checkpoint_every", "rollout_every"):
             _check_positive_int(self, "train", key)
-        for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads"):
+        for key in ("seed", "scheduler_patience", "early_stopping_patience", "threads", "fit_samples"):
             _check_int(self, "train", key, 0)
         if self.dtype not in DTYPES:
             raise ConfigError(f"train.dtype = {self.dtype!r}; expected one of {', '.join(DTYPES)}")
@@ -260,6 +274,9 @@ class RunConfig:
         if self.train.fit_known != "none" and (self.train.init != "fit" or not self.train.pod):
             raise ConfigError(f"train.fit_known = {self.train.fit_known!r} holds parts of the fitted start on "
                               "the POD projection of the FE model: it needs train.init = 'fit' and train.pod = true")
+        if self.train.fit_trim and self.train.init != "fit":
+            raise ConfigError(f"train.fit_trim = {self.train.fit_trim} trims the least-squares start: it needs "
+                              f"train.init = 'fit' (got {self.train.init!r})")
         if self.train.fit_known == "mass-damping" and self.model.damping != "quadratic":
             raise ConfigError("train.fit_known = 'mass-damping' projects the FE damping on the manifold's "
                               f"features: it needs model.damping = 'quadratic' (got {self.model.damping!r})")

@@ -194,7 +194,7 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
 
 def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
                   f: torch.Tensor, ridge: float = 0.0, balance: bool = False,
-                  mass=None, damping=None) -> float:
+                  mass=None, damping=None, samples: int = 5000, trim: float = 0.0) -> float:
     """Start the model at the least-squares Lagrangian of its latent data.
 
     :func:`llnn_sym.polynomial.fit_lagrangian` fits W zddot + D zdot + grad V_poly(z) =
@@ -218,6 +218,8 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         The FE model's constant mass and damping matrices (``train.fit_known``): the fit then
         holds the latent mass at J0^T M J0 and the quadratic damping at P = B^T C B
         (:func:`known_latent_matrices`) and fits the rest.
+    samples, trim : int, float
+        :func:`llnn_sym.polynomial.fit_lagrangian`'s sample cap and trimmed fraction.
 
     Returns
     -------
@@ -235,7 +237,8 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         known_mass, known_damping = known_latent_matrices(model, mass, damping)
         fit = fit_lagrangian(as_np(z), as_np(zd), as_np(zdd), as_np(target), cfg.potential_degree,
                              ridge=ridge, damping="quadratic" if cfg.damping == "quadratic" else "constant",
-                             balance=balance, known_mass=known_mass, known_damping=known_damping)
+                             balance=balance, known_mass=known_mass, known_damping=known_damping,
+                             samples=samples, trim=trim)
         es = float(model.energy_scale)
         eigenvalues = np.linalg.eigvalsh(0.5 * (fit["M"] + fit["M"].T))
         if not eigenvalues.max() > 0:
@@ -395,6 +398,7 @@ def train(
                             M if tc.pod_inner == "mass" else None)
     if tc.init == "fit":
         init_from_fit(model, *train_t, ridge=tc.fit_ridge, balance=tc.fit_balance,
+                      samples=tc.fit_samples or train_t[0].shape[0], trim=tc.fit_trim,
                       mass=M if tc.fit_known != "none" else None,
                       damping=C if tc.fit_known == "mass-damping" else None)
     if initial_weights is not None:
