@@ -240,3 +240,22 @@ def test_fit_trim_and_fit_samples_are_checked():
         TrainConfig(fit_samples=-1)
     with pytest.raises(ConfigError, match="train.fit_trim = 0.1 trims the least-squares start"):
         RunConfig(model=model, train=TrainConfig(fit_trim=0.1))
+
+
+def test_the_trainer_hands_fit_samples_and_fit_trim_to_the_fit(tmp_path, monkeypatch):
+    import llnn_sym.polynomial as polynomial
+
+    seen = {}
+    original = polynomial.fit_lagrangian
+
+    def recording(*args, **kwargs):
+        if not seen:  # the trainer's call (the trimmed fit calls the fit again)
+            seen.update(samples=kwargs["samples"], trim=kwargs["trim"], rows=len(args[0]))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(polynomial, "fit_lagrangian", recording)
+    data = generate("duffing-3", recipe="paper", series=4, duration=1.0, dt=0.01, seed=0, progress=False)
+    model = ModelConfig(n=3, m=3, potential_degree=4, potential_depth=1, potential_width=8, kinetic_width=8)
+    cfg = RunConfig(model, train=TrainConfig(epochs=1, init="fit", fit_samples=0, fit_trim=0.1, dtype="float64"))
+    train(cfg, tmp_path, data, progress=False)
+    assert seen == dict(samples=3 * 101, trim=0.1, rows=3 * 101)  # 3 training series, all samples

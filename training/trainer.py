@@ -287,6 +287,8 @@ def known_latent_matrices(model: LLNN, mass=None, damping=None) -> tuple[np.ndar
     Theta, is the inertia of the slaved motion, neglected) and P = B^T C B (m+p, m+p), with
     which G^T P G = J^T C J exactly. None where the matrix is not given.
     """
+    if mass is None and damping is None:  # nothing known (any decoder, also a deep one)
+        return None, None
     (dec,) = linear_layers(model.decoder)
     scale = model.q_scale.double().numpy()[:, None]
     J0 = scale * dec.weight.detach().double().numpy()
