@@ -185,15 +185,24 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
         raise ValueError(f"damping must be 'constant' or 'quadratic', got {damping!r}")
     monomials = _monomials(m, degree)
     Fm = _symmetric_features(zddot)
-    Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
-    k, kd = Fm.shape[2], Fd.shape[2]
+    if known_damping is not None:
+        Fd = np.zeros((N, m, 0))
+    else:
+        Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
     kd_size = m + m * (m + 1) // 2 if damping == "quadratic" else m  # the damping matrix's size
+    k, kd = Fm.shape[2], kd_size * (kd_size + 1) // 2
     known = np.zeros(N * m)
     if known_mass is not None:
         known += np.einsum("nip,p->ni", Fm, _upper(known_mass, m, "known_mass")).reshape(-1)
         Fm = Fm[:, :, :0]
-    if known_damping is not None:
-        known += np.einsum("nip,p->ni", Fd, _upper(known_damping, kd_size, "known_damping")).reshape(-1)
+    if known_damping is not None:  # its force directly: the (N, m, kd) features of P are large
+        Dk = np.asarray(known_damping, float)
+        _upper(Dk, kd_size, "known_damping")
+        if damping == "quadratic":
+            G = np.concatenate([np.broadcast_to(np.eye(m), (N, m, m)), feature_jacobian_np(z)], axis=1)
+            known += np.einsum("nai,na->ni", G, np.einsum("nai,ni->na", G, zdot) @ Dk).reshape(-1)
+        else:
+            known += (zdot @ Dk).reshape(-1)
         Fd = Fd[:, :, :0]
     A = np.concatenate([Fm, Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
     b = force.reshape(-1)
