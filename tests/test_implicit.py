@@ -226,3 +226,15 @@ def test_failures_are_clear_errors():
         ConstantMassForm.from_system(get_system("five-dof").__class__(
             name="x", m=1, potential=lambda q: q**2, mass=lambda q: 1.0 + 0 * q,
             damping=type("D", (), {})()))
+
+
+def test_batch_tangent_on_threads_equals_each_state_alone():
+    """BatchTangent shares the states among the cores; every row is the one-state tangent, bit for bit."""
+    system = get_system("beam-17")
+    tangent = ConstantMassForm.from_system(system).batch_tangent(5)
+    q = np.random.default_rng(0).normal(scale=1e-3, size=(5, system.n))
+    f, k = tangent(q)
+    for j in range(5):
+        f_j, K_j = system.tangent_function(q[j])
+        np.testing.assert_array_equal(f[j], np.array(f_j).ravel())
+        np.testing.assert_array_equal(k[j], np.array(K_j.nonzeros()))
