@@ -21,14 +21,20 @@ def random_lagrangian(m, rng):
     return [T[0]] + [symmetrize(t) for t in T[1:]], np.eye(m) + 0.1 * np.ones((m, m)), 0.05 * np.eye(m)
 
 
+def exact_samples(tensors, M, D, count: int, rng):
+    """``count`` random states (z, zdot, zddot) and the exact force of the Lagrangian
+    M zddot + D zdot + grad V(z) at each, (count, m) each."""
+    z = ca.SX.sym("z", M.shape[0])
+    grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
+    Z, Zd, Zdd = (rng.normal(size=(count, M.shape[0])) for _ in range(3))
+    return Z, Zd, Zdd, Zdd @ M + Zd @ D + np.array(grad.map(count)(Z.T)).T
+
+
 @pytest.mark.parametrize("balance", [False, True])
 def test_fit_recovers_an_exact_quartic_lagrangian(balance):
     rng = np.random.default_rng(0)
     tensors, M, D = random_lagrangian(3, rng)
-    z = ca.SX.sym("z", 3)
-    grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
-    Z, Zd, Zdd = (rng.normal(size=(300, 3)) for _ in range(3))
-    F = Zdd @ M + Zd @ D + np.array(grad.map(300)(Z.T)).T
+    Z, Zd, Zdd, F = exact_samples(tensors, M, D, 300, rng)
     fit = fit_lagrangian(Z, Zd, Zdd, F, 4, balance=balance)  # exact data: any row weights recover it
     assert fit["residual"] < 1e-12
     np.testing.assert_allclose(fit["M"], M, atol=1e-12)
@@ -216,10 +222,7 @@ def test_a_trimmed_fit_recovers_a_quartic_potential_that_a_few_corrupted_samples
     data off the model's equations) pull the plain fit away; dropping 10 % recovers V exactly."""
     rng = np.random.default_rng(1)
     tensors, M, D = random_lagrangian(2, rng)
-    z = ca.SX.sym("z", 2)
-    grad = ca.Function("g", [z], [ca.gradient(polynomial_expr(tensors, z), z)])
-    Z, Zd, Zdd = (rng.normal(size=(400, 2)) for _ in range(3))
-    F = Zdd @ M + Zd @ D + np.array(grad.map(400)(Z.T)).T
+    Z, Zd, Zdd, F = exact_samples(tensors, M, D, 400, rng)
     F[:20] += 50.0 * rng.normal(size=(20, 2))
     kw = dict(known_mass=M, known_damping=D, balance=True)
     plain = fit_lagrangian(Z, Zd, Zdd, F, 4, **kw)
