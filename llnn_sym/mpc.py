@@ -302,7 +302,7 @@ class MPC:
         self._predict = model if settings.model_sym is None else model.with_sym(settings.model_sym)
         self._own_discrete = discrete is None
         self.substeps = settings.substeps or (self._stable_substeps(target_q, target_qdot, target_u)
-                                              if discrete is None else 1)
+                                              if self._own_discrete else 1)
         self.discrete = discrete if discrete is not None else discretize(
             self._predict, settings.period, settings.scheme, self.substeps)
         s, m, n, nu = settings, model.m, model.n, self.n_u
@@ -325,11 +325,7 @@ class MPC:
         :data:`PREDICTION_GROWTH` over the horizon (:func:`stable_steps`)."""
         if self.settings.scheme not in EXPLICIT_SCHEMES:
             return 1
-        n = self.model.n
-        q = _vector(q, n, "target q")
-        qdot = np.zeros(n) if qdot is None else _vector(qdot, n, "target qdot")
-        u = np.zeros(self.n_u) if u is None else _vector(u, self.n_u, "target u")
-        x = np.array(self.model.lift(q, qdot), float).ravel()
+        _, _, u, x = self._target_state(q, qdot, u)
         A = state_space_matrices(self._predict)(x, self.B @ u, self.B)[0]
         return stable_steps(np.linalg.eigvals(A), self.settings.period, self.settings.scheme,
                             self.settings.horizon, PREDICTION_GROWTH)
@@ -518,13 +514,18 @@ class MPC:
         terminal weight P solves the discrete Riccati equation of the model
         linearized there (``control.dare``).
         """
+        q, qdot, u, x_ref = self._target_state(q, qdot, u)
+        self._target = dict(y_ref=np.r_[q, qdot], x_ref=x_ref, u_ref=u)
+        self.terminal_weight = self._riccati(x_ref, u) if self.settings.terminal == "lqr" else None
+
+    def _target_state(self, q, qdot, u) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The checked target (q (n,), qdot (n,), u (n_u,); qdot and u default to zero) and its
+        model state x = ``model.lift(q, qdot)`` (2m,)."""
         n = self.model.n
         q = _vector(q, n, "target q")
         qdot = np.zeros(n) if qdot is None else _vector(qdot, n, "target qdot")
         u = np.zeros(self.n_u) if u is None else _vector(u, self.n_u, "target u")
-        x_ref = np.array(self.model.lift(q, qdot), float).ravel()
-        self._target = dict(y_ref=np.r_[q, qdot], x_ref=x_ref, u_ref=u)
-        self.terminal_weight = self._riccati(x_ref, u) if self.settings.terminal == "lqr" else None
+        return q, qdot, u, np.array(self.model.lift(q, qdot), float).ravel()
 
     def _riccati(self, x_ref: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
         """P (2m, 2m): the LQR cost-to-go of the discrete model linearized at the target."""
