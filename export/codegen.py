@@ -317,13 +317,13 @@ def compile_flags(default: str = DEFAULT_CFLAGS) -> list[str]:
     default flags are x86-minded; a compiler that rejects them gets a portable -O2)."""
     if "CFLAGS" in os.environ:
         return [os.environ["CFLAGS"]]
-    vector = vector_math_flags(default) if default == DEFAULT_CFLAGS else ""
+    vector = vector_math_flags() if default == DEFAULT_CFLAGS else ""
     return [f"{default} {vector}".strip(), PORTABLE_CFLAGS]
 
 
 @functools.cache
-def vector_math_flags(flags: str = DEFAULT_CFLAGS) -> str:
-    """``-DLLNN_VECTOR_MATH -fno-math-errno`` if the compiler, with ``flags``, compiles, links
+def vector_math_flags() -> str:
+    """``-DLLNN_VECTOR_MATH -fno-math-errno`` if the compiler, with :data:`DEFAULT_CFLAGS`, compiles, links
     (``-lmvec``: glibc >= 2.35 on x86-64) and runs a loop of the declared functions, else ''.
     Probed once per process."""
     compiler = find_compiler()
@@ -336,7 +336,7 @@ def vector_math_flags(flags: str = DEFAULT_CFLAGS) -> str:
     wanted = f"-D{VECTOR_MATH_MACRO} -fno-math-errno"
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "probe.c").write_text(probe)
-        cmd = [compiler, *shlex.split(flags), *shlex.split(wanted), "probe.c", "-o", "probe", "-lmvec", "-lm"]
+        cmd = [compiler, *shlex.split(DEFAULT_CFLAGS), *shlex.split(wanted), "probe.c", "-o", "probe", "-lmvec", "-lm"]
         built = subprocess.run(cmd, cwd=tmp, capture_output=True).returncode == 0
         ran = built and subprocess.run(["./probe"], cwd=tmp, capture_output=True).returncode == 0
     return wanted if ran else ""

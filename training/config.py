@@ -175,7 +175,7 @@ class TrainConfig:
         the largest misfit and fit again (:func:`llnn_sym.polynomial.fit_lagrangian`, ``trim``).
         On the beam at n = 1002, m = 8 the misfit is heavy-tailed (5 % of the samples hold 69 %
         of the squared residual) and which 5000-sample subset the fit sees moved modal-decay
-        from 4 % to 13 %; all samples with ``fit_trim = 0.1``: 1.2 % (benchmarks/RESULTS.md,
+        from 4 % to 13 %; all samples with ``fit_trim = 0.1``: 2.5 % (benchmarks/RESULTS.md,
         "The beam at m = 8: trajectory fits and a trimmed fit").
     selection : {"active", "global"}
         The rollout score (``rollout_seconds`` > 0): ``active``, the mean of the
