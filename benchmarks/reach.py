@@ -26,7 +26,7 @@ integrator; POD-Galerkin CVODES (BDF, rtol 1e-8, atol 1e-10); OpInf its own ``pr
 (scipy solve_ivp, DOP853, or BDF on the stiff beams). Errors (llnn_sym.metrics):
 ``global_e_q`` = ||Q - Q_hat||_F / ||Q||_F over all DOFs and samples, ``worst_active_e_q`` =
 the largest per-DOF relative error over the active DOFs (rms >= 1 % of the largest); the
-same for qdot in the JSON. ``train_s`` is the fit time (L-LNN: metrics.json
+same for qdot in the JSON, and per-DOF ``e_q`` on systems of <= 10 DOFs. ``train_s`` is the fit time (L-LNN: metrics.json
 ``train_seconds``; POD-Galerkin: POD and building the ROM; OpInf: POD, regression and the
 validation-based selection). ``peak_rss_mb``: the L-LNN child's ru_maxrss; every baseline
 is fitted and simulated in a forked child process, whose ru_maxrss includes the memory it
@@ -257,9 +257,16 @@ def _check_data(where: str, cfg, spec: SystemSpec):
 
 
 # --------------------------------------------------------------------------- models
+#: systems up to this size also report per-DOF errors (``e_q``, the validate.py metric)
+PER_DOF_UP_TO = 10
+
+
 def _errors(q_true, v_true, q, v) -> dict:
-    return dict(global_e_q=global_error(q_true, q), worst_active_e_q=_worst(q_true, q),
-                global_e_qdot=global_error(v_true, v), worst_active_e_qdot=_worst(v_true, v))
+    out = dict(global_e_q=global_error(q_true, q), worst_active_e_q=_worst(q_true, q),
+               global_e_qdot=global_error(v_true, v), worst_active_e_qdot=_worst(v_true, v))
+    if q_true.shape[1] <= PER_DOF_UP_TO:
+        out["e_q"] = relative_errors(q_true, q).tolist()
+    return out
 
 
 def _worst(true, pred) -> float:

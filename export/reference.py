@@ -52,7 +52,9 @@ class TorchReference:
         if self.model.cfg.damping != "hessian":  # frozen at z0 = encode(0), zdot = 0
             z_law, zd_law = self.model.encode(torch.zeros(self.model.cfg.n, dtype=z.dtype)), torch.zeros_like(zd)
         C = self.model.alpha * self._mass(z_law, zd_law) + self.model.beta * self._stiffness(z_law)
-        if self.model.cfg.damping == "quadratic":  # + G^T P G, G = d[z; k(z)]/dz
+        if self.model.cfg.damping == "constant":
+            C = C + self.model.damping_P()
+        elif self.model.cfg.damping == "quadratic":  # + G^T P G, G = d[z; k(z)]/dz
             G = jacfwd(lambda v: torch.cat([v, self.model.features(v)]))(z)
             C = C + G.T @ self.model.damping_P() @ G
         return C

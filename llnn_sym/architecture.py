@@ -11,7 +11,7 @@ from .errors import ConfigError
 
 ACTIVATION_NAMES = ("gelu", "elu", "softplus", "tanh")
 KINETIC_VARIANTS = ("structured", "mlp")
-DAMPING_VARIANTS = ("hessian", "reference", "quadratic")
+DAMPING_VARIANTS = ("hessian", "reference", "constant", "quadratic")
 MANIFOLD_VARIANTS = ("linear", "quadratic")
 #: most weights and biases of one L-LNN (4 bytes each in float32: 400 MB, before the
 #: autograd graphs of its Hessians; the paper's models have 3e4 to 2e5)
@@ -33,6 +33,10 @@ class ModelConfig:
     features k(z) = [z_i z_j]_{i<=j} and a learned positive semidefinite P: exactly the
     constant damping of a finite-element model seen on a quadratic manifold, which grows with
     the amplitude where stiff DOFs follow soft ones (llnn_sym.manifold).
+    ``constant`` adds a learned constant positive semidefinite P (m, m) instead (G = I): a
+    damping matrix that need not be Rayleigh in the latent coordinates, as a linear structure's
+    C = Phi^T C_fe Phi is not alpha M + beta K of a fitted M and K (five-dof: the fitted start
+    projected on alpha, beta is 2.7 % off on the validation series, with its own D 0.6 %).
 
     ``manifold = "quadratic"`` adds Theta k(z) to the decoder (Theta (n, p), fixed from the
     training data's residual off the POD subspace by ``train.pod``): a quadratic manifold
@@ -124,11 +128,17 @@ class ModelConfig:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    @property
+    def damping_size(self) -> int:
+        """Size of the learned damping matrix P: m + p (``quadratic``, p = m(m+1)/2), m
+        (``constant``), 0 (the Rayleigh laws)."""
+        p = self.m * (self.m + 1) // 2
+        return {"quadratic": self.m + p, "constant": self.m}.get(self.damping, 0)
+
     def parameter_count(self) -> int:
         """Weights and biases of the four networks (plus alpha and beta)."""
-        p = self.m * (self.m + 1) // 2
         total = 2 + sum(self.m**d for d in range(1, self.potential_degree + 1))
-        total += (self.m + p) * (self.m + p + 1) // 2 if self.damping == "quadratic" else 0
+        total += self.damping_size * (self.damping_size + 1) // 2
         for net in ("encoder", "decoder", "potential", "kinetic"):
             sizes = self.layer_sizes(net)
             total += sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))

@@ -15,6 +15,7 @@ physical units:
                   or, with model.damping = "reference", that matrix at z0 = encode(0),
                   a constant                                 (ConstantDamping)
                   or, with "quadratic", that constant + G(z)^T P G(z)  (QuadraticDamping)
+                  or, with "constant", that constant + P     (ConstantDamping)
 
 Every derived quantity (mass, stiffness, forces, ode, lift, output) then comes
 from :class:`MechanicalSystem`. :func:`rom_functions` names them as the exported
@@ -238,10 +239,14 @@ def rom_from_arrays(
         z0 = system.encode_function(ca.DM.zeros(n))
         C0 = np.array(system.damping_function(z0, ca.DM.zeros(m)))
         law, params = ConstantDamping(C0), {**system.params, "damping_matrix": C0}
-        if config.damping == "quadratic":  # + G(z)^T P G(z)
-            L = np.tril(_array(arrays, "damping.factor", (m + p, m + p)))
+        if config.damping_size:
+            s = config.damping_size
+            L = np.tril(_array(arrays, "damping.factor", (s, s)))
             P = _scalar(arrays, "normalization.damping_scale") * (L @ L.T)
-            law, params = QuadraticDamping(C0, P), {**params, "damping_features": P}
+            if config.damping == "constant":  # + P
+                law, params = ConstantDamping(C0 + P), {**params, "damping_matrix": C0 + P}
+            else:  # + G(z)^T P G(z)
+                law, params = QuadraticDamping(C0, P), {**params, "damping_features": P}
         system = dataclasses.replace(system, damping=law, params=params)
     return system
 

@@ -116,11 +116,11 @@ def test_loss_terms_are_the_normalized_eq_17():
     assert t.total.item() == pytest.approx(recon + 0.3 * force, rel=1e-10)
 
 
-def quadratic(kinetic="structured", activation="gelu", n=4, m=2, seed=0):
-    """A tiny model on a quadratic manifold with quadratic damping, random Theta and P."""
+def quadratic(kinetic="structured", activation="gelu", n=4, m=2, seed=0, damping="quadratic"):
+    """A tiny model on a quadratic manifold with a learned damping P (quadratic or constant), random Theta and P."""
     torch.manual_seed(seed)
     cfg = ModelConfig(n=n, m=m, kinetic=kinetic, activation=activation, encoder_width=8, decoder_depth=0,
-                      potential_depth=2, potential_width=8, kinetic_width=8, damping="quadratic",
+                      potential_depth=2, potential_width=8, kinetic_width=8, damping=damping,
                       manifold="quadratic")
     model = LLNN(cfg).double()
     model.set_normalization(torch.linspace(-0.3, 0.2, n, dtype=F64), torch.linspace(0.7, 2.0, n, dtype=F64), 2.5)
@@ -133,9 +133,9 @@ def quadratic(kinetic="structured", activation="gelu", n=4, m=2, seed=0):
     return model
 
 
-@pytest.mark.parametrize("kinetic", ["structured", "mlp"])
-def test_quadratic_manifold_and_damping_fast_path_equals_literal(kinetic):
-    model = quadratic(kinetic)
+@pytest.mark.parametrize("kinetic, damping", [("structured", "quadratic"), ("mlp", "quadratic"), ("structured", "constant")])
+def test_quadratic_manifold_and_learned_damping_fast_path_equals_literal(kinetic, damping):
+    model = quadratic(kinetic, damping=damping)
     q, qd, qdd, f = batch(4)
     qh_fast, f_fast = physical_force(model, q, qd, qdd)
     qh_lit, f_lit = physical_force_literal(model, q, qd, qdd)
@@ -170,6 +170,6 @@ def test_quadratic_damping_is_the_feature_form_and_dissipates():
     z, zd = torch.randn(6, 3, generator=g, dtype=F64), torch.randn(6, 3, generator=g, dtype=F64)
     G = torch.func.vmap(torch.func.jacfwd(lambda v: torch.cat([v, model.features(v)])))(z)
     C = G.transpose(1, 2) @ model.damping_P() @ G
-    force = model.quadratic_damping_force(z, zd)
+    force = model.learned_damping_force(z, zd)
     torch.testing.assert_close(force, torch.einsum("bij,bj->bi", C, zd), rtol=1e-12, atol=1e-12)
     assert (torch.einsum("bi,bi->b", zd, force) >= 0).all()

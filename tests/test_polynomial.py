@@ -1,5 +1,7 @@
 """The polynomial part of the potential (model.potential_degree) and the least-squares Lagrangian
 that train.init = "fit" starts from: exact recovery, torch = literal = CasADi, a fitted start."""
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -179,6 +181,11 @@ def test_known_latent_matrices_are_the_fe_matrices_seen_through_the_manifold():
     J0 = np.stack([(decode(h) - decode(-h)) / 2e-6 for h in 1e-6 * np.eye(2)], axis=1)
     np.testing.assert_allclose(M_lat, J0.T @ Mq @ J0, rtol=1e-7)
     assert known_latent_matrices(model, Mq)[1] is None
+    constant = LLNN(dataclasses.replace(cfg, damping="constant", manifold="linear")).double()
+    with torch.no_grad():
+        constant.decoder[0].weight.copy_(model.decoder[0].weight)
+        constant.q_scale.copy_(model.q_scale)
+    np.testing.assert_allclose(known_latent_matrices(constant, Mq, Cq)[1], J0.T @ Cq @ J0, rtol=1e-7)
 
 
 def test_fit_known_needs_a_fitted_pod_start_and_quadratic_damping():
@@ -188,8 +195,10 @@ def test_fit_known_needs_a_fitted_pod_start_and_quadratic_damping():
     data = DataConfig(system="beam-2")
     with pytest.raises(ConfigError, match="needs train.init = 'fit' and train.pod = true"):
         RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass", pod=True))
-    with pytest.raises(ConfigError, match="needs model.damping = 'quadratic'"):
+    with pytest.raises(ConfigError, match="needs model.damping = 'constant' or 'quadratic'"):
         RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass-damping", pod=True, init="fit"))
+    RunConfig(model=dataclasses.replace(model, damping="constant"), data=data,
+              train=TrainConfig(fit_known="mass-damping", pod=True, init="fit"))
     with pytest.raises(ConfigError, match="train.fit_known = 'all'"):
         TrainConfig(fit_known="all")
     RunConfig(model=model, data=data, train=TrainConfig(fit_known="mass", pod=True, init="fit"))
@@ -262,3 +271,27 @@ def test_the_trainer_hands_fit_samples_and_fit_trim_to_the_fit(tmp_path, monkeyp
     cfg = RunConfig(model, train=TrainConfig(epochs=1, init="fit", fit_samples=0, fit_trim=0.1, dtype="float64"))
     train(cfg, tmp_path, data, progress=False)
     assert seen == dict(samples=3 * 101, trim=0.1, rows=3 * 101)  # 3 training series, all samples
+
+
+def test_a_constant_latent_damping_keeps_the_fitted_damping_that_rayleigh_loses(tmp_path):
+    """model.damping = "constant" starts at the fit's own damping matrix D. On five-dof at m = 4
+    the fitted D is not alpha M + beta K of the fitted M and K (the truncated fifth mode's share),
+    so the "reference" start, D projected on alpha and beta, simulates the paper case worse."""
+    from training.config import DataConfig
+    from training.validate import paper_case, validate
+
+    data = generate("five-dof", series=16, seed=0, progress=False)
+    errors = {}
+    for damping in ("constant", "reference"):
+        model = ModelConfig(n=5, m=4, damping=damping, potential_degree=4, encoder_depth=0, decoder_depth=0,
+                            potential_depth=0, kinetic_depth=0)
+        cfg = RunConfig(model, data=DataConfig(system="five-dof"),
+                        train=TrainConfig(epochs=1, lr=1e-12, damping_lr=1e-12, min_lr=0.0, pod=True, scale="global",
+                                          projection="consistent", init="fit", fit_samples=0, dtype="float64"))
+        fitted = train(cfg, tmp_path / damping, data, progress=False).model
+        errors[damping] = validate(fitted, "five-dof", paper_case("five-dof")).e_q.max()
+        if damping == "constant":
+            assert fitted.alpha.item() < 1e-5 and fitted.beta.item() < 1e-5  # all of it in P
+            P = fitted.damping_P().detach().numpy()
+            assert np.linalg.eigvalsh(P).min() >= 0 and np.abs(P - np.diag(np.diag(P))).max() > 1e-3
+    assert errors["constant"] < 0.02 and errors["reference"] > 2 * errors["constant"], errors

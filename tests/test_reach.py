@@ -13,7 +13,7 @@ from llnn_sym.systems import chain_matrix, get_system
 import baselines  # noqa: E402 -- benchmarks/ is on the path (tests/conftest.py)
 import held_out  # noqa: E402
 import reach  # noqa: E402
-CASE_KEYS = {"global_e_q", "worst_active_e_q", "global_e_qdot", "worst_active_e_qdot", "simulate_s"}
+CASE_KEYS = {"global_e_q", "worst_active_e_q", "global_e_qdot", "worst_active_e_qdot", "simulate_s", "e_q"}  # e_q: n <= 10
 
 
 def run_json(capsys, *argv) -> dict:
@@ -32,6 +32,7 @@ def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
         assert {"n", "m", "train_s", "peak_rss_mb"} <= set(entry)
         assert set(entry["cases"]) == set(system["cases"])
         assert all(set(c) == CASE_KEYS for c in entry["cases"].values())
+        assert all(len(c["e_q"]) == 5 and max(c["e_q"]) >= c["worst_active_e_q"] for c in entry["cases"].values())
     assert models["llnn"]["peak_rss_mb"] > 50 and models["llnn"]["train_s"] > 0
     galerkin = models["pod-galerkin"]["cases"].values()
     assert max(c["global_e_q"] for c in galerkin) < 1e-5  # r = n: the truth in rotated coordinates

@@ -218,15 +218,18 @@ def test_run_folder_round_trip(tmp_path):
         load_rom(tmp_path)
 
 
-def test_quadratic_manifold_and_damping_match_torch():
-    """model.manifold = model.damping = "quadratic": every contract function to 1e-11 of torch."""
+@pytest.mark.parametrize("damping, manifold", [("quadratic", "quadratic"), ("constant", "linear")])
+def test_learned_damping_and_manifold_match_torch(damping, manifold):
+    """model.damping = "quadratic" or "constant" (a learned P), model.manifold: every contract
+    function to 1e-11 of torch."""
     torch.manual_seed(2)
-    cfg = ModelConfig(n=4, m=2, damping="quadratic", manifold="quadratic", decoder_depth=0, **TINY)
+    cfg = ModelConfig(n=4, m=2, damping=damping, manifold=manifold, decoder_depth=0, **TINY)
     model = LLNN(cfg).double()
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.3 * torch.randn_like(p))
-        model.manifold.copy_(0.5 * torch.randn_like(model.manifold))
+        if manifold == "quadratic":
+            model.manifold.copy_(0.5 * torch.randn_like(model.manifold))
         model.damping_scale.fill_(0.8)
     model.set_normalization(np.linspace(-0.2, 0.3, 4), np.linspace(0.5, 2.0, 4), 1.5)
     arrays = weight_arrays(model)
@@ -237,4 +240,11 @@ def test_quadratic_manifold_and_damping_match_torch():
     compare(rom_functions(rom), flat, batch, 1e-11, "test")
     C = np.array(rom.damping_function([0.4, -0.7], [0.0, 0.0]))
     C0 = np.array(rom.damping_function([0.0, 0.0], [0.0, 0.0]))
-    assert np.abs(C - C0).max() > 1e-3 and np.linalg.eigvalsh(C).min() > -1e-12  # grows with z, dissipates
+    rayleigh = np.array(rom_from_arrays(dataclasses.replace(cfg, damping="reference"), arrays)
+                        .damping_function([0.0, 0.0], [0.0, 0.0]))
+    assert np.linalg.eigvalsh(C - rayleigh).min() > -1e-12  # the learned part dissipates
+    assert np.abs(C0 - rayleigh).max() > 1e-3  # and is there
+    if damping == "quadratic":  # grows with z
+        assert np.abs(C - C0).max() > 1e-3
+    else:
+        np.testing.assert_allclose(C, C0, rtol=1e-14, atol=1e-14)

@@ -1,5 +1,7 @@
 """Training at scale: global normalization, the POD autoencoder (one coordinate map), the
 consistent force projection and selection on global errors, on a small Duffing chain."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -124,12 +126,13 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
         system_matrices("no-such-system", 3)
 
 
-@pytest.mark.parametrize("name", ["two_dof", "five_dof", "duffing_50", "beam_17", "beam_17_m8", "beam_335"])
-def test_every_shipped_config_loads_and_builds_its_model(name):
-    from pathlib import Path
+CONFIGS = Path(__file__).parents[1] / "training" / "configs"
 
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in CONFIGS.glob("*.toml")))
+def test_every_shipped_config_loads_and_builds_its_model(name):
     from training.config import load_config
 
-    cfg = load_config(Path(__file__).parents[1] / "training" / "configs" / f"{name}.toml")
+    cfg = load_config(CONFIGS / f"{name}.toml")
     model = LLNN(cfg.model)
     assert model.cfg.n >= model.cfg.m and sum(p.numel() for p in model.parameters()) > 0

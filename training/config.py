@@ -164,7 +164,8 @@ class TrainConfig:
         as an FE code gives them) instead of fitting it: ``mass`` holds the latent mass at
         J0^T M J0 (J0 the POD decoder's Jacobian), ``mass-damping`` also the damping at the
         manifold's exact projection P = B^T C B, B = [J0, Theta] (``model.damping =
-        "quadratic"``: then G^T P G = J^T C J). Only the potential is fitted from the data.
+        "quadratic"``: then G^T P G = J^T C J; ``"constant"``: P = J0^T C J0). Only the
+        potential is fitted from the data.
         Needs ``train.pod``. On beam-17 at m = 8 the start fitted from data alone was 25-105 %
         off on held-out cases, with the FE mass and damping 1.7-5.7 %: the data do not
         determine the damping of the slaved axial motion (benchmarks/RESULTS.md, "Beam-17 at m = 8").
@@ -297,9 +298,10 @@ class RunConfig:
         if self.train.fit_trim and self.train.init != "fit":
             raise ConfigError(f"train.fit_trim = {self.train.fit_trim} trims the least-squares start: it needs "
                               f"train.init = 'fit' (got {self.train.init!r})")
-        if self.train.fit_known == "mass-damping" and self.model.damping != "quadratic":
-            raise ConfigError("train.fit_known = 'mass-damping' projects the FE damping on the manifold's "
-                              f"features: it needs model.damping = 'quadratic' (got {self.model.damping!r})")
+        if self.train.fit_known == "mass-damping" and not self.model.damping_size:
+            raise ConfigError("train.fit_known = 'mass-damping' holds the learned damping matrix at the FE "
+                              "damping's projection: it needs model.damping = 'constant' or 'quadratic' "
+                              f"(got {self.model.damping!r})")
         if self.train.pod_inner != "euclidean" and not self.train.pod:
             raise ConfigError("train.pod_inner weights the POD basis: it needs train.pod = true")
         if self.train.selection != "active" and not self.train.rollout_seconds:

@@ -163,8 +163,8 @@ def latent_force(model: LLNN, z, zdot, zddot):
         damping = model.alpha * HT_zdot + es * model.beta * HV_zdot
     else:
         damping = zdot @ reference_damping(model)
-        if model.cfg.damping == "quadratic":
-            damping = damping + model.quadratic_damping_force(z, zdot)
+        if model.cfg.damping_size:
+            damping = damping + model.learned_damping_force(z, zdot)
     return inertial_mixed - dT_dz + es * dV + damping
 
 
@@ -286,7 +286,9 @@ def physical_force_literal(model: LLNN, q, qdot, qddot):
         dV0 = torch.autograd.grad(model.V(z0).sum(), z0, create_graph=True)[0]
         dT0 = torch.autograd.grad(model.T(z0, zd0).sum(), zd0, create_graph=True)[0]
         C = model.alpha * _rows_jacobian(dT0, zd0) + model.beta * _rows_jacobian(dV0, z0)
-    if model.cfg.damping == "quadratic":  # + G^T P G with G = d[z; k(z)]/dz formed
+    if model.cfg.damping == "constant":
+        C = C + model.damping_P()
+    elif model.cfg.damping == "quadratic":  # + G^T P G with G = d[z; k(z)]/dz formed
         G = _rows_jacobian(torch.cat([z, model.features(z)], dim=-1), z)
         C = C + G.transpose(1, 2) @ model.damping_P() @ G
     f_z = (  # 10

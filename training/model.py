@@ -20,6 +20,7 @@ This module fixes the model's mathematics, which the symbolic rebuild
     damping = "quadratic":   C(z) = C_ref + G(z)^T P G(z), G = d[z; k(z)]/dz,
                    C_ref the "reference" matrix, P = damping_scale * L L^T ((m+p, m+p), L
                    lower triangular)
+    damping = "constant":    C = C_ref + P, P = damping_scale * L L^T (m, m) (G = I)
 
 Every MLP is ``Linear -> act -> ... -> Linear`` (the activation after each hidden
 layer, none after the last). Saved arrays (see :func:`weight_arrays`):
@@ -31,7 +32,8 @@ layer, none after the last). Saved arrays (see :func:`weight_arrays`):
     normalization.kinetic_scale () (optional in saved folders: energy_scale if absent)
     damping.alpha (), damping.beta ()                       effective values
     decoder.manifold (n, p)                                 Theta (manifold = "quadratic")
-    damping.factor (m+p, m+p), normalization.damping_scale ()   L, its scale (damping = "quadratic")
+    damping.factor (s, s), normalization.damping_scale ()   L, its scale (damping = "quadratic": s = m+p;
+                                                            "constant": s = m)
 """
 from __future__ import annotations
 
@@ -101,8 +103,8 @@ class LLNN(nn.Module):
         p = rows.size
         if cfg.manifold == "quadratic":
             self.register_buffer("manifold", torch.zeros(n, p))
-        if cfg.damping == "quadratic":
-            self.damping_factor = nn.Parameter(torch.zeros(m + p, m + p))
+        if cfg.damping_size:
+            self.damping_factor = nn.Parameter(torch.zeros(cfg.damping_size, cfg.damping_size))
             self.register_buffer("damping_scale", torch.tensor(1.0))
 
     # ------------------------------------------------------------------ pieces
@@ -149,12 +151,14 @@ class LLNN(nn.Module):
         return out.index_add(-1, r, g * z[..., c]).index_add(-1, c, g * z[..., r])
 
     def damping_P(self) -> torch.Tensor:
-        """P = damping_scale * L L^T, (m+p, m+p); damping = "quadratic" only."""
+        """P = damping_scale * L L^T, (s, s) (``cfg.damping_size``); "quadratic" and "constant" only."""
         L = torch.tril(self.damping_factor)
         return self.damping_scale * (L @ L.T)
 
-    def quadratic_damping_force(self, z: torch.Tensor, zdot: torch.Tensor) -> torch.Tensor:
-        """G(z)^T P G(z) zdot, G = d[z; k(z)]/dz, (..., m) each -> (..., m)."""
+    def learned_damping_force(self, z: torch.Tensor, zdot: torch.Tensor) -> torch.Tensor:
+        """G(z)^T P G(z) zdot, (..., m) each -> (..., m): G = d[z; k(z)]/dz ("quadratic"), I ("constant")."""
+        if self.cfg.damping == "constant":
+            return zdot @ self.damping_P()
         m = self.cfg.m
         y = torch.cat([zdot, self.features_tangent(z, zdot)], dim=-1) @ self.damping_P()
         return y[..., :m] + self.features_pullback(z, y[..., m:])
@@ -232,7 +236,7 @@ def weight_arrays(model: LLNN) -> dict[str, np.ndarray]:
     out["damping.beta"] = model.beta.detach().double().numpy().copy()
     if model.cfg.manifold == "quadratic":
         out["decoder.manifold"] = model.manifold.double().numpy().copy()
-    if model.cfg.damping == "quadratic":
+    if model.cfg.damping_size:
         out["damping.factor"] = torch.tril(model.damping_factor).detach().double().numpy().copy()
         out["normalization.damping_scale"] = model.damping_scale.double().numpy().copy()
     return out
@@ -283,7 +287,7 @@ def load_weight_arrays(model: LLNN, arrays: dict[str, np.ndarray]) -> LLNN:
         model.beta_raw.fill_(_inv_softplus(float(arrays["damping.beta"])))
         if model.cfg.manifold == "quadratic":
             model.manifold.copy_(torch.as_tensor(arrays["decoder.manifold"]))
-        if model.cfg.damping == "quadratic":
+        if model.cfg.damping_size:
             model.damping_factor.copy_(torch.as_tensor(arrays["damping.factor"]))
             model.damping_scale.fill_(float(arrays["normalization.damping_scale"]))
     return model

@@ -132,10 +132,10 @@ def substeps(model, dt: float, limit: int = 64) -> int:
     with torch.no_grad():  # C = alpha W + beta K at z0 under both damping laws
         W, K = reference_matrices(model)
         C = reference_damping(model)
-        if model.cfg.damping == "quadratic":  # + G^T P G at z0, column by column
+        if model.cfg.damping_size:  # + G^T P G at z0, column by column
             m = model.cfg.m
             z0 = model.encode(model.q_shift.new_zeros(1, model.cfg.n)).expand(m, m)
-            C = C + model.quadratic_damping_force(z0, torch.eye(m, dtype=z0.dtype))
+            C = C + model.learned_damping_force(z0, torch.eye(m, dtype=z0.dtype))
         W, K, C = (x.double().numpy() for x in (W, K, C))
     try:
         stiff = np.linalg.eigvals(np.linalg.solve(W, K))

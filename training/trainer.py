@@ -204,8 +204,9 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
     Cholesky factor is of order one also where the mass is orders of magnitude below the
     force-based energy scale, as for fast structures in SI units), the polynomial part
     of V at the fitted tensors, the potential network P at zero
-    (its last layer zeroed: it learns what the polynomial misses), and alpha, beta at
-    the least-squares fit of D = alpha M + beta H_V(z0). Training then goes on from a
+    (its last layer zeroed: it learns what the polynomial misses), and the damping at the
+    fitted D (``model.damping = "constant"``; P for "quadratic"), or for the Rayleigh laws
+    alpha, beta at the least-squares fit of D = alpha M + beta H_V(z0). Training then goes on from a
     model that already balances the forces; a network started at random must first
     find the latent mass and stiffness, which in resonant data (inertia and stiffness
     forces many times the applied force) it did not within hundreds of epochs.
@@ -263,9 +264,9 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         last.bias.zero_()
         z0 = model.encode(q.new_zeros(1, cfg.n)).double().numpy()[0]
         K0 = polynomial_hessian(fit["tensors"], z0)
-        if cfg.damping == "quadratic":  # all of the damping in P (its PSD part), Rayleigh ~ 0
+        if cfg.damping_size:  # all of the damping in P (its PSD part), Rayleigh ~ 0
             alpha = beta = 1e-6
-            w, v = np.linalg.eigh(fit["P"])
+            w, v = np.linalg.eigh(fit["P"] if cfg.damping == "quadratic" else fit["D"])
             ds = float(np.abs(w).max()) or 1.0
             model.damping_scale.fill_(ds)
             model.damping_factor.copy_(torch.as_tensor(
@@ -295,6 +296,8 @@ def known_latent_matrices(model: LLNN, mass=None, damping=None) -> tuple[np.ndar
     known_mass = None if mass is None else J0.T @ np.asarray(mass) @ J0
     if damping is None:
         return known_mass, None
+    if model.cfg.damping == "constant":
+        return known_mass, J0.T @ np.asarray(damping) @ J0
     theta = (model.manifold.double().numpy() if model.cfg.manifold == "quadratic"
              else np.zeros((J0.shape[0], model.cfg.m * (model.cfg.m + 1) // 2)))
     B = np.hstack([J0, scale * theta])
@@ -407,7 +410,7 @@ def train(
     if initial_weights is not None:
         load_weight_arrays(model, initial_weights)
     ema = _Average(model, tc.ema_decay) if tc.ema_decay else None
-    damping = [model.alpha_raw, model.beta_raw] + ([model.damping_factor] if cfg.model.damping == "quadratic" else [])
+    damping = [model.alpha_raw, model.beta_raw] + ([model.damping_factor] if cfg.model.damping_size else [])
     networks = [p for p in model.parameters() if p.requires_grad and all(p is not d for d in damping)]
     optimizer = torch.optim.Adam([dict(params=networks), dict(params=damping, lr=tc.damping_lr or tc.lr)],
                                  lr=tc.lr, fused=tc.fused_adam or None)
