@@ -22,8 +22,9 @@ out entry by entry, each operation vectorized over the B columns. The columns ar
 :data:`CHUNK` at a time (one chunk function called per chunk), so the (width, chunk)
 intermediates stay in cache.
 
-Supported: the structured kinetic energy, ``hessian`` and ``reference`` damping, the
-linear manifold and no polynomial potential (``model.potential_degree = 0``);
+Supported: the structured kinetic energy, ``hessian``, ``reference`` and ``constant`` damping,
+the linear manifold, with or without a polynomial potential (its gradient and Hessian-vector
+product in closed form on all columns, :func:`~llnn_sym.polynomial.polynomial_gradient_and_hvp`);
 :func:`batch_unsupported` names what else a model uses.
 """
 from __future__ import annotations
@@ -53,10 +54,8 @@ def batch_unsupported(config: ModelConfig) -> str | None:
     """Why the batched functions cannot be built for ``config`` (None if they can)."""
     reasons = [text for bad, text in (
         (config.kinetic != "structured", f"model.kinetic = {config.kinetic!r} (only 'structured')"),
-        (config.damping not in ("hessian", "reference"),
-         f"model.damping = {config.damping!r} (only 'hessian' and 'reference')"),
+        (config.damping == "quadratic", f"model.damping = {config.damping!r} (only 'hessian', 'reference' and 'constant')"),
         (config.manifold != "linear", f"model.manifold = {config.manifold!r} (only 'linear')"),
-        (config.potential_degree != 0, f"model.potential_degree = {config.potential_degree} (only 0)"),
     ) if bad]
     return None if not reasons else "batched functions not supported for " + ", ".join(reasons)
 

@@ -60,6 +60,50 @@ def polynomial_expr(tensors: list[np.ndarray], z: Expr) -> Expr:
     return out
 
 
+def polynomial_gradient_and_hvp(tensors: list[np.ndarray], Z: Expr, V: Expr | None = None):
+    """grad V_poly and its Hessian times V, column by column, in closed form.
+
+    For Z, V (m, B) (B states as columns; B = 1 for one state): column j of the gradient is
+    sum_d T_d[z_j, ..., z_j, :] / (d - 1)! and of the product sum_d T_d[z_j, ..., v_j, :] / (d - 2)!,
+    each order one matrix product with the columnwise Khatri-Rao powers of Z.
+
+    Returns
+    -------
+    (G (m, B), H (m, B) or None without V)
+    """
+    m, B = Z.shape
+    grad, hvp, zz = 0, None if V is None else 0, None
+    for d, T in enumerate(tensors, start=1):
+        if d == 1:
+            grad = grad + ca.repmat(ca.DM(T), 1, B)
+            continue
+        rows = ca.DM(T.reshape(m ** (d - 1), m).T)  # (m, m^(d-1)): column i..k, row l = T[i, .., k, l]
+        if d == 2:
+            grad = grad + ca.mtimes(rows, Z)
+            hvp = None if V is None else hvp + ca.mtimes(rows, V)
+        elif d == 3:
+            zz = _columnwise_kron(Z, Z)
+            grad = grad + ca.mtimes(rows, zz) / 2
+            hvp = None if V is None else hvp + ca.mtimes(rows, _columnwise_kron(Z, V))
+        elif d == 4:
+            zz = _columnwise_kron(Z, Z) if zz is None else zz
+            grad = grad + ca.mtimes(rows, _columnwise_kron(zz, Z)) / 6
+            hvp = None if V is None else hvp + ca.mtimes(rows, _columnwise_kron(zz, V)) / 2
+        else:
+            raise ValueError(f"polynomial degree {d} > 4 is not supported")
+    return grad, hvp
+
+
+def _columnwise_kron(A: Expr, B: Expr) -> Expr:
+    """Row i q + j is A_i * B_j, for A (p, n) and B (q, n): the Kronecker product of each column
+    pair, as one elementwise product of A's rows repeated and B's rows tiled (two sparse
+    selection products: a few large operations rather than p small ones)."""
+    p, q = A.shape[0], B.shape[0]
+    repeat = ca.DM(ca.Sparsity.triplet(p * q, p, list(range(p * q)), [i for i in range(p) for _ in range(q)]), 1.0)
+    tile = ca.DM(ca.Sparsity.triplet(p * q, q, list(range(p * q)), [j for _ in range(p) for j in range(q)]), 1.0)
+    return ca.mtimes(repeat, A) * ca.mtimes(tile, B)
+
+
 def polynomial_hessian(tensors: list[np.ndarray], z: np.ndarray) -> np.ndarray:
     """The Hessian of V_poly at z, (m, m): sum_{d>=2} T_d[z, ..., z, :, :] / (d - 2)!."""
     out = np.zeros((z.size, z.size))

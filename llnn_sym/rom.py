@@ -44,7 +44,7 @@ from .errors import ConfigError, ModelFolderError
 from .manifold import QuadraticDamping, feature_count, quadratic_features
 from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays, softplus
-from .polynomial import array_name, polynomial_expr
+from .polynomial import array_name, polynomial_expr, polynomial_gradient_and_hvp, symmetrize
 from .specs import resolve_run_dir
 
 #: name -> (input names, output names) of every function in an exported ROM folder
@@ -178,17 +178,18 @@ def rom_from_arrays(
             out = out + ca.mtimes(ca.DM(theta), quadratic_features(z))
         return ca.DM(shift) + ca.DM(scale) * out
 
-    tensors = [_array(arrays, array_name(d), (m,) * d) for d in range(1, config.potential_degree + 1)]
+    # symmetrized (saved so already), as the closed-form gradient and the fit assume
+    tensors = [symmetrize(_array(arrays, array_name(d), (m,) * d)) for d in range(1, config.potential_degree + 1)]
 
     def potential(z):
         return energy_scale * (pot(z) + polynomial_expr(tensors, z))
 
     def potential_derivatives(z, v=None):  # the network's sweeps fused (nets.MLP.gradient_and_hvp)
-        grad, hvp = pot.gradient_and_hvp(z, v)
+        grad, hvp = pot.gradient_and_hvp(z, v)  # z, v (m, B): column by column
         if tensors:
-            poly = ca.gradient(polynomial_expr(tensors, z), z)
+            poly, poly_hvp = polynomial_gradient_and_hvp(tensors, z, v)
             grad = grad + poly
-            hvp = None if v is None else hvp + ca.jtimes(poly, z, v)
+            hvp = None if v is None else hvp + poly_hvp
         return energy_scale * grad, None if v is None else energy_scale * hvp
 
     kinetic_energy = mass = None
@@ -296,7 +297,9 @@ def write_random_run(
 
     For tests and benchmarks that need a model of a given architecture but not a
     trained one. Weights ~ N(0, 1/fan_in), biases ~ N(0, 0.01); q_shift (n,)
-    defaults to 0, q_scale (n,) to 0.5, energy_scale is 1.
+    defaults to 0, q_scale (n,) to 0.5, energy_scale is 1; the polynomial tensors T_d
+    (symmetric), a learned damping's factor L and a quadratic manifold's Theta
+    ~ N(0, 0.01 .. 0.09) where the architecture has them.
     """
     from safetensors.numpy import save_file
 
@@ -313,6 +316,14 @@ def write_random_run(
         "normalization.energy_scale": np.array(1.0),
         "damping.alpha": np.array(alpha), "damping.beta": np.array(beta),
     })
+    m, p = config.m, feature_count(config.m)
+    for d in range(1, config.potential_degree + 1):
+        arrays[array_name(d)] = symmetrize(0.1 * rng.normal(size=(m,) * d))
+    if config.damping_size:
+        arrays["damping.factor"] = np.tril(0.3 * rng.normal(size=(config.damping_size,) * 2))
+        arrays["normalization.damping_scale"] = np.array(1.0)
+    if config.manifold == "quadratic":
+        arrays["decoder.manifold"] = 0.1 * rng.normal(size=(n, p))
     path.mkdir(parents=True)
     save_file(arrays, str(path / WEIGHTS_FILE))
     lines = [f'{k} = "{v}"' if isinstance(v, str) else f"{k} = {v!r}"

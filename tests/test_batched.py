@@ -28,10 +28,11 @@ def _states(seed=0):
     return 0.6 * rng.normal(size=(4, B)), rng.normal(size=(3, B))
 
 
-@pytest.mark.parametrize("damping, chunk", [("hessian", B), ("reference", B), ("hessian", 3)])
-def test_batched_functions_match_the_one_state_ones(tmp_path, damping, chunk):
-    """chunk 3: columns 0-2, 3-5 and 6 through two chunk functions."""
-    _, config, arrays = _model(tmp_path, damping)
+@pytest.mark.parametrize("damping, chunk, degree", [("hessian", B, 0), ("reference", B, 0), ("hessian", 3, 0),
+                                                    ("constant", B, 4), ("hessian", 3, 3)])
+def test_batched_functions_match_the_one_state_ones(tmp_path, damping, chunk, degree):
+    """chunk 3: columns 0-2, 3-5 and 6 through two chunk functions; degree: a polynomial part of V."""
+    _, config, arrays = _model(tmp_path, damping, potential_degree=degree)
     batched, one = batched_functions(config, arrays, B, chunk), rom_functions(rom_from_arrays(config, arrays))
     ode = one["ode"]
     X, U = _states()
@@ -81,8 +82,7 @@ def test_cholesky_solve_against_numpy():
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("variant", [dict(kinetic="mlp"), dict(damping="quadratic"), dict(manifold="quadratic", decoder_depth=0),
-                                     dict(potential_degree=2)])
+@pytest.mark.parametrize("variant", [dict(kinetic="mlp"), dict(damping="quadratic"), dict(manifold="quadratic", decoder_depth=0)])
 def test_unsupported_variants_are_named(variant):
     config = ModelConfig(n=3, m=2, **{**TINY, **variant})
     reason = batch_unsupported(config)

@@ -295,3 +295,24 @@ def test_a_constant_latent_damping_keeps_the_fitted_damping_that_rayleigh_loses(
             P = fitted.damping_P().detach().numpy()
             assert np.linalg.eigvalsh(P).min() >= 0 and np.abs(P - np.diag(np.diag(P))).max() > 1e-3
     assert errors["constant"] < 0.02 and errors["reference"] > 2 * errors["constant"], errors
+
+
+@pytest.mark.parametrize("sym", [ca.SX, ca.MX])
+def test_closed_form_gradient_and_hvp_equal_ad_on_every_column(sym):
+    """polynomial_gradient_and_hvp on B states as columns = CasADi's AD of V_poly state by state."""
+    from llnn_sym.polynomial import polynomial_gradient_and_hvp
+
+    rng = np.random.default_rng(5)
+    m, B = 3, 4
+    tensors = [symmetrize(rng.normal(size=(m,) * d)) for d in range(1, 5)]
+    Z, V = sym.sym("Z", m, B), sym.sym("V", m, B)
+    columns = ca.Function("c", [Z, V], list(polynomial_gradient_and_hvp(tensors, Z, V)))
+    z, v = sym.sym("z", m), sym.sym("v", m)
+    g = ca.gradient(polynomial_expr(tensors, z), z)
+    one = ca.Function("one", [z, v], [g, ca.jtimes(g, z, v)])
+    Zv, Vv = 2.0 * rng.normal(size=(m, B)), rng.normal(size=(m, B))
+    got = [np.array(o) for o in columns(Zv, Vv)]
+    for j in range(B):
+        for a, b in zip(got, one(Zv[:, j], Vv[:, j])):
+            np.testing.assert_allclose(a[:, j], np.array(b).ravel(), rtol=1e-12, atol=1e-12)
+    assert polynomial_gradient_and_hvp(tensors[:2], Z)[1] is None
