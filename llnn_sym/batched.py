@@ -64,17 +64,17 @@ def batch_unsupported(config: ModelConfig) -> str | None:
 class _Columns:
     """The part of the :class:`MechanicalSystem` interface that ``_bias_expr``,
     ``_generalized_input`` and the damping laws use, for B states as the columns of
-    Z (m, B); ``mass`` is M(Z) as m x m entries, each (1, B)."""
+    Z (m, B); ``mass`` is M(Z) as m x m entries, each (1, B), ``potential_derivatives``
+    ``(Z, V=None) -> (dV/dZ, (d2V/dZ2) V or None)`` column by column."""
 
     _bias_expr = MechanicalSystem._bias_expr
     _generalized_input = MechanicalSystem._generalized_input
     _potential_gradient = MechanicalSystem._potential_gradient
     _stiffness_times = MechanicalSystem._stiffness_times
 
-    def __init__(self, system: MechanicalSystem, mass: list[list]):
-        self.system, self.mass = system, mass
+    def __init__(self, system: MechanicalSystem, mass: list[list], potential_derivatives):
+        self.system, self.mass, self.potential_derivatives = system, mass, potential_derivatives
         self.decoder, self.damping = system.decoder, system.damping
-        self.potential_derivatives = system.potential_derivatives  # column by column
     def potential(self, Z):
         """Sum over the columns of V (1, B)."""
         return ca.sum2(self.system.potential(Z))
@@ -89,11 +89,12 @@ class _Columns:
         return 0.5 * ca.sum2(ca.sum1(Zdot * self._mass_times(Z, Zdot, Zdot)))
 
 
-def structured_mass_entries(kinetic_net, m: int, kinetic_scale: float, epsilon: float):
-    """``Z -> M(Z)`` as m x m entries (1, B): kinetic_scale (L L^T + epsilon I), L from the network."""
+def structured_mass_entries(kinetic_net, m: int, kinetic_scale: float, epsilon: float, rows: bool = False):
+    """``Z -> M(Z)`` as m x m entries (1, B): kinetic_scale (L L^T + epsilon I), L from the network
+    (its layers in the ``rows`` layout or not: :meth:`llnn_sym.nets.MLP.__call__`)."""
 
     def entries(Z):
-        L = cholesky_entries(kinetic_net(Z), m)
+        L = cholesky_entries(kinetic_net(Z, rows), m)
         return [[kinetic_scale * (sum(L[i, k] * L[j, k] for k in range(min(i, j) + 1))
                                   + (epsilon if i == j else 0)) for j in range(m)] for i in range(m)]
 
@@ -118,34 +119,58 @@ def cholesky_solve(M: list[list], b):
     return ca.vertcat(*a)
 
 
-def batched_ode(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> ca.Function:
+class _BatchedModel:
+    """The pieces of a batched ode for ``config`` and ``arrays`` (see :func:`batched_ode`):
+    the system, M(Z) as entries and V's fused sweeps, the networks' layers in the ``rows``
+    or columns layout (:func:`llnn_sym.nets._layer`)."""
+
+    def __init__(self, config: ModelConfig, arrays, rows: bool):
+        reason = batch_unsupported(config)
+        if reason is not None:
+            raise ValueError(reason)
+        self.system = system = rom_from_arrays(config, arrays, "MX")
+        assert isinstance(system.damping, (ConstantDamping, RayleighDamping))
+        p, self.rows = system.params, rows
+        kinetic = mlp_from_arrays(arrays, "kinetic", config.layer_sizes("kinetic"), config.activation)
+        self.kinetic_mass = structured_mass_entries(kinetic, system.m, p["kinetic_scale"], p["mass_epsilon"], rows)
+        self.potential = mlp_from_arrays(arrays, "potential", config.layer_sizes("potential"), config.activation)
+        self.energy_scale = p["energy_scale"]  # V = energy_scale * network (potential_degree = 0)
+
+    def potential_derivatives(self, Z, V=None):
+        """(dV/dZ, (d2V/dZ2) V or None), (m, B) each, by the fused sweeps."""
+        grad, hvp = self.potential.gradient_and_hvp(Z, V, self.rows)
+        return self.energy_scale * grad, None if hvp is None else self.energy_scale * hvp
+
+    def ode(self, Z, Zd, U, potential_derivatives=None):
+        """xdot (2m, B) at the columns of Z, Zd (m, B) and U (n, B); V's derivatives by
+        ``potential_derivatives`` (same signature as the method) if given."""
+        columns = _Columns(self.system, self.kinetic_mass(Z), potential_derivatives or self.potential_derivatives)
+        rhs = columns._generalized_input(Z, U) - columns._bias_expr(Z, Zd)
+        return ca.vertcat(Zd, cholesky_solve(columns.mass, rhs))
+
+
+def batched_ode(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK, rows: bool = False) -> ca.Function:
     """``ode_batch(x (2m, batch), u (n, batch)) -> xdot (2m, batch)`` as an MX function.
 
     The states are evaluated ``chunk`` columns at a time (one function called per chunk), so
     the intermediate (width, chunk) matrices stay in cache; ``chunk >= batch``: one flat graph.
+    ``rows``: the networks' layers act on the states as rows (faster in CasADi's virtual
+    machine, slower compiled: :func:`llnn_sym.nets._layer`).
 
     Raises
     ------
     ValueError
         If ``batch`` < 1 or :func:`batch_unsupported` names a reason.
     """
-    reason = batch_unsupported(config)
-    if reason is not None:
-        raise ValueError(reason)
     if batch < 1:
         raise ValueError(f"batch size {batch}: expected >= 1")
-    system = rom_from_arrays(config, arrays, "MX")
-    assert isinstance(system.damping, (ConstantDamping, RayleighDamping))
-    m, n, p = system.m, system.n, system.params
-    kinetic = mlp_from_arrays(arrays, "kinetic", config.layer_sizes("kinetic"), config.activation)
-    mass = structured_mass_entries(kinetic, m, p["kinetic_scale"], p["mass_epsilon"])
+    model = _BatchedModel(config, arrays, rows)
+    m, n = config.m, config.n
 
     def chunk_ode(size: int) -> ca.Function:
         """ode on ``size`` columns, one flat graph (constant transposes folded)."""
         Z, Zd, U = ca.MX.sym("z", m, size), ca.MX.sym("zdot", m, size), ca.MX.sym("u", n, size)
-        columns = _Columns(system, mass(Z))
-        rhs = columns._generalized_input(Z, U) - columns._bias_expr(Z, Zd)
-        inner = ca.Function("ode_qv", [Z, Zd, U], [ca.vertcat(Zd, cholesky_solve(columns.mass, rhs))], _INNER)
+        inner = ca.Function("ode_qv", [Z, Zd, U], [model.ode(Z, Zd, U)], _INNER)
         X, U = ca.MX.sym("x", 2 * m, size), ca.MX.sym("u", n, size)
         name = "ode_batch" if size == batch else f"ode_chunk{size}"
         return renamed(ca.Function(name, [X, U], [inner(X[:m, :], X[m:, :], U)]), name, BATCH_CONTRACT["ode_batch"])
@@ -160,14 +185,66 @@ def batched_ode(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK) -> 
     return ca.Function("ode_batch", [X, U], [ca.horzcat(*parts)], *map(list, BATCH_CONTRACT["ode_batch"]))
 
 
-def column_jacobians(Y: ca.MX, X: ca.MX, U: ca.MX) -> tuple[ca.MX, ca.MX]:
+def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix, rows: bool = False) -> ca.Function:
+    """``lin(x (2m, batch), v (n_v, batch)) -> (xdot (2m, batch), dxdot_dx (2m, 2m batch),
+    dxdot_dv (2m, n_v batch))``: the ode at the forces u = input_matrix v (n, n_v) and its
+    Jacobians per state (columns as in :func:`column_jacobians`), one flat MX graph.
+
+    The ode takes V's gradient G and Hessian-vector product K zdot as placeholders, which the
+    chain rule fills: their tangents along z_k are the forward tangents of the fused sweeps
+    (K e_k and the third derivative of V along zdot and e_k), along zdot_k the same K e_k
+    reused. The networks' 128 x 128 products are so differentiated in m directions, not
+    2m + n_v (24 products a state for m = 2 instead of 32 by :func:`column_jacobians` of
+    :func:`batched_ode`). ``rows``: as in :func:`batched_ode`.
+
+    Raises
+    ------
+    ValueError
+        As :func:`batched_ode`.
+    """
+    if batch < 1:
+        raise ValueError(f"batch size {batch}: expected >= 1")
+    model, m = _BatchedModel(config, arrays, rows), config.m
+    B = ca.sparsify(ca.DM(input_matrix))
+    Z, Zd, V = ca.MX.sym("z", m, batch), ca.MX.sym("zdot", m, batch), ca.MX.sym("v", B.size2(), batch)
+    G, KV = ca.MX.sym("grad", m, batch), ca.MX.sym("hvp", m, batch)
+    along = []  # the v V's Hessian is applied to: zdot, or nothing
+
+    def placeholders(Zq, Vq=None):
+        if Zq is not Z or (Vq is not None and Vq is not Zd):
+            raise AssertionError("the ode asked V's derivatives at other states than its own")
+        along.append(Vq)
+        return G, None if Vq is None else KV
+
+    ode = ca.Function("ode_of_derivatives", [Z, Zd, V, G, KV], [model.ode(Z, Zd, ca.mtimes(B, V), placeholders)])
+    hvp = any(a is not None for a in along)
+    X = ca.MX.sym("x", 2 * m, batch)
+    f = ode.call([X[:m, :], X[m:, :], V, G, KV], True, False)[0]
+    sweep = model.potential_derivatives(X[:m, :], X[m:, :] if hvp else None)
+    zk = [ca.repmat(ca.DM.eye(2 * m)[:, k], 1, batch) for k in range(m)]
+    dsweep = ca.forward([s for s in sweep if s is not None], [X], [[seed] for seed in zk])
+    dG, dKV = [d[0] for d in dsweep], [d[1] if hvp else None for d in dsweep]
+    # the placeholders' tangents along z_1..z_m, zdot_1..zdot_m, v_1..v_nv
+    chained = [(G, dG + [None] * (m + B.size2()))]
+    if hvp:
+        chained.append((KV, dKV + dG + [None] * B.size2()))
+    jacobians = column_jacobians(f, X, V, chained)
+    values = [sweep[0]] + ([sweep[1]] if hvp else [])
+    outputs = ca.substitute([f, *jacobians], [G, KV][:len(values)], values)
+    return ca.Function("ode_linearization_batch", [X, V], outputs, ["x", "v"], ["xdot", "dxdot_dx", "dxdot_dv"],
+                       {"cse": True})
+
+
+def column_jacobians(Y: ca.MX, X: ca.MX, U: ca.MX, chained=()) -> tuple[ca.MX, ca.MX]:
     """The Jacobians of an expression acting on each column on its own, all columns at once.
 
     Y (c, B) is an expression of the symbols X (a, B) and U (b, B), its column j a function of
     column j of X and U alone. It is differentiated forward in the same graph (the tangents
     reuse its intermediate values) in a + b directions, direction k seeding row k of every
     column (structurally sparse seeds: a tangent that cannot depend on a direction is not
-    computed).
+    computed). ``chained``: pairs (S, dS) of a symbol S (s, B) that Y uses in place of an
+    expression of X and U (substituted later) and that expression's tangents, a list of a + b
+    (s, B) expressions or None (zero), one per direction: the chain rule through S.
 
     Returns
     -------
@@ -177,9 +254,11 @@ def column_jacobians(Y: ca.MX, X: ca.MX, U: ca.MX) -> tuple[ca.MX, ca.MX]:
     """
     a, b, batch = X.size1(), U.size1(), X.size2()
     eye = ca.DM.eye(a + b)
-    seeds = [[ca.vertcat(ca.vec(eye[:a, [k] * batch]), ca.vec(eye[a:, [k] * batch]))] for k in range(a + b)]
-    tangents = [ca.reshape(t[0], Y.size1(), batch)
-                for t in ca.forward([ca.vec(Y)], [ca.vertcat(ca.vec(X), ca.vec(U))], seeds)]
+    tangent = lambda S, dS: ca.vec(ca.DM(*S.shape) if dS is None else dS)  # noqa: E731
+    seeds = [[ca.vertcat(ca.vec(eye[:a, [k] * batch]), ca.vec(eye[a:, [k] * batch]),
+                         *[tangent(S, dS[k]) for S, dS in chained])] for k in range(a + b)]
+    inputs = ca.vertcat(ca.vec(X), ca.vec(U), *[ca.vec(S) for S, _ in chained])
+    tangents = [ca.reshape(t[0], Y.size1(), batch) for t in ca.forward([ca.vec(Y)], [inputs], seeds)]
     by_state = lambda ds: ca.reshape(ca.vertcat(*ds), Y.size1(), len(ds) * batch)  # noqa: E731
     return by_state(tangents[:a]), by_state(tangents[a:])
 

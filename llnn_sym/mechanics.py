@@ -109,10 +109,14 @@ class MechanicalSystem:
     coordinate_names, physical_names : tuple of str, optional
     params : dict
         Physical parameters, for metadata only.
-    ode_batch : callable ``B -> casadi.Function``, optional
+    ode_batch : callable ``(B, rows=False) -> casadi.Function``, optional
         For a model that has one (a network ROM, :func:`llnn_sym.batched.batched_ode`): the
         ``ode`` of B states at once, ``(x (2m, B), u (n, B)) -> xdot (2m, B)``, as matrix-matrix
-        products (the MPC's shooting nodes use it).
+        products (the MPC's shooting nodes use it); ``rows``: the layout of the products.
+    ode_linearization_batch : callable ``(B, input_matrix, rows=False) -> casadi.Function``, optional
+        With ``ode_batch``: the ode at u = input_matrix v and its Jacobians per state,
+        ``(x (2m, B), v (n_v, B)) -> (xdot, dxdot_dx (2m, 2m B), dxdot_dv (2m, n_v B))``
+        (:func:`llnn_sym.batched.batched_linearization`; the MPC's real-time iteration).
     """
 
     name: str
@@ -129,7 +133,8 @@ class MechanicalSystem:
     coordinate_names: tuple[str, ...] | None = None
     physical_names: tuple[str, ...] | None = None
     params: dict = dataclasses.field(default_factory=dict)
-    ode_batch: Callable[[int], Any] | None = None
+    ode_batch: Callable[..., Any] | None = None
+    ode_linearization_batch: Callable[..., Any] | None = None
 
     def __post_init__(self):
         if (self.kinetic is None) == (self.mass is None):

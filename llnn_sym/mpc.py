@@ -415,6 +415,12 @@ class MPC:
         return (self._own_discrete and self.settings.scheme in EXPLICIT_SCHEMES
                 and self._predict.ode_batch is not None and not self._library_model)
 
+    @property
+    def _rows(self) -> bool:
+        """The batched networks' layout (``llnn_sym.nets._layer``): states as rows in CasADi's
+        virtual machine (twice its column rate), as columns for compiled C."""
+        return self.settings.codegen != "c"
+
     def _shooting(self) -> ca.Function:
         """``shoot(X (2m, N), V (n_u, N)) -> X_next (2m, N)``: the period map F(x, B v) on the N nodes.
 
@@ -427,7 +433,8 @@ class MPC:
         X, V = ca.MX.sym("X", 2 * self.model.m, N), ca.MX.sym("V", self.n_u, N)
         B = ca.sparsify(ca.DM(self.B))
         if self._batched:
-            x_next = explicit_steps(self._predict.ode_batch(N), X, ca.mtimes(B, V), s.period, s.scheme, self.substeps)
+            ode = self._predict.ode_batch(N, self._rows)
+            x_next = explicit_steps(ode, X, ca.mtimes(B, V), s.period, s.scheme, self.substeps)
         else:
             x1, v1 = ca.MX.sym("x", X.size1()), ca.MX.sym("v", V.size1())
             x_next = ca.Function("step", [x1, v1], [self.discrete(x1, ca.mtimes(B, v1))]).map(N)(X, V)
@@ -439,14 +446,14 @@ class MPC:
 
         :attr:`_batched`: by the chain rule through the scheme's stages, each stage ONE call
         on all nodes that returns the ode and its Jacobians in the coordinate directions
-        (:func:`_stage_jacobians`; a direction that does not reach the networks, such as the
-        input's, costs nothing there); otherwise the one-period map's Jacobian, mapped.
+        (the model's ``ode_linearization_batch``; a direction that does not reach the networks,
+        such as the input's, costs nothing there); otherwise the one-period map's Jacobian, mapped.
         """
         s, N, nx, nu = self.settings, self.settings.horizon, 2 * self.model.m, self.n_u
         X, V = ca.MX.sym("X", nx, N), ca.MX.sym("V", nu, N)
         B = ca.sparsify(ca.DM(self.B))
         if self._batched:
-            stage = _stage_jacobians(self._predict.ode_batch(N), B)
+            stage = self._predict.ode_linearization_batch(N, B, self._rows)
             start = _Sensitive(X, ca.repmat(ca.DM.eye(nx + nu)[:nx, :], 1, N), stage)
             end = explicit_steps(_Sensitive.rate, start, V, s.period, s.scheme, self.substeps)
             x_next, J = end.value, end.sensitivity
@@ -674,21 +681,12 @@ class MPC:
         return guess
 
 
-def _stage_jacobians(ode_batch: ca.Function, B: ca.DM) -> ca.Function:
-    """``stage(X (2m, N), V (n_u, N)) -> (f, f_x (2m, 2m N), f_v (2m, n_u N))``: the batched ode
-    at the forces B v and its Jacobians per column, in one flat graph (the ode inlined, its
-    forward derivative sharing its values: :func:`llnn_sym.batched.column_jacobians`)."""
-    X, V = ca.MX.sym("X", ode_batch.size1_in(0), ode_batch.size2_in(0)), ca.MX.sym("V", B.size2(), ode_batch.size2_in(0))
-    f = ode_batch.call([X, ca.mtimes(B, V)], True, False)[0]
-    return ca.Function("stage_jacobians", [X, V], [f, *column_jacobians(f, X, V)], {"cse": True})
-
-
 class _Sensitive:
     """States of the N nodes with their sensitivities to each node's own (x, v), under the
     arithmetic :func:`llnn_sym.integrate.explicit_steps` does (sums, products with numbers).
 
     ``value`` (2m, N); ``sensitivity`` (2m, d N), d = 2m + n_u, node k's d(state)/d(x_k, v_k)
-    in columns d k ..; ``stage`` the :func:`_stage_jacobians` of the model.
+    in columns d k ..; ``stage`` the model's ``ode_linearization_batch``.
     """
 
     def __init__(self, value: ca.MX, sensitivity: ca.MX, stage: ca.Function):

@@ -115,17 +115,18 @@ class MLP:
         """
         return [(ca.MX(ca.DM(w)).T, ca.MX(ca.DM(b)).T) for w, b in zip(self.weights, self.biases)]
 
-    def __call__(self, x: Expr) -> Expr:
+    def __call__(self, x: Expr, rows: bool = False) -> Expr:
         """The outputs (out, B) of the inputs x (in, B): one state (B = 1) as row vectors times
-        W^T, several as W times the (in, B) matrix (each layer one matrix-matrix product)."""
+        W^T, several as W times the (in, B) matrix (each layer one matrix-matrix product), or
+        with ``rows`` as the (B, in) matrix of states times W^T (:func:`_layer`)."""
         act = ACTIVATIONS[self.activation]
         if x.shape[1] > 1:
-            h = x
+            h = x.T if rows else x
             for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-                h = ca.mtimes(type(x)(ca.DM(w)), h) + type(x)(ca.DM(b))  # b broadcast over the columns
+                h = _layer(w, h, rows) + _broadcast(b, h, rows)
                 if i < len(self.weights) - 1:
                     h = act(h)
-            return h
+            return h.T if rows else h
         if isinstance(x, ca.MX):
             layers = self._mx_layers
         else:
@@ -138,10 +139,10 @@ class MLP:
                 h = act(h)
         return h.T
 
-    def gradient_and_hvp(self, x: Expr, v: Expr | None = None) -> tuple[Expr, Expr | None]:
+    def gradient_and_hvp(self, x: Expr, v: Expr | None = None, rows: bool = False) -> tuple[Expr, Expr | None]:
         """Gradient of a scalar network at the columns of x (in, B) and its Hessian times the
         columns of v (in, B): (in, B) each, column j for state j; without v the gradient alone
-        (and None).
+        (and None). ``rows``: for B > 1, the sweeps act on the states as rows (:func:`_layer`).
 
         Forward over reverse written out, value and tangent through the same product per
         layer, W [x, v], and the gradient and its tangent through one product with W^T on
@@ -150,31 +151,51 @@ class MLP:
         gradient, and the tangents of both).
         """
         act, slopes, count = ACTIVATIONS[self.activation], SLOPES[self.activation], x.shape[1]
+        rows = rows and count > 1
+        if rows:
+            x, v = x.T, None if v is None else v.T
         const, tape = type(x), []
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
-            h, h_dot = _pair(const(ca.DM(w)), x, v)
-            h = h + ca.repmat(ca.DM(b), 1, count)
+            h, h_dot = _pair(w, x, v, rows)
+            h = h + _broadcast(b, h, rows)
             s1, s2 = slopes(h)
             tape.append((s1, None if v is None else s2 * h_dot))
             x, v = act(h), None if v is None else s1 * h_dot
-        g = ca.repmat(const(ca.DM(self.weights[-1].T)), 1, count)  # d output / d last activation
+        last = self.weights[-1] if rows else self.weights[-1].T  # d output / d last activation
+        g = ca.repmat(const(ca.DM(last)), *((count, 1) if rows else (1, count)))
         g_dot = None  # its tangent, zero
         for w, (s1, s2_dh) in zip(reversed(self.weights[:-1]), reversed(tape)):
             tangent = None if s2_dh is None else g * s2_dh if g_dot is None else g_dot * s1 + g * s2_dh
-            g, g_dot = _pair(const(ca.DM(w.T)), g * s1, tangent)
+            g, g_dot = _pair(w.T, g * s1, tangent, rows)
+        if rows:
+            return g.T, None if g_dot is None else g_dot.T
         return g, g_dot
 
 
-def _pair(w: Expr, a: Expr, b: Expr | None) -> tuple[Expr, Expr | None]:
-    """(w a, w b), or (w a, None) without b. One product with [a, b] for single columns, so
-    that w is read once for both; two products for batches, where each weight is read once
-    per batch anyway and joining the (width, B) blocks would cost copies."""
+def _layer(w: np.ndarray, a: Expr, rows: bool) -> Expr:
+    """The product of the weights w (out, in) with a batch a: w a for a (in, B) (columns), a w^T
+    for a (B, in) (``rows``, states as rows). CasADi's virtual machine multiplies the second
+    form about twice as fast (measured 4.1 against 2.0 GFLOP/s at 128 x 128, B = 10: its
+    sparse kernel's innermost loop then runs over a contiguous column of a); compiled C
+    (``export.codegen``'s dense kernel) prefers columns."""
+    return ca.mtimes(a, type(a)(ca.DM(w.T))) if rows else ca.mtimes(type(a)(ca.DM(w)), a)
+
+
+def _broadcast(b: np.ndarray, like: Expr, rows: bool) -> Expr:
+    """The bias b (out,) repeated over the states of ``like`` (rows or columns)."""
+    return ca.repmat(ca.DM(b).T, like.shape[0], 1) if rows else ca.repmat(ca.DM(b), 1, like.shape[1])
+
+
+def _pair(w: np.ndarray, a: Expr, b: Expr | None, rows: bool = False) -> tuple[Expr, Expr | None]:
+    """The layer w (:func:`_layer`) on a and on b, or (w a, None) without b. One product with
+    [a, b] for single columns, so that w is read once for both; two products for batches,
+    where each weight is read once per batch anyway and joining the blocks would cost copies."""
     if b is None:
-        return ca.mtimes(w, a), None
-    if a.shape[1] == 1:
-        both = ca.mtimes(w, ca.horzcat(a, b))
+        return _layer(w, a, rows), None
+    if a.shape[1] == 1 and not rows:
+        both = _layer(w, ca.horzcat(a, b), rows)
         return both[:, 0], both[:, 1]
-    return ca.mtimes(w, a), ca.mtimes(w, b)
+    return _layer(w, a, rows), _layer(w, b, rows)
 
 
 def mlp_from_arrays(

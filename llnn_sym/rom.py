@@ -230,10 +230,13 @@ def rom_from_arrays(
             kinetic_scale=kinetic_scale,
         ),
     )
-    from .batched import batch_unsupported, batched_ode  # built on this module
+    from .batched import batch_unsupported, batched_linearization, batched_ode  # built on this module
 
     if batch_unsupported(config) is None:
-        system = dataclasses.replace(system, ode_batch=lambda batch: batched_ode(config, arrays, batch))
+        system = dataclasses.replace(
+            system, ode_batch=lambda batch, rows=False: batched_ode(config, arrays, batch, rows=rows),
+            ode_linearization_batch=lambda batch, input_matrix, rows=False: batched_linearization(
+                config, arrays, batch, input_matrix, rows))
     if config.damping != "hessian":  # the Rayleigh matrix frozen at z0 = encode(0)
         z0 = system.encode_function(ca.DM.zeros(n))
         C0 = np.array(system.damping_function(z0, ca.DM.zeros(m)))
