@@ -8,7 +8,7 @@ import pytest
 
 from export.codegen import compile_library, find_compiler
 from llnn_sym.architecture import ModelConfig
-from llnn_sym.batched import batch_unsupported, batched_functions, cholesky_solve
+from llnn_sym.batched import batch_unsupported, batched_functions, batched_linearization, batched_ode, cholesky_solve
 from llnn_sym.errors import UserError
 from llnn_sym.rom import read_weights, rom_from_arrays, rom_functions, write_random_run
 from llnn_sym.rom_folder import load_compiled
@@ -26,6 +26,30 @@ def _model(tmp_path, damping="hessian", **extra):
 def _states(seed=0):
     rng = np.random.default_rng(seed)
     return 0.6 * rng.normal(size=(4, B)), rng.normal(size=(3, B))
+
+
+@pytest.mark.parametrize("damping", ["hessian", "reference"])
+@pytest.mark.parametrize("rows", [False, True])
+def test_batched_linearization_equals_the_one_state_jacobians(tmp_path, damping, rows):
+    """batched_linearization (V's derivatives chained by hand, the networks in either layout):
+    per state the one-state ode at u = A v and its Jacobians (``ode.jacobian()``, dxdot/du A),
+    and the same ode as batched_ode in the other layout."""
+    _, config, arrays = _model(tmp_path, damping)
+    A = np.array([[1.0, 0.0], [0.5, -1.0], [0.0, 2.0]])  # u = A v, n_v = 2
+    X, U = _states(1)
+    V = U[:2]
+    f, dx, dv = (np.array(a) for a in batched_linearization(config, arrays, B, A, rows)(X, V))
+    assert f.shape == (4, B) and dx.shape == (4, 4 * B) and dv.shape == (4, 2 * B)
+    other = np.array(batched_ode(config, arrays, B, rows=not rows)(X, A @ V))
+    np.testing.assert_allclose(f, other, rtol=0, atol=1e-12 * np.abs(other).max())
+    ode = rom_functions(rom_from_arrays(config, arrays))["ode"]
+    for j in range(B):
+        u = A @ V[:, j]
+        want = np.array(ode(X[:, j], u)).ravel()
+        jx, ju = (np.array(a) for a in ode.jacobian()(X[:, j], u, 0))
+        np.testing.assert_allclose(f[:, j], want, rtol=0, atol=1e-12 * np.abs(want).max())
+        np.testing.assert_allclose(dx[:, 4 * j:4 * j + 4], jx, rtol=0, atol=1e-12 * np.abs(jx).max())
+        np.testing.assert_allclose(dv[:, 2 * j:2 * j + 2], ju @ A, rtol=0, atol=1e-12 * np.abs(ju @ A).max())
 
 
 @pytest.mark.parametrize("damping, chunk", [("hessian", B), ("reference", B), ("hessian", 3)])

@@ -69,10 +69,16 @@ def test_fused_gradient_and_hvp_equal_casadi_ad(activation, sym):
         np.testing.assert_allclose(got_g, want_g, rtol=1e-12, atol=1e-13 * np.abs(want_g).max())
         np.testing.assert_allclose(got_h, want_h, rtol=1e-12, atol=1e-13 * np.abs(want_h).max())
     X, V = sym.sym("X", 3, 4), sym.sym("V", 3, 4)  # four states as columns, the batched form
-    columns = ca.Function("c", [X, V], list(net.gradient_and_hvp(X, V)))
     Xv, Vv = rng.normal(size=(3, 4)), rng.normal(size=(3, 4))
     per_state = np.hstack([np.vstack([np.array(o) for o in f(Xv[:, j], Vv[:, j])[:2]]) for j in range(4)])
-    np.testing.assert_allclose(np.vstack([np.array(o) for o in columns(Xv, Vv)]), per_state, rtol=1e-13, atol=1e-14)
+    values = np.hstack([np.array(ca.Function("v", [x], [net(x)])(Xv[:, j])) for j in range(4)])
+    for rows in (False, True):  # the products W (width, B) or (B, width) W^T
+        batch = ca.Function("c", [X, V], [*net.gradient_and_hvp(X, V, rows), net.gradient_and_hvp(X, rows=rows)[0],
+                                          net(X, rows)])
+        grad, hvp, alone, value = (np.array(o) for o in batch(Xv, Vv))
+        np.testing.assert_allclose(np.vstack([grad, hvp]), per_state, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(alone, grad, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(value, values, rtol=1e-13, atol=1e-14)
 
 
 @pytest.mark.parametrize("potential_degree,damping", [(0, "hessian"), (4, "hessian"), (4, "reference")])
