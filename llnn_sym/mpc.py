@@ -410,10 +410,12 @@ class MPC:
 
     @property
     def _batched(self) -> bool:
-        """Whether the N nodes go through the model's batched ode (``model.ode_batch``, a network
-        ROM's, not a compiled library's) in ``discretize``'s explicit scheme (no ``discrete`` given)."""
-        return (self._own_discrete and self.settings.scheme in EXPLICIT_SCHEMES
-                and self._predict.ode_batch is not None and not self._library_model)
+        """Whether the N nodes go through the model's batched ode and its linearization
+        (``model.ode_batch``, ``model.ode_linearization_batch``: a network ROM's, not a compiled
+        library's) in ``discretize``'s explicit scheme (no ``discrete`` given)."""
+        batched = self._predict.ode_batch is not None and self._predict.ode_linearization_batch is not None
+        return (self._own_discrete and self.settings.scheme in EXPLICIT_SCHEMES and batched
+                and not self._library_model)
 
     @property
     def _rows(self) -> bool:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from export.codegen import find_compiler
 from llnn_sym import ConstantDamping, MechanicalSystem, UserError, five_dof, two_dof
 from llnn_sym.adapters import acados_model_expressions, to_do_mpc_model
 from llnn_sym.closed_loop import MultiSine, run_closed_loop, run_scenario
@@ -350,7 +351,10 @@ def test_rti_batched_shooting_nodes_give_the_one_state_qp_and_step(tmp_path, dam
     F = discretize(rom, period, "rk4", substeps)
     fast = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B)
     mapped = MPC(rom, settings, [0.1, 0.0, -0.1], input_matrix=B, discrete=F)
-    assert fast._batched and not mapped._batched
+    assert fast._batched and not mapped._batched and fast._rows
+    # compiled C: the networks' products as columns (the virtual machine's are rows)
+    compiled = [MPC(rom, dataclasses.replace(settings, codegen="c"), [0.1, 0.0, -0.1], input_matrix=B)
+                ] if damping == "hessian" and find_compiler() else []
     x0 = np.array(rom.lift([0.2, -0.1, 0.1], [0.0, 0.3, -0.2]), float).ravel()
     p = fast._parameters(x0)
     w = np.r_[0.1 * RNG.normal(size=fast._sizes["nx"]) + np.tile(x0, N + 1), 0.5 * RNG.normal(size=N)]
@@ -360,7 +364,7 @@ def test_rti_batched_shooting_nodes_give_the_one_state_qp_and_step(tmp_path, dam
     g = ca.vertcat(X[:, 0] - x0, ca.vec(F.map(N)(X[:, :-1], ca.mtimes(ca.DM(B), U)) - X[:, 1:]),
                    ca.vec(rom.output.map(N)(X[:, 1:])))
     g_ref, A_ref = (np.array(v, float) for v in ca.Function("ref", [wv], [g, ca.jacobian(g, wv)])(w))
-    for mpc in (fast, mapped):
+    for mpc in (fast, mapped, *compiled):
         H, grad, g_got, A = (np.array(ca.DM(v), float) for v in mpc._solver[0](w, p))
         np.testing.assert_allclose(g_got, g_ref, rtol=0, atol=1e-12 * np.abs(g_ref).max())
         np.testing.assert_allclose(A, A_ref, rtol=0, atol=1e-12 * np.abs(A_ref).max())
