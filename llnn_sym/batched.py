@@ -141,6 +141,14 @@ class _BatchedModel:
         grad, hvp = self.potential.gradient_and_hvp(Z, V, self.rows)
         return self.energy_scale * grad, None if hvp is None else self.energy_scale * hvp
 
+    def potential_tangents(self, Z, V=None):
+        """dV/dZ, K V and their tangents along each z_k, K = d2V/dZ2:
+        ``(G, KV, [K e_k], [(dK/dz_k) V])`` (m, B) each, the second and last None without V
+        (:meth:`llnn_sym.nets.MLP.hessian_tangents`)."""
+        scaled = lambda e: None if e is None else [self.energy_scale * t for t in e] if isinstance(e, list) \
+            else self.energy_scale * e  # noqa: E731
+        return tuple(scaled(e) for e in self.potential.hessian_tangents(Z, V, self.rows))
+
     def ode(self, Z, Zd, U, potential_derivatives=None):
         """xdot (2m, B) at the columns of Z, Zd (m, B) and U (n, B); V's derivatives by
         ``potential_derivatives`` (same signature as the method) if given."""
@@ -191,11 +199,12 @@ def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix,
     Jacobians per state (columns as in :func:`column_jacobians`), one flat MX graph.
 
     The ode takes V's gradient G and Hessian-vector product K zdot as placeholders, which the
-    chain rule fills: their tangents along z_k are the forward tangents of the fused sweeps
-    (K e_k and the third derivative of V along zdot and e_k), along zdot_k the same K e_k
-    reused. The networks' 128 x 128 products are so differentiated in m directions, not
-    2m + n_v (24 products a state for m = 2 instead of 32 by :func:`column_jacobians` of
-    :func:`batched_ode`). ``rows``: as in :func:`batched_ode`.
+    chain rule fills: their tangents along z_k are K e_k and the third derivative of V along
+    zdot and e_k, along zdot_k the same K e_k, all from one Taylor-mode sweep
+    (:meth:`llnn_sym.nets.MLP.hessian_tangents`). V's 128 x 128 layers so cost 1 + 2m
+    products each way and state (20 for m = 2, against 32 by :func:`column_jacobians` of
+    :func:`batched_ode`, whose forward derivative re-derives K e_k along zdot).
+    ``rows``: as in :func:`batched_ode`.
 
     Raises
     ------
@@ -220,16 +229,13 @@ def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix,
     hvp = any(a is not None for a in along)
     X = ca.MX.sym("x", 2 * m, batch)
     f = ode.call([X[:m, :], X[m:, :], V, G, KV], True, False)[0]
-    sweep = model.potential_derivatives(X[:m, :], X[m:, :] if hvp else None)
-    zk = [ca.repmat(ca.DM.eye(2 * m)[:, k], 1, batch) for k in range(m)]
-    dsweep = ca.forward([s for s in sweep if s is not None], [X], [[seed] for seed in zk])
-    dG, dKV = [d[0] for d in dsweep], [d[1] if hvp else None for d in dsweep]
+    grad, hvp_value, dG, dKV = model.potential_tangents(X[:m, :], X[m:, :] if hvp else None)
     # the placeholders' tangents along z_1..z_m, zdot_1..zdot_m, v_1..v_nv
     chained = [(G, dG + [None] * (m + B.size2()))]
     if hvp:
         chained.append((KV, dKV + dG + [None] * B.size2()))
     jacobians = column_jacobians(f, X, V, chained)
-    values = [sweep[0]] + ([sweep[1]] if hvp else [])
+    values = [grad] + ([hvp_value] if hvp else [])
     outputs = ca.substitute([f, *jacobians], [G, KV][:len(values)], values)
     return ca.Function("ode_linearization_batch", [X, V], outputs, ["x", "v"], ["xdot", "dxdot_dx", "dxdot_dv"],
                        {"cse": True})

@@ -56,31 +56,34 @@ ACTIVATIONS: dict[str, Callable[[Expr], Expr]] = {
 }
 
 
-def _gelu_slopes(x: Expr) -> tuple[Expr, Expr]:
+def _gelu_slopes(x: Expr) -> tuple[Expr, Expr, Expr]:
     phi = ca.exp(-0.5 * x * x) * (1 / math.sqrt(2 * math.pi))
     Phi = 0.5 * (1 + ca.erf(x * (1 / math.sqrt(2))))
-    return Phi + x * phi, phi * (2 - x * x)
+    return Phi + x * phi, phi * (2 - x * x), x * phi * (x * x - 4)
 
 
-def _elu_slopes(x: Expr) -> tuple[Expr, Expr]:
+def _elu_slopes(x: Expr) -> tuple[Expr, Expr, Expr]:
     e = ca.exp(ca.fmin(x, 0))
-    return ca.if_else(x > 0, 1, e, False), ca.if_else(x > 0, 0, e, False)
+    second = ca.if_else(x > 0, 0, e, False)
+    return ca.if_else(x > 0, 1, e, False), second, second
 
 
-def _softplus_slopes(x: Expr) -> tuple[Expr, Expr]:
+def _softplus_slopes(x: Expr) -> tuple[Expr, Expr, Expr]:
     capped = ca.fmin(x, _SOFTPLUS_THRESHOLD)
     s, rest = 1 / (1 + ca.exp(-capped)), 1 / (1 + ca.exp(capped))  # sigmoid(x), 1 - sigmoid(x)
     linear = x > _SOFTPLUS_THRESHOLD
-    return ca.if_else(linear, 1, s, False), ca.if_else(linear, 0, s * rest, False)
+    return (ca.if_else(linear, 1, s, False), ca.if_else(linear, 0, s * rest, False),
+            ca.if_else(linear, 0, s * rest * (rest - s), False))
 
 
-def _tanh_slopes(x: Expr) -> tuple[Expr, Expr]:
+def _tanh_slopes(x: Expr) -> tuple[Expr, Expr, Expr]:
     t = ca.tanh(x)
-    return 1 - t * t, -2 * t * (1 - t * t)
+    return 1 - t * t, -2 * t * (1 - t * t), (6 * t * t - 2) * (1 - t * t)
 
 
-#: name -> x -> (sigma'(x), sigma''(x)), elementwise, in closed form (torch's derivatives)
-SLOPES: dict[str, Callable[[Expr], tuple[Expr, Expr]]] = {
+#: name -> x -> (first, second, third derivative of the activation at x), elementwise, in
+#: closed form (torch's derivatives)
+SLOPES: dict[str, Callable[[Expr], tuple[Expr, Expr, Expr]]] = {
     "gelu": _gelu_slopes,
     "elu": _elu_slopes,
     "softplus": _softplus_slopes,
@@ -158,7 +161,7 @@ class MLP:
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h, h_dot = _pair(w, x, v, rows)
             h = h + _broadcast(b, h, rows)
-            s1, s2 = slopes(h)
+            s1, s2, _ = slopes(h)
             tape.append((s1, None if v is None else s2 * h_dot))
             x, v = act(h), None if v is None else s1 * h_dot
         last = self.weights[-1] if rows else self.weights[-1].T  # d output / d last activation
@@ -170,6 +173,62 @@ class MLP:
         if rows:
             return g.T, None if g_dot is None else g_dot.T
         return g, g_dot
+
+
+    def hessian_tangents(self, x: Expr, v: Expr | None = None, rows: bool = False) -> tuple:
+        """The gradient, Hessian-vector product and their tangents along each input coordinate,
+        for a scalar network at the columns of x, v (in, B) (``rows``: :func:`_layer`):
+        ``(g, K v, [K e_k], [(dK/dx_k) v])`` with K the Hessian, k = 0 .. in - 1, each (in, B);
+        without v: ``(g, None, [K e_k], None)``.
+
+        Taylor mode written out: the value, its tangents along e_k and their tangents along v
+        forward, the gradient and the same tangents back. What is linear in v comes from the
+        e_k tangents without a product (a tangent along v is sum_j v_j times the one along
+        e_j), so a layer costs 1 + 2 in products each way (1 + in without v), where CasADi's
+        forward derivative of :meth:`gradient_and_hvp` along the e_k costs 2 + 2 in.
+        """
+        slopes, count, dim = SLOPES[self.activation], x.shape[1], x.shape[0]
+        rows = rows and count > 1
+        if rows:
+            x, v = x.T, None if v is None else v.T
+        along = lambda terms: sum(_coordinate(v, j, t, rows) * t for j, t in enumerate(terms))  # noqa: E731
+        act, tape = ACTIVATIONS[self.activation], []
+        dx = dx_v = None  # the layer input's tangents along e_k, and theirs along v (zero at the input)
+        for i, (w, b) in enumerate(zip(self.weights[:-1], self.biases[:-1])):
+            a = _layer(w, x, rows) + _broadcast(b, x, rows)
+            # first layer: the tangent along e_k is column k of w, for every state
+            da = [_broadcast(w[:, k], x, rows) for k in range(dim)] if i == 0 else [_layer(w, d, rows) for d in dx]
+            a_v = None if v is None else along(da)
+            da_v = None if v is None or i == 0 else [_layer(w, d, rows) for d in dx_v]
+            s1, s2, s3 = slopes(a)
+            tape.append((s1, s2, s3, da, a_v, da_v))
+            x, dx = act(a), [s1 * d for d in da]
+            if v is not None:
+                dx_v = [s2 * d * a_v + (0 if da_v is None else s1 * e) for d, e in zip(da, da_v or da)]
+        last = self.weights[-1] if rows else self.weights[-1].T
+        g = ca.repmat(type(x)(ca.DM(last)), *((count, 1) if rows else (1, count)))
+        dg = dg_v = g_v = None  # zero at the output
+        for w, (s1, s2, s3, da, a_v, da_v) in zip(reversed(self.weights[:-1]), reversed(tape)):
+            dga = [g * s2 * d if dg is None else e * s1 + g * s2 * d for d, e in zip(da, dg or da)]
+            dga_v = None
+            if v is not None:
+                dga_v = []
+                for k, d in enumerate(da):
+                    term = g * s3 * d * a_v + (0 if da_v is None else g * s2 * da_v[k])
+                    if dg is not None:
+                        term = term + dg_v[k] * s1 + g_v * s2 * d + dg[k] * s2 * a_v
+                    dga_v.append(term)
+            g, dg = _layer(w.T, g * s1, rows), [_layer(w.T, d, rows) for d in dga]
+            if v is not None:
+                dg_v, g_v = [_layer(w.T, d, rows) for d in dga_v], along(dg)
+        if not rows:
+            return g, g_v, dg, dg_v
+        return g.T, None if g_v is None else g_v.T, [d.T for d in dg], None if dg_v is None else [d.T for d in dg_v]
+
+
+def _coordinate(v: Expr, j: int, like: Expr, rows: bool) -> Expr:
+    """Coordinate j of each state of v (rows: (B, in), else (in, B)) repeated over the width of ``like``."""
+    return ca.repmat(v[:, j], 1, like.shape[1]) if rows else ca.repmat(v[j, :], like.shape[0], 1)
 
 
 def _layer(w: np.ndarray, a: Expr, rows: bool) -> Expr:

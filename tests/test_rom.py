@@ -81,6 +81,36 @@ def test_fused_gradient_and_hvp_equal_casadi_ad(activation, sym):
         np.testing.assert_allclose(value, values, rtol=1e-13, atol=1e-14)
 
 
+@pytest.mark.parametrize("rows", [False, True])
+@pytest.mark.parametrize("activation", ACTIVATION_NAMES)
+def test_hessian_tangents_equal_casadi_ad(activation, rows):
+    """MLP.hessian_tangents (Taylor mode by hand, third derivatives of the activation) against
+    CasADi's AD of the network: gradient, K v, the Hessian's columns and d(K v)/dx, with and
+    without v, on states across the activations' branches."""
+    rng = np.random.default_rng(5)
+    sizes = [3, 9, 9, 1]
+    net = MLP(tuple(rng.normal(size=(b, a)) for a, b in zip(sizes[:-1], sizes[1:])),
+              tuple(rng.normal(size=b) for b in sizes[1:]), activation)
+    x, v = ca.MX.sym("x", 3), ca.MX.sym("v", 3)
+    grad = ca.gradient(net(x), x)
+    hvp = ca.mtimes(ca.jacobian(grad, x), v)
+    ad = ca.Function("ad", [x, v], [grad, hvp, ca.jacobian(grad, x), ca.jacobian(hvp, x)])
+    X, V = ca.MX.sym("X", 3, 4), ca.MX.sym("V", 3, 4)
+    g, kv, ke, tv = net.hessian_tangents(X, V, rows)
+    g_alone, none, ke_alone, none_too = net.hessian_tangents(X, rows=rows)
+    assert none is None and none_too is None
+    f = ca.Function("f", [X, V], [g, kv, ca.horzcat(*ke), ca.horzcat(*tv), g_alone, ca.horzcat(*ke_alone)])
+    for scale in (0.3, 3.0, 30.0):
+        Xv, Vv = scale * rng.normal(size=(3, 4)), rng.normal(size=(3, 4))
+        got = [np.array(o) for o in f(Xv, Vv)]
+        for j in range(4):  # state j: column j of the (3, 4) outputs, columns j, j + 4, j + 8 of the tangents
+            want = [np.array(o) for o in ad(Xv[:, j], Vv[:, j])]
+            pairs = [(got[0][:, j], want[0].ravel()), (got[1][:, j], want[1].ravel()), (got[2][:, j::4], want[2]),
+                     (got[3][:, j::4], want[3]), (got[4][:, j], want[0].ravel()), (got[5][:, j::4], want[2])]
+            for have, ref in pairs:
+                np.testing.assert_allclose(have, ref, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(ref).max()))
+
+
 @pytest.mark.parametrize("potential_degree,damping", [(0, "hessian"), (4, "hessian"), (4, "reference")])
 def test_rom_ode_with_fused_potential_sweeps_equals_ad(potential_degree, damping):
     """The rebuilt ROM uses the fused sweeps; without them (CasADi's AD) the ode is the same."""
