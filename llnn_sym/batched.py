@@ -229,7 +229,14 @@ def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix,
     hvp = any(a is not None for a in along)
     X = ca.MX.sym("x", 2 * m, batch)
     f = ode.call([X[:m, :], X[m:, :], V, G, KV], True, False)[0]
-    grad, hvp_value, dG, dKV = model.potential_tangents(X[:m, :], X[m:, :] if hvp else None)
+    Zs, Vs = ca.MX.sym("z", m, batch), ca.MX.sym("zdot", m, batch)
+    sweep = model.potential_tangents(Zs, Vs if hvp else None)
+    flat = [sweep[0], *sweep[2]] + ([sweep[1], *sweep[3]] if hvp else [])
+    # rows: its own function, called, as the outer graph's cse would rebuild its products without
+    # their BLAS plugin (llnn_sym.nets.VM_BLAS); columns (compiled): inlined, 15 % faster in C
+    out = ca.Function("potential_tangents", [Zs, Vs], flat).call([X[:m, :], X[m:, :]], not rows, False)
+    grad, dG = out[0], list(out[1:m + 1])
+    hvp_value, dKV = (out[m + 1], list(out[m + 2:])) if hvp else (None, None)
     # the placeholders' tangents along z_1..z_m, zdot_1..zdot_m, v_1..v_nv
     chained = [(G, dG + [None] * (m + B.size2()))]
     if hvp:

@@ -27,6 +27,12 @@ Expr = Any  # casadi.SX or casadi.MX
 _SOFTPLUS_THRESHOLD = 20.0  # torch.nn.Softplus default: linear above beta * x > 20
 
 
+#: CasADi's BLAS plugin for the virtual machine's products (:func:`_layer`): "classic", the
+#: OpenBLAS built into CasADi (>= 3.7; its threads follow OPENBLAS_NUM_THREADS or
+#: OMP_NUM_THREADS), None where the build has none (CasADi's own kernel)
+VM_BLAS = "classic" if getattr(ca, "has_blas", lambda name: False)("classic") else None
+
+
 def gelu(x: Expr) -> Expr:
     """Exact GELU, 0.5 x (1 + erf(x / sqrt 2))."""
     return 0.5 * x * (1 + ca.erf(x * (1 / math.sqrt(2))))
@@ -232,12 +238,16 @@ def _coordinate(v: Expr, j: int, like: Expr, rows: bool) -> Expr:
 
 
 def _layer(w: np.ndarray, a: Expr, rows: bool) -> Expr:
-    """The product of the weights w (out, in) with a batch a: w a for a (in, B) (columns), a w^T
-    for a (B, in) (``rows``, states as rows). CasADi's virtual machine multiplies the second
-    form about twice as fast (measured 4.1 against 2.0 GFLOP/s at 128 x 128, B = 10: its
-    sparse kernel's innermost loop then runs over a contiguous column of a); compiled C
-    (``export.codegen``'s dense kernel) prefers columns."""
-    return ca.mtimes(a, type(a)(ca.DM(w.T))) if rows else ca.mtimes(type(a)(ca.DM(w)), a)
+    """The product of the weights w (out, in) with a batch a: w a for a (in, B) (columns), or
+    the virtual machine's form (``rows``): a w^T for a (B, in), states as rows, evaluated by
+    :data:`VM_BLAS`. CasADi's own kernel multiplies the rows form about twice as fast as
+    columns (4.1 against 2.0 GFLOP/s at 128 x 128, B = 10: its innermost loop then runs over a
+    contiguous column of a), OpenBLAS ~2.5x faster again (9.2 GFLOP/s, including the loop's
+    elementwise scaling). Generated C of a BLAS product calls ``dgemm_``, so the compiled paths
+    use columns (``export.codegen``'s dense kernel, which prefers them)."""
+    if rows:
+        return ca.mtimes(a, type(a)(ca.DM(w.T)), *([VM_BLAS] if isinstance(a, ca.MX) and VM_BLAS else []))
+    return ca.mtimes(type(a)(ca.DM(w)), a)
 
 
 def _broadcast(b: np.ndarray, like: Expr, rows: bool) -> Expr:
