@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -27,9 +28,11 @@ Expr = Any  # casadi.SX or casadi.MX
 _SOFTPLUS_THRESHOLD = 20.0  # torch.nn.Softplus default: linear above beta * x > 20
 
 
+# One thread for CasADi's OpenBLAS unless the environment says otherwise (read when the plugin
+# loads, below): its threads on products this small cost 2.4x the CPU time of one (five-dof RTI)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 #: CasADi's BLAS plugin for the virtual machine's products (:func:`_layer`): "classic", the
-#: OpenBLAS built into CasADi (>= 3.7; its threads follow OPENBLAS_NUM_THREADS or
-#: OMP_NUM_THREADS), None where the build has none (CasADi's own kernel)
+#: OpenBLAS built into CasADi (>= 3.7), None where the build has none (CasADi's own kernel)
 VM_BLAS = "classic" if getattr(ca, "has_blas", lambda name: False)("classic") else None
 
 
