@@ -196,7 +196,7 @@ def batched_ode(config: ModelConfig, arrays, batch: int, chunk: int = CHUNK, row
 def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix, rows: bool = False) -> ca.Function:
     """``lin(x (2m, batch), v (n_v, batch)) -> (xdot (2m, batch), dxdot_dx (2m, 2m batch),
     dxdot_dv (2m, n_v batch))``: the ode at the forces u = input_matrix v (n, n_v) and its
-    Jacobians per state (columns as in :func:`column_jacobians`), one flat MX graph.
+    Jacobians per state (columns as in :func:`column_jacobians`), one MX graph.
 
     The ode takes V's gradient G and Hessian-vector product K zdot as placeholders, which the
     chain rule fills: their tangents along z_k are K e_k and the third derivative of V along
@@ -204,7 +204,9 @@ def batched_linearization(config: ModelConfig, arrays, batch: int, input_matrix,
     (:meth:`llnn_sym.nets.MLP.hessian_tangents`). V's 128 x 128 layers so cost 1 + 2m
     products each way and state (20 for m = 2, against 32 by :func:`column_jacobians` of
     :func:`batched_ode`, whose forward derivative re-derives K e_k along zdot).
-    ``rows``: as in :func:`batched_ode`.
+    ``rows``: the virtual machine's form (:func:`llnn_sym.nets._layer`: states as rows, the
+    products by CasADi's BLAS plugin, the sweep a called function); else columns, all inlined,
+    for code generation.
 
     Raises
     ------

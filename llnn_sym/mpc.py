@@ -419,8 +419,8 @@ class MPC:
 
     @property
     def _rows(self) -> bool:
-        """The batched networks' layout (``llnn_sym.nets._layer``): states as rows in CasADi's
-        virtual machine (twice its column rate), as columns for compiled C."""
+        """The batched networks' form (``llnn_sym.nets._layer``): for CasADi's virtual machine
+        states as rows and the products by its BLAS plugin, for compiled C columns."""
         return self.settings.codegen != "c"
 
     def _shooting(self) -> ca.Function:
