@@ -94,6 +94,32 @@ def polynomial_gradient_and_hvp(tensors: list[np.ndarray], Z: Expr, V: Expr | No
     return grad, hvp
 
 
+def polynomial_tangents(tensors: list[np.ndarray], Z: Expr, V: Expr | None = None):
+    """grad V_poly, K V and their tangents along each z_k (K = Hessian of V_poly), column by
+    column in closed form: ``(G, KV, [K e_k], [(dK/dz_k) V])``, (m, B) each, KV and the last
+    None without V (the form of :meth:`llnn_sym.nets.MLP.hessian_tangents`)."""
+    m, B = Z.shape
+    grad, hvp = polynomial_gradient_and_hvp(tensors, Z, V)
+    K_e, dK_V = [0] * m, [0] * m
+    zz = _columnwise_kron(Z, Z) if len(tensors) >= 4 else None
+    zv = _columnwise_kron(Z, V) if len(tensors) >= 4 and V is not None else None
+    for d, T in enumerate(tensors, start=1):
+        for k in range(m):
+            Tk = np.take(T, k, axis=0) if d >= 2 else None  # T[k, ...]: (m,) * (d - 1), symmetric
+            if d == 2:
+                K_e[k] = K_e[k] + ca.repmat(ca.DM(Tk), 1, B)
+            elif d == 3:  # T[z, e_k, :] and T[e_k, v, :]
+                K_e[k] = K_e[k] + ca.mtimes(ca.DM(Tk), Z)
+                dK_V[k] = None if V is None else dK_V[k] + ca.mtimes(ca.DM(Tk), V)
+            elif d == 4:  # T[z, z, e_k, :] / 2 and T[z, v, e_k, :]
+                rows = ca.DM(Tk.reshape(m * m, m).T)
+                K_e[k] = K_e[k] + ca.mtimes(rows, zz) / 2
+                dK_V[k] = None if V is None else dK_V[k] + ca.mtimes(rows, zv)
+    zero = ca.DM.zeros(m, B)
+    dK_V = None if V is None else [zero if isinstance(t, int) else t for t in dK_V]
+    return grad, hvp, [zero if isinstance(t, int) else t for t in K_e], dK_V
+
+
 def _columnwise_kron(A: Expr, B: Expr) -> Expr:
     """Row i q + j is A_i * B_j, for A (p, n) and B (q, n): the Kronecker product of each column
     pair, as one elementwise product of A's rows repeated and B's rows tiled (two sparse

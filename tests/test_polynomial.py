@@ -316,3 +316,25 @@ def test_closed_form_gradient_and_hvp_equal_ad_on_every_column(sym):
         for a, b in zip(got, one(Zv[:, j], Vv[:, j])):
             np.testing.assert_allclose(a[:, j], np.array(b).ravel(), rtol=1e-12, atol=1e-12)
     assert polynomial_gradient_and_hvp(tensors[:2], Z)[1] is None
+
+
+def test_closed_form_tangents_equal_ad():
+    """polynomial_tangents: K e_k = d grad / dz_k and (dK/dz_k) v = d (K v) / dz_k, per column."""
+    from llnn_sym.polynomial import polynomial_tangents
+
+    rng = np.random.default_rng(6)
+    m, B = 3, 2
+    tensors = [symmetrize(rng.normal(size=(m,) * d)) for d in range(1, 5)]
+    Z, V = ca.SX.sym("Z", m, B), ca.SX.sym("V", m, B)
+    G, KV, Ke, dKV = polynomial_tangents(tensors, Z, V)
+    got = ca.Function("t", [Z, V], [G, KV, *Ke, *dKV])
+    z, v = ca.SX.sym("z", m), ca.SX.sym("v", m)
+    g = ca.gradient(polynomial_expr(tensors, z), z)
+    hv = ca.jtimes(g, z, v)
+    want = ca.Function("w", [z, v], [g, hv, *[ca.jacobian(g, z)[:, k] for k in range(m)],
+                                     *[ca.jacobian(hv, z)[:, k] for k in range(m)]])
+    Zv, Vv = rng.normal(size=(m, B)), rng.normal(size=(m, B))
+    out = [np.array(o) for o in got(Zv, Vv)]
+    for j in range(B):
+        for a, b in zip(out, want(Zv[:, j], Vv[:, j])):
+            np.testing.assert_allclose(a[:, j], np.array(b).ravel(), rtol=1e-12, atol=1e-12)
