@@ -23,8 +23,8 @@ out entry by entry, each operation vectorized over the B columns. The columns ar
 intermediates stay in cache.
 
 Supported: the structured kinetic energy, ``hessian``, ``reference`` and ``constant`` damping,
-the linear manifold, with or without a polynomial potential (its gradient and Hessian-vector
-product in closed form on all columns, :func:`~llnn_sym.polynomial.polynomial_gradient_and_hvp`);
+the linear manifold, with or without a polynomial potential (its derivatives in closed form on
+all columns, :mod:`llnn_sym.polynomial`);
 :func:`batch_unsupported` names what else a model uses.
 """
 from __future__ import annotations
@@ -36,7 +36,7 @@ from .architecture import ModelConfig
 from .integrate import explicit_steps
 from .mechanics import _INNER, ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays
-from .polynomial import array_name, polynomial_gradient_and_hvp, polynomial_tangents, symmetrize
+from .polynomial import array_name, polynomial_tangents, symmetrize
 from .rom import cholesky_entries, renamed, rom_from_arrays
 
 #: name -> (input names, output names) of the batched functions of an exported ROM folder
@@ -75,9 +75,6 @@ class _Columns:
     def __init__(self, system: MechanicalSystem, mass: list[list], potential_derivatives):
         self.system, self.mass, self.potential_derivatives = system, mass, potential_derivatives
         self.decoder, self.damping = system.decoder, system.damping
-    def potential(self, Z):
-        """Sum over the columns of V (1, B)."""
-        return ca.sum2(self.system.potential(Z))
 
     def _mass_times(self, Z, Zdot, V):
         """M(z_j) v_j for every column j, (m, B)."""
@@ -139,12 +136,8 @@ class _BatchedModel:
                         for d in range(1, config.potential_degree + 1)]
 
     def potential_derivatives(self, Z, V=None):
-        """(dV/dZ, (d2V/dZ2) V or None), (m, B) each, by the fused sweeps (and the polynomial's closed form)."""
-        grad, hvp = self.potential.gradient_and_hvp(Z, V, self.rows)
-        if self.tensors:
-            poly = polynomial_gradient_and_hvp(self.tensors, Z, V)
-            grad, hvp = grad + poly[0], None if hvp is None else hvp + poly[1]
-        return self.energy_scale * grad, None if hvp is None else self.energy_scale * hvp
+        """(dV/dZ, (d2V/dZ2) V or None), (m, B) each: the rebuilt system's, in this layout."""
+        return self.system.potential_derivatives(Z, V, self.rows)
 
     def potential_tangents(self, Z, V=None):
         """dV/dZ, K V and their tangents along each z_k, K = d2V/dZ2:

@@ -94,7 +94,8 @@ class MechanicalSystem:
     potential_derivatives : callable ``(q, v=None) -> (dV/dq, (d2V/dq2) v or None)``, optional
         Both (m, 1), formed together (e.g. in fused sweeps through a network,
         ``llnn_sym.nets.MLP.gradient_and_hvp``); without v the gradient alone. By
-        automatic differentiation of ``potential`` if omitted.
+        automatic differentiation of ``potential`` if omitted. A network ROM's also takes
+        ``rows``, the layout of its layers' products (:mod:`llnn_sym.batched`).
     kinetic : callable ``T(q, qdot) -> (1,1) expr``, optional
     mass : callable ``M(q) -> (m, m) expr``, optional
         Give exactly one of ``kinetic`` and ``mass``; with ``mass``,

@@ -184,8 +184,8 @@ def rom_from_arrays(
     def potential(z):
         return energy_scale * (pot(z) + polynomial_expr(tensors, z))
 
-    def potential_derivatives(z, v=None):  # the network's sweeps fused (nets.MLP.gradient_and_hvp)
-        grad, hvp = pot.gradient_and_hvp(z, v)  # z, v (m, B): column by column
+    def potential_derivatives(z, v=None, rows=False):  # the network's sweeps fused (nets.MLP.gradient_and_hvp)
+        grad, hvp = pot.gradient_and_hvp(z, v, rows)  # z, v (m, B): column by column, layers in either layout
         if tensors:
             poly, poly_hvp = polynomial_gradient_and_hvp(tensors, z, v)
             grad = grad + poly
