@@ -217,8 +217,8 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         Training samples.
     mass, damping : (n, n) array_like, optional
         The FE model's constant mass and damping matrices (``train.fit_known``): the fit then
-        holds the latent mass at J0^T M J0 and the quadratic damping at P = B^T C B
-        (:func:`known_latent_matrices`) and fits the rest.
+        holds the latent mass at J0^T M J0 and the learned damping at P = B^T C B (quadratic)
+        or J0^T C J0 (constant) (:func:`known_latent_matrices`) and fits the rest.
     samples, trim : int, float
         :func:`llnn_sym.polynomial.fit_lagrangian`'s sample cap and trimmed fraction.
 
@@ -286,7 +286,8 @@ def known_latent_matrices(model: LLNN, mass=None, damping=None) -> tuple[np.ndar
     Theta = 0 on a linear manifold), J0 = q_scale W and B = q_scale [W, Theta]:
     the latent mass J0^T M J0 (m, m) (the constant part of J^T M J; the rest, through
     Theta, is the inertia of the slaved motion, neglected) and P = B^T C B (m+p, m+p), with
-    which G^T P G = J^T C J exactly. None where the matrix is not given.
+    which G^T P G = J^T C J exactly (``model.damping = "constant"``: J0^T C J0 (m, m)). None where
+    the matrix is not given.
     """
     if mass is None and damping is None:  # nothing known (any decoder, also a deep one)
         return None, None
