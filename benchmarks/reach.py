@@ -35,6 +35,13 @@ also scored on the paper's case with the shipped-model metric (training/validate
 DOP853 truth, per-DOF e_q and e_qdot). ``--floor 4,8`` adds POD-Galerkin ROMs of those
 sizes (the linear floor; also for qm-galerkin); ``--plot DIR`` draws the system's plot case (reach_plots.py).
 
+Floors: every ROM but OpInf and the linearized model has ``details.projection``, per case the
+errors of the truth projected on the ROM's own coordinates (the L-LNN: decode(encode(q)); the
+Galerkin ROMs: their basis or manifold), the best any ROM on those coordinates can do; and each
+system has ``own_pod_floor``, per case the errors of the case's OWN best m-dim subspace (the first m
+singular vectors of its truth q). A small own floor under a large projection error says that the
+training data's coordinates, not their number m, keep a ROM from the case.
+
     python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,qm-galerkin,opinf,linear]
                                [--config SYSTEM=PATH] [--m SYSTEM=M] [--evaluate [--run SYSTEM=PATH]]
                                [--floor M,M] [--truth-check] [--plot DIR] [--quick] [--out DIR] [--json]
@@ -355,7 +362,8 @@ def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -
                  details=dict(run=str(run), epochs=metrics.get("epochs"), best_epoch=metrics.get("best_epoch"),
                               selected_on=metrics.get("selected_on"),
                               wall_s=trained["wall_s"] if trained else None,
-                              integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+                              integrator="CVODES BDF, rtol 1e-8, atol 1e-10",
+                              projection=projection_errors(rom.round_trip, truth_runs)))
     return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep)
 
 
@@ -380,17 +388,36 @@ def _scored(entry: dict, simulate_case, cases, truth_runs, paper, keep=None) -> 
     return entry
 
 
+def projection_errors(reconstruct, truth_runs) -> dict:
+    """Per case, the errors of the truth's own projection ``reconstruct(q)`` (T, n) -> (T, n) on a
+    ROM's coordinates: the best any ROM on them can do (``global_e_q``, ``worst_active_e_q``)."""
+    out = {}
+    for name, (q, _) in truth_runs.items():
+        p = reconstruct(q)
+        out[name] = dict(global_e_q=global_error(q, p), worst_active_e_q=_worst(q, p))
+    return out
+
+
+def own_pod_floor(truth_runs, m: int) -> dict:
+    """Per case, the errors of the case's OWN best m-dim subspace (the first m singular vectors of its
+    truth q, uncentered): how far m coordinates are from the motion when the basis is not the limit."""
+    def own(q):
+        u, s, vt = np.linalg.svd(q, full_matrices=False)
+        return (u[:, :m] * s[:m]) @ vt[:m]
+    return projection_errors(own, truth_runs)
+
+
 def galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
     """POD-Galerkin of size m: fit (timed) and score (CVODES, BDF).
 
-    ``details.projection_global_e_q``: per case, the error of the truth's own projection on
-    the basis, q_s + Phi Phi^T (q - q_s) (the best any ROM in that subspace can do).
+    ``details.projection``: per case, the errors of the truth's own projection on the basis,
+    q_s + Phi Phi^T (q - q_s) (the best any ROM in that subspace can do).
     """
     basis, fit_s = timed(pod_basis, train.q, m)
     rom, build_s = timed(galerkin_rom, truth, basis)
-    projection = {k: global_error(q, basis.reconstruct(basis.project(q))) for k, (q, _) in truth_runs.items()}
     entry = dict(model="pod-galerkin", n=truth.n, m=m, state_dim=2 * m, train_s=fit_s + build_s,
-                 details=dict(pod_energy_captured=basis.captured(), projection_global_e_q=projection,
+                 details=dict(pod_energy_captured=basis.captured(),
+                              projection=projection_errors(lambda q: basis.reconstruct(basis.project(q)), truth_runs),
                               integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
     return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
 
@@ -398,12 +425,13 @@ def galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
 def qm_galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
     """Galerkin of size m on the quadratic manifold of the training q (llnn_sym.manifold: the
     same POD subspace as pod-galerkin plus Theta k(z) fitted to the rest), true physics.
-    ``details.projection_global_e_q``: the truth's own projection q -> D(E q) per case."""
+    ``details.projection``: the truth's own projection q -> D(E q) per case."""
     manifold, fit_s = timed(QuadraticManifold.fit, train.q, m)
     rom, build_s = timed(manifold_galerkin_rom, truth, manifold)
-    projection = {k: global_error(q, manifold.reconstruct(manifold.project(q))) for k, (q, _) in truth_runs.items()}
     entry = dict(model="qm-galerkin", n=truth.n, m=m, state_dim=2 * m, train_s=fit_s + build_s,
-                 details=dict(projection_global_e_q=projection, integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
+                 details=dict(projection=projection_errors(lambda q: manifold.reconstruct(manifold.project(q)),
+                                                           truth_runs),
+                              integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
     return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
 
 
@@ -466,6 +494,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
                truth_integrator=_describe(spec.simulate_truth), truth_s=truth_s,
                truth_peak=_peaks(truth, truth_runs), cases={k: c.description for k, c in cases.items()},
                models=[])
+    out["own_pod_floor"] = own_pod_floor(truth_runs, m)
     if truth_error:
         out["truth_error_estimate"] = truth_error
     if paper is not None:
@@ -543,6 +572,16 @@ def format_table(result: dict) -> str:
               f"{s['data']['generate_s']:.1f} | {s['truth_integrator']} | "
               f"{', '.join(f'{v:.1f}' for v in s['truth_s'].values())} | "
               f"{', '.join(f'{v:.2f}' for v in s['truth_peak'].values())} |" for s in result["systems"]]
+    lines += ["", "floors, global / worst active e_q: the truth projected on each ROM's coordinates, and on each "
+              "case's own best m-dim subspace:", "", "| system | coordinates | " + " | ".join(case_names) + " |",
+              "|---|---|" + "---|" * len(case_names)]
+    cell = lambda e: "-" if e is None else f"{e['global_e_q']:.3g} / {e['worst_active_e_q']:.3g}"  # noqa: E731
+    for s in result["systems"]:
+        rows = [(f"own POD-{s['m']} of each case", s["own_pod_floor"])]
+        rows += [(f"{mdl['model']} (m = {mdl['m']})", mdl["details"]["projection"])
+                 for mdl in s["models"] if "projection" in mdl["details"]]
+        lines += [f"| {s['system']} | {label} | " + " | ".join(cell(floor.get(c)) for c in case_names) + " |"
+                  for label, floor in rows]
     paper = [(s["system"], mdl) for s in result["systems"] for mdl in s["models"] if "paper_case" in mdl]
     if paper:
         lines += ["", "paper case, per-DOF e_q and e_qdot (training/validate.py metric):", "",

@@ -65,6 +65,8 @@ def _truth(args):
 
 #: vectors longer than this print as a summary (the whole vector is in --json)
 SHOWN = 10
+#: ``llnn simulate`` of a ROM flags an initial displacement this far off the ROM's coordinates
+Q0_WARN = 0.05
 
 
 def _vec(v) -> str:
@@ -227,6 +229,10 @@ def main_simulate(args) -> int:
     print(f"{system.name}: {case.name}, {case.t.size} samples to t = {case.t[-1]:g}, {args.method}")
     print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")
     out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
+    if system.encoder is not None and np.any(case.q0):
+        outside = out["q0_projection_error"] = global_error(case.q0, system.round_trip(case.q0))
+        print(f"q0 is {100 * outside:.3g} % off the ROM's coordinates (|q0 - decode(encode(q0))| / |q0|)"
+              + (": a part of the state no trajectory of the ROM reaches" if outside > Q0_WARN else ""))
     ref = None
     truth = None
     if args.truth:

@@ -26,6 +26,7 @@ from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
+import numpy as np
 
 Expr = Any  # casadi.SX or casadi.MX
 
@@ -337,6 +338,17 @@ class MechanicalSystem:
         """``decode(q) -> y``: generalized (m,) to physical (n,) coordinates."""
         (q,) = self._syms(("q", self.m))
         return self._function("decode", [q], [self._decode_expr(q)], ["q"], ["y"])
+
+    def round_trip(self, y: np.ndarray) -> np.ndarray:
+        """``decode(encode(y))`` of physical states y (n,) or (T, n): their projection on the ROM's
+        coordinates (y itself without an autoencoder). What ``y - round_trip(y)`` holds no
+        trajectory of the ROM can reach."""
+        y = np.asarray(y, float)
+        if self.encoder is None:
+            return y
+        rows = np.atleast_2d(y)
+        z = self.encode_function.map(rows.shape[0])(rows.T)
+        return np.asarray(self.decode_function.map(rows.shape[0])(z)).T.reshape(y.shape)
 
     @functools.cached_property
     def lift(self) -> ca.Function:

@@ -116,3 +116,16 @@ def test_simulate_takes_force_and_initial_state_items(capsys):
     assert np.allclose(np.array(out["y"]), ref.y, atol=1e-8)
     assert llnn(["simulate", "truth:two-dof", "--case", "paper", "--q0", "0.1"]) == 2
     assert "takes no --q0" in capsys.readouterr().err
+
+
+def test_simulate_of_a_rom_says_how_far_q0_is_off_its_coordinates(capsys):
+    assert llnn(["simulate", "pretrained:five-dof", "--q0", "1=0.5", "--t-end", "0.1", "--json"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    out = json.loads(lines[-1])
+    from llnn_sym.metrics import global_error
+    from llnn_sym.specs import load_model
+
+    rom, q0 = load_model("pretrained:five-dof"), np.array([0.5, 0, 0, 0, 0])
+    assert out["q0_projection_error"] == pytest.approx(global_error(q0, rom.round_trip(q0)), rel=1e-12)
+    assert out["q0_projection_error"] > 0.05  # DOF 1 alone is no shape of the paper's forced chain
+    assert any("off the ROM's coordinates" in line and "no trajectory of the ROM reaches" in line for line in lines)

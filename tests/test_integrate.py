@@ -166,3 +166,17 @@ def test_mpc_chooses_the_substeps_that_keep_a_stiff_mode_stable():
     assert auto.substeps == 2 and told.substeps == 1
     assert growth_per_period(told) > 20
     assert growth_per_period(auto) ** 10 <= 10 and growth_per_period(auto) < 1
+
+
+def test_round_trip_is_the_orthogonal_projection_of_a_galerkin_rom():
+    from llnn_sym.galerkin import galerkin_rom
+    from llnn_sym.pod import pod_basis
+
+    snapshots = np.random.default_rng(0).normal(size=(40, 5)) @ np.diag([3, 2, 1, 0.1, 0.01])
+    basis = pod_basis(snapshots, 2)
+    rom, q = galerkin_rom(five_dof(), basis), np.random.default_rng(1).normal(size=(7, 5))
+    Phi = basis.modes  # orthonormal: q_s + Phi Phi^T (q - q_s), computed here without the ROM
+    expected = basis.shift + (q - basis.shift) @ Phi @ Phi.T
+    np.testing.assert_allclose(rom.round_trip(q), expected, atol=1e-12)
+    np.testing.assert_allclose(rom.round_trip(q[3]), expected[3], atol=1e-12)  # one state (n,)
+    assert np.array_equal(five_dof().round_trip(q), q)  # the full model: no coordinates to leave

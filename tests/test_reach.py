@@ -38,6 +38,22 @@ def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
     assert max(c["global_e_q"] for c in galerkin) < 1e-5  # r = n: the truth in rotated coordinates
     assert max(c["worst_active_e_q"] for c in galerkin) < 1e-5
     assert models["linear"]["cases"]["static-decay"]["global_e_q"] > 1e-2  # the cubic springs matter
+    for floor in [system["own_pod_floor"], models["pod-galerkin"]["details"]["projection"]]:
+        assert set(floor) == set(system["cases"]) and max(e["global_e_q"] for e in floor.values()) < 1e-10  # m = n
+    llnn = models["llnn"]["details"]["projection"]  # two epochs: the network autoencoder is not yet an identity
+    assert set(llnn) == set(system["cases"]) and all(np.isfinite(e["global_e_q"]) for e in llnn.values())
+
+
+def test_projection_floors_bound_the_galerkin_rom(capsys):
+    out = run_json(capsys, "--systems", "five-dof", "--models", "pod-galerkin")
+    (system,) = out["systems"]
+    (entry,) = system["models"]
+    projection = entry["details"]["projection"]
+    for name, case in entry["cases"].items():  # a trajectory in the affine subspace is no closer than
+        assert case["global_e_q"] >= projection[name]["global_e_q"] - 1e-12  # the orthogonal projection
+        assert 0 < projection[name]["global_e_q"] < 1
+    rough = system["own_pod_floor"]["rough-decay"]["global_e_q"]  # its own 4-dim subspace beats the data's
+    assert rough < projection["rough-decay"]["global_e_q"]
 
 
 def test_opinf_is_fitted_and_selected_on_validation(capsys, tmp_path):
