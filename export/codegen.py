@@ -41,6 +41,8 @@ import casadi as ca
 from llnn_sym.errors import UserError
 from llnn_sym.rom import derivative_functions
 
+from .fusion import fuse_elementwise
+
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
 DEFAULT_CFLAGS = "-O3 -march=native -mprefer-vector-width=512 -fopenmp-simd"
 #: the fallback when a compiler rejects DEFAULT_CFLAGS
@@ -113,8 +115,37 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         if (ncol_y > 1) for (q=0; q<8; ++q) ((v8*)(z + j0 + nrow_x))[q] += b[q];
       }
     }
+    /* many columns (a layer on a batch): blocks of 32 rows x 6 columns of z in 24 accumulators,
+       each loaded column of x's 32-row panel (in L1) used for six columns of y */
+    casadi_int i6 = ncol_y >= 6 ? ncol_y - ncol_y % 6 : 0, r32 = i6 ? nrow_x - nrow_x % 32 : 0;
+    casadi_int jj;
+    for (jj=0; jj<r32; jj+=32) {  /* j0 is 0 here: the one- or two-column path did nothing */
+      for (i=0; i<i6; i+=6) {
+        const casadi_real *xk = x + jj, *y0 = y + i*ncol_x;
+        const casadi_real *y1 = y0 + ncol_x, *y2 = y1 + ncol_x, *y3 = y2 + ncol_x, *y4 = y3 + ncol_x, *y5 = y4 + ncol_x;
+        v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, a4 = {0}, a5 = {0};
+        v8 b0 = {0}, b1 = {0}, b2 = {0}, b3 = {0}, b4 = {0}, b5 = {0};
+        v8 c0 = {0}, c1 = {0}, c2 = {0}, c3 = {0}, c4 = {0}, c5 = {0};
+        v8 d0 = {0}, d1 = {0}, d2 = {0}, d3 = {0}, d4 = {0}, d5 = {0};
+        for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          v8 p = *(const v8*)xk, q = *(const v8*)(xk + 8), r = *(const v8*)(xk + 16), t = *(const v8*)(xk + 24);
+          casadi_real s0 = y0[k], s1 = y1[k], s2 = y2[k], s3 = y3[k], s4 = y4[k], s5 = y5[k];
+          a0 += p * s0; b0 += q * s0; c0 += r * s0; d0 += t * s0;
+          a1 += p * s1; b1 += q * s1; c1 += r * s1; d1 += t * s1;
+          a2 += p * s2; b2 += q * s2; c2 += r * s2; d2 += t * s2;
+          a3 += p * s3; b3 += q * s3; c3 += r * s3; d3 += t * s3;
+          a4 += p * s4; b4 += q * s4; c4 += r * s4; d4 += t * s4;
+          a5 += p * s5; b5 += q * s5; c5 += r * s5; d5 += t * s5;
+        }
+#define LLNN_STORE(c, A, B, C, D) { casadi_real *zc = z + jj + (i+c)*nrow_x; \
+          *(v8*)zc += A; *(v8*)(zc + 8) += B; *(v8*)(zc + 16) += C; *(v8*)(zc + 24) += D; }
+        LLNN_STORE(0, a0, b0, c0, d0) LLNN_STORE(1, a1, b1, c1, d1) LLNN_STORE(2, a2, b2, c2, d2)
+        LLNN_STORE(3, a3, b3, c3, d3) LLNN_STORE(4, a4, b4, c4, d4) LLNN_STORE(5, a5, b5, c5, d5)
+#undef LLNN_STORE
+      }
+    }
     for (; j0+16<=nrow_x; j0+=16) {
-      for (i=0; i<ncol_y; i+=4) {
+      for (i=j0<r32 ? i6 : 0; i<ncol_y; i+=4) {  /* the columns left over in the 32-row panels */
         casadi_int c, nc = ncol_y-i < 4 ? ncol_y-i : 4;
         const casadi_real *y0 = y + i*ncol_x, *xk = x + j0;
         const casadi_real *y1 = nc > 1 ? y0 + ncol_x : y0, *y2 = nc > 2 ? y0 + 2*ncol_x : y0;
@@ -174,16 +205,17 @@ _VECTOR_MATH_DECLARATIONS = f"""
 _MATH_INCLUDE = "#include <math.h>\n"
 
 
-def tune_dense_product(source: str) -> tuple[str, bool]:
-    """``source`` with the body of ``casadi_mtimes_dense`` replaced and the vector math declared
-    (:data:`VECTOR_MATH_MACRO`); False if the kernel was not found."""
+def tune_source(source: str) -> tuple[str, bool]:
+    """``source`` with the body of ``casadi_mtimes_dense`` replaced, the vector math declared
+    (:data:`VECTOR_MATH_MACRO`) and the elementwise loops fused (:mod:`export.fusion`); False
+    (and ``source`` unchanged) if the kernel was not found."""
     start = source.find(_KERNEL_SIGNATURE)
     if start < 0:
         return source, False
     body = start + len(_KERNEL_SIGNATURE)
     end = source.index("\n}\n", body) + 3
     source = source[:body] + _KERNEL_BODY + source[end:]
-    return source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True
+    return fuse_elementwise(source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1)), True
 
 
 class CompileError(UserError):
@@ -241,7 +273,7 @@ def _write_unit(functions, c_dir: Path, name: str, tune: bool) -> tuple[Path, Pa
     cg.generate(str(c_dir) + os.sep)
     source, header = c_dir / f"{name}.c", c_dir / f"{name}.h"
     if tune:
-        text, _ = tune_dense_product(source.read_text())
+        text, _ = tune_source(source.read_text())
         source.write_text(text)
     return source, header
 

@@ -46,7 +46,7 @@ from llnn_sym.limits import finite
 from llnn_sym.mechanics import MechanicalSystem
 from llnn_sym.rom import rom_functions
 
-from .codegen import compile_flags, compile_library, find_compiler, tune_dense_product
+from .codegen import compile_flags, compile_library, find_compiler, tune_source
 
 #: flags of the FMU's binary: optimized, but for any processor of the platform (an FMU is shipped);
 #: ``$CFLAGS`` overrides them, a compiler that rejects them gets ``-O2``
@@ -171,7 +171,7 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
     with tempfile.TemporaryDirectory(prefix="llnn-fmu-") as tmp, contextlib.chdir(tmp):
         files = dae.export_fmu({"no_warning": True, "with_serialization": False})
         model_c = Path(f"{ident}.c")
-        model_c.write_text(tune_dense_product(model_c.read_text())[0])
+        model_c.write_text(tune_source(model_c.read_text())[0])
         _clean_description(Path("modelDescription.xml"), system, dofs, start)
         seconds["sources"] = time.perf_counter() - tic
 

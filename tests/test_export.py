@@ -254,14 +254,15 @@ def test_vector_math_library_equals_scalar_math(tmp_path, activation):
 @needs_cc
 def test_tuned_dense_product_kernel_equals_numpy(tmp_path):
     """Every branch of the replaced casadi_mtimes_dense (row vector, panels of 64 and 16 rows,
-    one to five columns, leftover rows, few-row dot products) against numpy."""
+    32 x 6 blocks with the columns and rows left over, leftover rows, few-row dot products)
+    against numpy."""
     from export.codegen import generate_c
 
     rng = np.random.default_rng(0)
     shapes = [(1, 7), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (150, 30), (5, 300)]
     functions, cases = {}, []
     for i, (rows, inner) in enumerate(shapes):
-        for cols in (1, 2, 3, 5):
+        for cols in (1, 2, 3, 5, 6, 13):
             W, x = rng.normal(size=(rows, inner)), ca.MX.sym("x", inner, cols)
             name = f"p{i}_{cols}"
             functions[name] = ca.Function(name, [x], [ca.mtimes(ca.MX(ca.DM(W)), x)])

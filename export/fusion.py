@@ -1,0 +1,172 @@
+"""Loop fusion of the elementwise code CasADi generates for MX functions.
+
+CasADi writes every elementwise operation of an MX graph as its own loop over the whole
+operand, e.g. for an activation on a (128, B) block::
+
+    for (i=0, rr=w22, cr=wr22, cs=w25; i<16384; ++i) (*rr++)  = ((*cr++)+(*cs++));
+    for (i=0, rr=w22, cs=w22; i<16384; ++i) (*rr++)  = (w05*(*cs++));
+    for (i=0, rr=w27, cs=w22; i<16384; ++i) *rr++ = erf( *cs++ );
+
+so an activation and its derivatives make a dozen passes over memory. :func:`fuse_elementwise`
+rewrites each run of consecutive elementwise loops of equal length (with the fills, clears and
+copies between them) as one ``omp simd`` loop: each element is computed through the whole run
+in registers, and only the buffers read after the run are stored. The operations, their
+operands and their order per element are CasADi's, so the results are the same bit for bit
+(up to the compiler's contraction of products and sums into FMAs, as before).
+
+Correctness rests on what the code generator guarantees: each loop of a run touches element i
+of its buffers only (it is matched by its exact form; anything else ends a run), the work
+vectors ``wN`` are disjoint parts of the work array, and ``wrN`` / ``casadi_cN`` are read-only.
+Scalar and pointer assignments of constants between the loops are moved in front of the fused
+loop unless the run already used the variable.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+
+_BUFFER = r"(?:w\d+|wr\d+|casadi_c\d+|casadi_zeros)"
+_LOOP = re.compile(rf"for \(i=0, rr=(?P<rr>w\d+)(?:, cr=(?P<cr>{_BUFFER}))?(?:, cs=(?P<cs>{_BUFFER}))?; "
+                   r"i<(?P<n>\d+); \+\+i\) (?P<body>.*);$")
+_FILL = re.compile(r"casadi_fill\((?P<x>w\d+), (?P<n>\d+), (?P<v>[-+.e\d]+)\);$")
+_CLEAR = re.compile(r"casadi_clear\((?P<x>w\d+), (?P<n>\d+)\);$")
+_COPY = re.compile(rf"casadi_copy\((?P<x>{_BUFFER}), (?P<n>\d+), (?P<y>w\d+)\);$")
+#: a constant assigned to a scalar or a pointer (no buffer read): movable in front of a run
+_CONSTANT = re.compile(r"(?P<v>w\d+|wr\d+) = (?:[-+.e\d]+|casadi_c\d+|arg\[\d+\] \? arg\[\d+\] : casadi_zeros);$")
+_TARGET = re.compile(r"^\(?\*rr\+\+\)?\s*(?P<op>[-+*/]?=)\s*(?P<rhs>.*)$")
+_OPERAND = {"cr": re.compile(r"\(\*cr\+\+\)|\*cr\+\+|\bcr\[i\]"), "cs": re.compile(r"\(\*cs\+\+\)|\*cs\+\+|\bcs\[i\]")}
+_LEFTOVER = re.compile(r"\b(?:rr|cr|cs|ct|i|j)\b")
+_TOKEN = re.compile(r"\b\w+\b")
+_FUNCTION = re.compile(r"^static int casadi_f\d+\(.*\) \{$", re.M)
+#: CasADi's helper functions (casadi_sq, casadi_fmin, ...), external by default: static, so that the
+#: compiler inlines them into the fused loops (an external call there would not vectorize)
+_HELPER = re.compile(r"^(void|casadi_real|casadi_int) (casadi_\w+\()", re.M)
+#: C99's fmin and fmax (what casadi_fmin, casadi_fmax call) do not vectorize without -ffast-math, and
+#: would keep a whole fused loop scalar: the same functions as selections (a NaN operand gives the
+#: other one), up to the sign of a zero result
+_MINMAX = """static inline casadi_real llnn_fmin(casadi_real x, casadi_real y) { return x < y || y != y ? x : y; }
+static inline casadi_real llnn_fmax(casadi_real x, casadi_real y) { return x > y || y != y ? x : y; }
+"""
+
+
+@dataclasses.dataclass
+class _Elementwise:
+    """``target[i] = expr`` for i < n; ``expr`` refers to element i of a buffer X as ``@X@``."""
+
+    target: str
+    n: int
+    expr: str
+    reads: frozenset
+
+
+def _parse(line: str) -> _Elementwise | None:
+    """The elementwise operation of one generated statement, or None if it is not one."""
+    text = line.strip()
+    if m := _FILL.match(text):
+        return _Elementwise(m["x"], int(m["n"]), f"({m['v']})", frozenset())
+    if m := _CLEAR.match(text):
+        return _Elementwise(m["x"], int(m["n"]), "0.", frozenset())
+    if m := _COPY.match(text):
+        return _Elementwise(m["y"], int(m["n"]), f"@{m['x']}@", frozenset([m["x"]]))
+    m = _LOOP.match(text)
+    if m is None:
+        return None
+    body, reads = m["body"], set()
+    for name in ("cr", "cs"):
+        if m[name]:
+            body, count = _OPERAND[name].subn(f"@{m[name]}@", body)
+            reads |= {m[name]} if count else set()
+    target = _TARGET.match(body)
+    if target is None or _LEFTOVER.search(target["rhs"]):
+        return None
+    rhs = target["rhs"]
+    if target["op"] != "=":
+        rhs, reads = f"@{m['rr']}@ {target['op'][0]} ({rhs})", reads | {m["rr"]}
+    return _Elementwise(m["rr"], int(m["n"]), rhs, frozenset(reads))
+
+
+def _statements(body: str) -> list[str]:
+    """The statements of a generated function body, each one or more whole lines: comments
+    (possibly several lines), ``{ ... }`` blocks, single lines."""
+    lines, out, k = body.split("\n"), [], 0
+    while k < len(lines):
+        start = k
+        if lines[k].lstrip().startswith("/*"):
+            while "*/" not in lines[k]:
+                k += 1
+        elif lines[k].rstrip().endswith("{"):
+            depth = 0
+            while True:
+                depth += lines[k].count("{") - lines[k].count("}")
+                if depth <= 0:
+                    break
+                k += 1
+        out.append("\n".join(lines[start:k + 1]))
+        k += 1
+    return out
+
+
+def _live_after(name: str, n: int, rest: list[tuple[str, _Elementwise | None, set]]) -> bool:
+    """Whether elements < n of buffer ``name`` may be read by the statements ``rest``: no if the
+    first statement naming it overwrites all of them without reading it, or none names it."""
+    for _, op, tokens in rest:
+        if name in tokens:
+            return not (op is not None and op.target == name and op.n >= n and name not in op.reads)
+    return False
+
+
+def _fused_loop(run: list[_Elementwise], live, indent: str) -> str:
+    """One ``omp simd`` loop doing ``run`` element by element, storing the buffers in ``live``."""
+    current, lines = {}, []
+    for k, op in enumerate(run):
+        expr = re.sub(r"@(\w+)@", lambda m: current.get(m[1], f"{m[1]}[l]"), op.expr)
+        expr = re.sub(r"\bcasadi_f(min|max)\(", r"llnn_f\1(", expr)
+        lines.append(f"{indent}    casadi_real e{k} = {expr};")
+        current[op.target] = f"e{k}"
+    lines += [f"{indent}    {name}[l] = {current[name]};" for name in current if name in live]
+    return (f"{indent}{{ /* llnn-sym: {len(run)} elementwise loops fused */\n{indent}  casadi_int l;\n"
+            f"{indent}  _Pragma(\"omp simd\")\n{indent}  for (l=0; l<{run[0].n}; ++l) {{\n" + "\n".join(lines)
+            + f"\n{indent}  }}\n{indent}}}")
+
+
+def _fuse_body(body: str) -> str:
+    statements = _statements(body)
+    parsed = [(s, _parse(s) if "\n" not in s else None, set(_TOKEN.findall(s))) for s in statements]
+    out, k = [], 0
+    while k < len(parsed):
+        if parsed[k][1] is None:
+            out.append(parsed[k][0])
+            k += 1
+            continue
+        run, moved, used, j = [], [], set(), k
+        while j < len(parsed):
+            text, op, tokens = parsed[j]
+            constant = _CONSTANT.match(text.strip())
+            if op is not None and op.n == parsed[k][1].n:
+                run.append(op)
+                used |= tokens
+            elif text.lstrip().startswith("/*") or (constant and constant["v"] not in used):
+                moved.append(text)
+            else:
+                break
+            j += 1
+        indent = re.match(r"\s*", parsed[k][0])[0]
+        written = {op.target for op in run}
+        live = {name for name in written if _live_after(name, run[0].n, parsed[j:])}
+        out += moved + [_fused_loop(run, live, indent)]
+        k = j
+    return "\n".join(out)
+
+
+def fuse_elementwise(source: str) -> str:
+    """``source`` (C code generated by CasADi) with each run of elementwise loops of equal length
+    in its functions ``casadi_fN`` fused into one vectorizable loop (see the module docstring)."""
+    pieces, position = [], 0
+    for k, header in enumerate(_FUNCTION.finditer(source)):
+        if k == 0:
+            pieces, position = [source[:header.start()], _MINMAX], header.start()
+        start = header.end() + 1
+        end = source.index("\n}\n", start)
+        pieces += [source[position:start], _fuse_body(source[start:end])]
+        position = end
+    return _HELPER.sub(r"static \1 \2", "".join(pieces) + source[position:])
