@@ -65,6 +65,13 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         z[j + i*ncol_x] += s;
       }
     }
+  } else if (nrow_x == 1 && ncol_x < 16) {
+    /* row vector times a matrix of few rows (a first layer): a row of y at a time, all columns in parallel */
+    for (k=0; k<ncol_x; ++k) {
+      const casadi_real a = x[k], *yk = y + k;
+      _Pragma("omp simd")
+      for (i=0; i<ncol_y; ++i) z[i] += a * yk[i*ncol_x];
+    }
   } else if (nrow_x == 1) {
     /* row vector times matrix: four dot products at a time hide the FMA latency */
     for (i=0; i+4<=ncol_y; i+=4) {
@@ -166,8 +173,8 @@ _KERNEL_BODY = """  casadi_int i, j, k;
       }
     }
 #endif
-    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && ncol_y > nrow_x) {
-      /* few rows (an output layer on a batch): dot products of x's rows, transposed once, with y's columns */
+    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && (ncol_y > nrow_x || ncol_x >= 16)) {
+      /* few rows (an output layer): dot products of x's rows, transposed once, with y's columns */
       casadi_real xt[4096];
       for (k=0; k<ncol_x; ++k) for (j=0; j<nrow_x; ++j) xt[j*ncol_x + k] = x[j + k*nrow_x];
       for (i=0; i<ncol_y; ++i) {
