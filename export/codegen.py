@@ -52,9 +52,14 @@ _KERNEL_SIGNATURE = (
     "void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,\n"
     "    const casadi_real* y, casadi_int ncol_y, casadi_real* z, casadi_int tr) {\n"
 )
-_KERNEL_BODY = """  casadi_int i, j, k;
+#: the replacement kernel, ``llnn_mtimes``: ``casadi_mtimes_dense``'s arguments and ``set``: z = x y
+#: instead of z += x y (:func:`export.fusion.fuse_elementwise` calls it so where z is known zero)
+_KERNEL = """static void llnn_mtimes(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,
+    const casadi_real* y, casadi_int ncol_y, casadi_real* z, casadi_int tr, int set) {
+  casadi_int i, j, k;
   casadi_real s;
-  /* llnn-sym: z += x y (tr = 0) or z += x' y (tr = 1), dense column-major */
+  /* llnn-sym: z += x y (tr = 0) or z += x' y (tr = 1), dense column-major; z = ... with set */
+#define LLNN_ADD(dst, value) ((dst) = set ? (value) : (dst) + (value))
   if (tr) {
     for (i=0; i<ncol_y; ++i) {
       for (j=0; j<ncol_x; ++j) {
@@ -62,11 +67,12 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         s = 0;
         _Pragma("omp simd reduction(+:s)")
         for (k=0; k<nrow_x; ++k) s += xj[k] * yi[k];
-        z[j + i*ncol_x] += s;
+        LLNN_ADD(z[j + i*ncol_x], s);
       }
     }
   } else if (nrow_x == 1 && ncol_x < 16) {
     /* row vector times a matrix of few rows (a first layer): a row of y at a time, all columns in parallel */
+    if (set) for (i=0; i<ncol_y; ++i) z[i] = 0;
     for (k=0; k<ncol_x; ++k) {
       const casadi_real a = x[k], *yk = y + k;
       _Pragma("omp simd")
@@ -84,17 +90,17 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         s2 += x[k] * y2[k];
         s3 += x[k] * y3[k];
       }
-      z[i] += s0;
-      z[i+1] += s1;
-      z[i+2] += s2;
-      z[i+3] += s3;
+      LLNN_ADD(z[i], s0);
+      LLNN_ADD(z[i+1], s1);
+      LLNN_ADD(z[i+2], s2);
+      LLNN_ADD(z[i+3], s3);
     }
     for (; i<ncol_y; ++i) {
       const casadi_real *yi = y + i*ncol_x;
       s = 0;
       _Pragma("omp simd reduction(+:s)")
       for (k=0; k<ncol_x; ++k) s += x[k] * yi[k];
-      z[i] += s;
+      LLNN_ADD(z[i], s);
     }
   } else {
     /* matrix times matrix (a network layer on a batch of states, or on a value and its tangent): blocks of 16 rows x 4 columns
@@ -118,8 +124,8 @@ _KERNEL_BODY = """  casadi_int i, j, k;
             b[q] += p * c1[k];
           }
         }
-        for (q=0; q<8; ++q) ((v8*)(z + j0))[q] += a[q];
-        if (ncol_y > 1) for (q=0; q<8; ++q) ((v8*)(z + j0 + nrow_x))[q] += b[q];
+        for (q=0; q<8; ++q) LLNN_ADD(((v8*)(z + j0))[q], a[q]);
+        if (ncol_y > 1) for (q=0; q<8; ++q) LLNN_ADD(((v8*)(z + j0 + nrow_x))[q], b[q]);
       }
     }
     /* many columns (a layer on a batch): blocks of 32 rows x 6 columns of z in 24 accumulators,
@@ -145,7 +151,7 @@ _KERNEL_BODY = """  casadi_int i, j, k;
           a5 += p * s5; b5 += q * s5; c5 += r * s5; d5 += t * s5;
         }
 #define LLNN_STORE(c, A, B, C, D) { casadi_real *zc = z + jj + (i+c)*nrow_x; \
-          *(v8*)zc += A; *(v8*)(zc + 8) += B; *(v8*)(zc + 16) += C; *(v8*)(zc + 24) += D; }
+          LLNN_ADD(*(v8*)zc, A); LLNN_ADD(*(v8*)(zc + 8), B); LLNN_ADD(*(v8*)(zc + 16), C); LLNN_ADD(*(v8*)(zc + 24), D); }
         LLNN_STORE(0, a0, b0, c0, d0) LLNN_STORE(1, a1, b1, c1, d1) LLNN_STORE(2, a2, b2, c2, d2)
         LLNN_STORE(3, a3, b3, c3, d3) LLNN_STORE(4, a4, b4, c4, d4) LLNN_STORE(5, a5, b5, c5, d5)
 #undef LLNN_STORE
@@ -167,8 +173,8 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         }
         for (c=0; c<nc; ++c) {
           v8 *zc = (v8*)(z + j0 + (i+c)*nrow_x);
-          zc[0] += c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3;
-          zc[1] += c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3;
+          LLNN_ADD(zc[0], c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3);
+          LLNN_ADD(zc[1], c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3);
         }
       }
     }
@@ -184,21 +190,24 @@ _KERNEL_BODY = """  casadi_int i, j, k;
           s = 0;
           _Pragma("omp simd reduction(+:s)")
           for (k=0; k<ncol_x; ++k) s += xj[k] * yi[k];
-          z[j + i*nrow_x] += s;
+          LLNN_ADD(z[j + i*nrow_x], s);
         }
       }
       return;
     }
     for (i=0; i<ncol_y; ++i) {  /* the rows left over */
       casadi_real *zi = z + i*nrow_x;
+      if (set) for (j=j0; j<nrow_x; ++j) zi[j] = 0;
       for (k=0; k<ncol_x; ++k) {
         const casadi_real *xk = x + k*nrow_x, a = y[k + i*ncol_x];
         for (j=j0; j<nrow_x; ++j) zi[j] += xk[j] * a;
       }
     }
   }
+#undef LLNN_ADD
 }
 """
+_KERNEL_BODY = "  llnn_mtimes(x, nrow_x, ncol_x, y, ncol_y, z, tr, 0);\n}\n"
 
 
 #: the elementwise math of the activations declared vectorizable (glibc's libmvec has SIMD
@@ -221,8 +230,8 @@ def tune_source(source: str) -> tuple[str, bool]:
         return source, False
     body = start + len(_KERNEL_SIGNATURE)
     end = source.index("\n}\n", body) + 3
-    source = source[:body] + _KERNEL_BODY + source[end:]
-    return fuse_elementwise(source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1)), True
+    source = source[:start] + _KERNEL + source[start:body] + _KERNEL_BODY + source[end:]
+    return fuse_elementwise(source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True), True
 
 
 class CompileError(UserError):

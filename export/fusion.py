@@ -37,6 +37,8 @@ _TARGET = re.compile(r"^\(?\*rr\+\+\)?\s*(?P<op>[-+*/]?=)\s*(?P<rhs>.*)$")
 _OPERAND = {"cr": re.compile(r"\(\*cr\+\+\)|\*cr\+\+|\bcr\[i\]"), "cs": re.compile(r"\(\*cs\+\+\)|\*cs\+\+|\bcs\[i\]")}
 _LEFTOVER = re.compile(r"\b(?:rr|cr|cs|ct|i|j)\b")
 _TOKEN = re.compile(r"\b\w+\b")
+_ZERO = re.compile(r"\(?0\.\)?")
+_PRODUCT = re.compile(r"casadi_mtimes_dense\((?P<x>\w+), (?P<nr>\d+), \d+, (?P<y>\w+), (?P<ny>\d+), (?P<z>w\d+), 0\);$")
 _FUNCTION = re.compile(r"^static int casadi_f\d+\(.*\) \{$", re.M)
 #: CasADi's helper functions (casadi_sq, casadi_fmin, ...), external by default: static, so that the
 #: compiler inlines them into the fused loops (an external call there would not vectorize)
@@ -106,67 +108,123 @@ def _statements(body: str) -> list[str]:
     return out
 
 
-def _live_after(name: str, n: int, rest: list[tuple[str, _Elementwise | None, set]]) -> bool:
+@dataclasses.dataclass
+class _Statement:
+    """A generated statement: its text, its elementwise operation if it is one, the names it
+    mentions, and ``overwrites``: (buffer, n, buffers read) if it sets elements < n of that
+    buffer without reading them (an elementwise operation, or a product into known zeros)."""
+
+    text: str
+    op: _Elementwise | None
+    tokens: set
+    overwrites: tuple | None = None
+
+
+def _statement(text: str) -> _Statement:
+    op = _parse(text) if "\n" not in text else None
+    return _Statement(text, None, set(_TOKEN.findall(text))) if op is None else _statement_of(op, text)
+
+
+def _statement_of(op: _Elementwise, text: str = "") -> _Statement:
+    return _Statement(text, op, set(_TOKEN.findall(op.expr)) | {op.target}, (op.target, op.n, op.reads))
+
+
+def _zero_products(statements: list[_Statement], set_products: bool) -> list[_Statement]:
+    """``statements`` with reads of buffers known to be zero replaced by 0, and (``set_products``)
+    each product accumulating into a buffer known to be zero (CasADi's ``mac`` with a cleared
+    accumulator) by ``llnn_mtimes(..., set = 1)``, which writes the product instead."""
+    zero, out = {}, []  # buffer -> number of leading elements known to be zero
+    for st in statements:
+        if st.op is not None:
+            op = st.op
+            known = lambda m: "0." if zero.get(m[1], 0) >= op.n else m[0]  # noqa: E731
+            op = dataclasses.replace(op, expr=re.sub(r"@(\w+)@", known, op.expr),
+                                     reads=frozenset(r for r in op.reads if zero.get(r, 0) < op.n))
+            if _ZERO.fullmatch(op.expr):
+                zero[op.target] = max(zero.get(op.target, 0), op.n)
+            else:
+                zero.pop(op.target, None)
+            out.append(_statement_of(op, st.text))
+            continue
+        product = _PRODUCT.match(st.text.strip())
+        if set_products and product and zero.get(product["z"], 0) >= int(product["nr"]) * int(product["ny"]):
+            text = st.text.replace("casadi_mtimes_dense(", "llnn_mtimes(").replace(", 0);", ", 0, 1);")
+            st = _Statement(text, None, st.tokens, (product["z"], int(product["nr"]) * int(product["ny"]),
+                                                    frozenset([product["x"], product["y"]])))
+            zero.pop(product["z"])
+        else:
+            for name in st.tokens:
+                zero.pop(name, None)
+        out.append(st)
+    return out
+
+
+def _live_after(name: str, n: int, rest: list[_Statement]) -> bool:
     """Whether elements < n of buffer ``name`` may be read by the statements ``rest``: no if the
     first statement naming it overwrites all of them without reading it, or none names it."""
-    for _, op, tokens in rest:
-        if name in tokens:
-            return not (op is not None and op.target == name and op.n >= n and name not in op.reads)
+    for st in rest:
+        if name in st.tokens:
+            over = st.overwrites
+            return not (over is not None and over[0] == name and over[1] >= n and name not in over[2])
     return False
 
 
 def _fused_loop(run: list[_Elementwise], live, indent: str) -> str:
-    """One ``omp simd`` loop doing ``run`` element by element, storing the buffers in ``live``."""
+    """One ``omp simd`` loop doing ``run`` element by element, storing the buffers in ``live``
+    ('' if none is)."""
     current, lines = {}, []
     for k, op in enumerate(run):
         expr = re.sub(r"@(\w+)@", lambda m: current.get(m[1], f"{m[1]}[l]"), op.expr)
         expr = re.sub(r"\bcasadi_f(min|max)\(", r"llnn_f\1(", expr)
         lines.append(f"{indent}    casadi_real e{k} = {expr};")
         current[op.target] = f"e{k}"
-    lines += [f"{indent}    {name}[l] = {current[name]};" for name in current if name in live]
+    stores = [f"{indent}    {name}[l] = {current[name]};" for name in current if name in live]
+    if not stores:
+        return ""
     return (f"{indent}{{ /* llnn-sym: {len(run)} elementwise loops fused */\n{indent}  casadi_int l;\n"
-            f"{indent}  _Pragma(\"omp simd\")\n{indent}  for (l=0; l<{run[0].n}; ++l) {{\n" + "\n".join(lines)
-            + f"\n{indent}  }}\n{indent}}}")
+            f"{indent}  _Pragma(\"omp simd\")\n{indent}  for (l=0; l<{run[0].n}; ++l) {{\n"
+            + "\n".join(lines + stores) + f"\n{indent}  }}\n{indent}}}")
 
 
-def _fuse_body(body: str) -> str:
-    statements = _statements(body)
-    parsed = [(s, _parse(s) if "\n" not in s else None, set(_TOKEN.findall(s))) for s in statements]
+def _fuse_body(body: str, set_products: bool) -> str:
+    texts = _statements(body)
+    indent = next((re.match(r"\s*", t)[0] for t in texts if t.strip()), "  ")
+    statements = _zero_products([_statement(t) for t in texts], set_products)
     out, k = [], 0
-    while k < len(parsed):
-        if parsed[k][1] is None:
-            out.append(parsed[k][0])
+    while k < len(statements):
+        if statements[k].op is None:
+            out.append(statements[k].text)
             k += 1
             continue
         run, moved, used, j = [], [], set(), k
-        while j < len(parsed):
-            text, op, tokens = parsed[j]
-            constant = _CONSTANT.match(text.strip())
-            if op is not None and op.n == parsed[k][1].n:
-                run.append(op)
-                used |= tokens
-            elif text.lstrip().startswith("/*") or (constant and constant["v"] not in used):
-                moved.append(text)
+        while j < len(statements):
+            st = statements[j]
+            constant = _CONSTANT.match(st.text.strip())
+            if st.op is not None and st.op.n == statements[k].op.n:
+                run.append(st.op)
+                used |= st.tokens
+            elif st.text.lstrip().startswith("/*") or (constant and constant["v"] not in used):
+                moved.append(st.text)
             else:
                 break
             j += 1
-        indent = re.match(r"\s*", parsed[k][0])[0]
-        written = {op.target for op in run}
-        live = {name for name in written if _live_after(name, run[0].n, parsed[j:])}
-        out += moved + [_fused_loop(run, live, indent)]
+        live = {op.target for op in run if _live_after(op.target, run[0].n, statements[j:])}
+        out += moved + [loop for loop in [_fused_loop(run, live, indent)] if loop]
         k = j
     return "\n".join(out)
 
 
-def fuse_elementwise(source: str) -> str:
+def fuse_elementwise(source: str, set_products: bool = False) -> str:
     """``source`` (C code generated by CasADi) with each run of elementwise loops of equal length
-    in its functions ``casadi_fN`` fused into one vectorizable loop (see the module docstring)."""
+    in its functions ``casadi_fN`` fused into one vectorizable loop (see the module docstring).
+    ``set_products``: the source defines ``llnn_mtimes`` (``export.codegen``), to be called with
+    set = 1 for products into buffers known to be zero."""
     pieces, position = [], 0
     for k, header in enumerate(_FUNCTION.finditer(source)):
         if k == 0:
             pieces, position = [source[:header.start()], _MINMAX], header.start()
         start = header.end() + 1
         end = source.index("\n}\n", start)
-        pieces += [source[position:start], _fuse_body(source[start:end])]
+        pieces += [source[position:start], _fuse_body(source[start:end], set_products)]
         position = end
     return _HELPER.sub(r"static \1 \2", "".join(pieces) + source[position:])

@@ -255,19 +255,23 @@ def test_vector_math_library_equals_scalar_math(tmp_path, activation):
 def test_tuned_dense_product_kernel_equals_numpy(tmp_path):
     """Every branch of the replaced casadi_mtimes_dense (row vector, panels of 64 and 16 rows,
     32 x 6 blocks with the columns and rows left over, leftover rows, few-row dot products)
-    against numpy."""
+    against numpy, writing the product (into zeros: ``llnn_mtimes`` with set = 1) and adding
+    it to a matrix."""
     from export.codegen import generate_c
 
     rng = np.random.default_rng(0)
-    shapes = [(1, 7), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (150, 30), (5, 300)]
+    shapes = [(1, 7), (1, 20), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (150, 30), (5, 300)]
     functions, cases = {}, []
     for i, (rows, inner) in enumerate(shapes):
         for cols in (1, 2, 3, 5, 6, 13):
-            W, x = rng.normal(size=(rows, inner)), ca.MX.sym("x", inner, cols)
+            W, x, z = rng.normal(size=(rows, inner)), ca.MX.sym("x", inner, cols), ca.MX.sym("z", rows, cols)
             name = f"p{i}_{cols}"
-            functions[name] = ca.Function(name, [x], [ca.mtimes(ca.MX(ca.DM(W)), x)])
-            cases.append((name, W, rng.normal(size=(inner, cols))))
-    library = generate_c(functions, tmp_path, name="products").library
-    for name, W, x in cases:
-        got = np.array(ca.external(name, str(library))(x))
-        np.testing.assert_allclose(got, W @ x, rtol=1e-12, atol=1e-12, err_msg=name)
+            functions[name] = ca.Function(name, [x, z], [ca.mtimes(ca.MX(ca.DM(W)), x),
+                                                         ca.mac(ca.MX(ca.DM(W)), x, z)])
+            cases.append((name, W, rng.normal(size=(inner, cols)), rng.normal(size=(rows, cols))))
+    build = generate_c(functions, tmp_path, name="products")
+    assert "llnn_mtimes(" in build.source.read_text()
+    for name, W, x, z in cases:
+        product, added = (np.array(r) for r in ca.external(name, str(build.library))(x, z))
+        np.testing.assert_allclose(product, W @ x, rtol=1e-12, atol=1e-12, err_msg=name)
+        np.testing.assert_allclose(added, W @ x + z, rtol=1e-12, atol=1e-12, err_msg=name)
