@@ -71,12 +71,23 @@ _KERNEL = """static void llnn_mtimes(const casadi_real* x, casadi_int nrow_x, ca
       }
     }
   } else if (nrow_x == 1 && ncol_x < 16) {
-    /* row vector times a matrix of few rows (a first layer): a row of y at a time, all columns in parallel */
+    /* row vector times a matrix of few rows (a first layer): all columns in parallel, with a
+       constant stride for two or three rows (vector permutations instead of gathers) */
     if (set) for (i=0; i<ncol_y; ++i) z[i] = 0;
-    for (k=0; k<ncol_x; ++k) {
-      const casadi_real a = x[k], *yk = y + k;
+    if (ncol_x == 2) {
+      const casadi_real a = x[0], b = x[1];
       _Pragma("omp simd")
-      for (i=0; i<ncol_y; ++i) z[i] += a * yk[i*ncol_x];
+      for (i=0; i<ncol_y; ++i) z[i] += a * y[2*i] + b * y[2*i+1];
+    } else if (ncol_x == 3) {
+      const casadi_real a = x[0], b = x[1], c = x[2];
+      _Pragma("omp simd")
+      for (i=0; i<ncol_y; ++i) z[i] += a * y[3*i] + b * y[3*i+1] + c * y[3*i+2];
+    } else {
+      for (k=0; k<ncol_x; ++k) {
+        const casadi_real a = x[k], *yk = y + k;
+        _Pragma("omp simd")
+        for (i=0; i<ncol_y; ++i) z[i] += a * yk[i*ncol_x];
+      }
     }
   } else if (nrow_x == 1) {
     /* row vector times matrix: four dot products at a time hide the FMA latency */
@@ -118,6 +129,7 @@ _KERNEL = """static void llnn_mtimes(const casadi_real* x, casadi_int nrow_x, ca
         const casadi_real *xk = x + j0;
         v8 a[8] = {{0}}, b[8] = {{0}};
         for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          for (q=0; q<8; ++q) __builtin_prefetch(xk + 8*nrow_x + 8*q);  /* 8 columns ahead: +6 % from L2 */
           for (q=0; q<8; ++q) {
             v8 p = *(const v8*)(xk + 8*q);
             a[q] += p * c0[k];

@@ -260,7 +260,7 @@ def test_tuned_dense_product_kernel_equals_numpy(tmp_path):
     from export.codegen import generate_c
 
     rng = np.random.default_rng(0)
-    shapes = [(1, 7), (1, 20), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (150, 30), (5, 300)]
+    shapes = [(1, 2), (1, 3), (1, 7), (1, 20), (2, 40), (3, 9), (16, 5), (33, 20), (70, 64), (128, 128), (150, 30), (5, 300)]
     functions, cases = {}, []
     for i, (rows, inner) in enumerate(shapes):
         for cols in (1, 2, 3, 5, 6, 13):
