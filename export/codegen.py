@@ -14,14 +14,16 @@ derivatives.
 The networks' cost is in CasADi's dense matrix product kernel
 ``casadi_mtimes_dense``, whose generic loops accumulate into memory through a
 run-time stride and do not vectorize. :func:`generate_c` replaces that one
-kernel's body by an equivalent one (same arguments, same result up to the order
-of summation) that accumulates in registers over contiguous memory, with
-``omp simd`` reductions that ``-fopenmp-simd`` turns into vector instructions
-(without it the pragmas are ignored). Where the toolchain has glibc's vector math
-library, the activations' ``erf``, ``exp``, ... are declared to have SIMD variants, so
-CasADi's elementwise loops evaluate 8 of them per call (:func:`vector_math_flags`; libmvec's
-functions are accurate to 4 ulp). Every compiled library is checked against
-the CasADi functions before it is accepted (``export.folder``).
+kernel's body by a call of an equivalent one, ``llnn_mtimes`` (same arguments, same
+result up to the order of summation), that accumulates in register blocks over contiguous
+memory (32 x 6 blocks for many columns, 64-row panels for one or two), with ``omp simd``
+loops that ``-fopenmp-simd`` turns into vector instructions (without it the pragmas are
+ignored). CasADi's elementwise loops are fused, one loop per run of them, and products into
+cleared accumulators write instead of adding (:mod:`export.fusion`). Where the toolchain has
+glibc's vector math library, the activations' ``erf``, ``exp``, ... are declared to have SIMD
+variants, so the elementwise loops evaluate 8 of them per call (:func:`vector_math_flags`;
+libmvec's functions are accurate to 4 ulp). Every compiled library is checked against the
+CasADi functions before it is accepted (``export.folder``).
 """
 from __future__ import annotations
 
@@ -317,12 +319,12 @@ def generate_c(
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
 
-    With ``tune``, the dense product kernel is replaced (see the module docstring).
+    With ``tune``, the dense product kernel is replaced and the elementwise loops are fused (see the
+    module docstring).
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
     library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
     ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
-    ``NAME_batch.c`` of the same library, compiled at -O2 where the flags say -O3 (as fast, in
-    half the compile time).
+    ``NAME_batch.c`` of the same library.
 
     Raises
     ------
@@ -365,8 +367,7 @@ def compile_build(build: CBuild, name: str = "rom") -> CBuild:
         return dataclasses.replace(
             build, message="no C compiler found (set CC, or install gcc); C sources written, library not compiled")
     library = build.source.parent / f"lib{name}.so"
-    moderate = [build.batch_source] if build.batch_source else []
-    command = compile_library(compiler, build_sources(build), library, moderate=moderate)
+    command = compile_library(compiler, build_sources(build), library)
     return dataclasses.replace(build, library=library, compiler=compiler, command=command,
                                message=f"compiled {library.name}")
 
@@ -402,11 +403,8 @@ def vector_math_flags() -> str:
     return wanted if ran else ""
 
 
-def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=(), moderate=()) -> str:
+def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
     """Compile C ``sources`` (in ``library``'s folder) to the shared ``library``; the commands run.
-
-    Sources in ``moderate`` get -O2 where the flags say -O3 (large units whose speed does not
-    gain from -O3, at half the compile time: the batched functions').
 
     Each source is compiled to an object file by its own compiler process, as many at
     a time as there are cores, then linked; the objects are removed. The flag sets
@@ -420,8 +418,7 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
     folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
     objects = [folder / f"{Path(s).stem}.o" for s in sources]
     for flags in flag_sets or compile_flags():
-        level = {s: ["-O2" if f == "-O3" and s in moderate else f for f in shlex.split(flags)] for s in sources}
-        commands = [[compiler, *level[s], "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
+        commands = [[compiler, *shlex.split(flags), "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
                     for s, o in zip(sources, objects)]
         with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
             runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),

@@ -47,8 +47,9 @@ BATCH_CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 }
 #: the batch size ``llnn export`` builds them for unless told otherwise
 DEFAULT_BATCH = 256
-#: columns evaluated together inside a batched function (measured fastest on a 2 MiB L2 core)
-CHUNK = 128
+#: columns evaluated together inside a batched function (measured fastest with the fused elementwise
+#: code, 6.3 against 6.7-7.1 us per state at 128 columns: `benchmarks/RESULTS.md`)
+CHUNK = 64
 
 
 def batch_unsupported(config: ModelConfig) -> str | None:
