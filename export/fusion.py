@@ -31,12 +31,20 @@ _LOOP = re.compile(rf"for \(i=0, rr=(?P<rr>w\d+)(?:, cr=(?P<cr>{_BUFFER}))?(?:, 
 _FILL = re.compile(r"casadi_fill\((?P<x>w\d+), (?P<n>\d+), (?P<v>[-+.e\d]+)\);$")
 _CLEAR = re.compile(r"casadi_clear\((?P<x>w\d+), (?P<n>\d+)\);$")
 _COPY = re.compile(rf"casadi_copy\((?P<x>{_BUFFER}), (?P<n>\d+), (?P<y>w\d+)\);$")
+#: a contiguous part of a buffer (a column of a block, say) copied out
+_SLICE = re.compile(rf"for \(rr=(?P<rr>w\d+), cs=(?P<cs>{_BUFFER})\+(?P<a>\d+); cs!=(?P=cs)\+(?P<b>\d+); cs\+=1\) "
+                    r"\*rr\+\+ = \*cs;$")
+#: a concatenation: the cursor set, then buffers copied one after the other
+_CURSOR = re.compile(r"rr=(?P<rr>w\d+);$")
+_APPEND = re.compile(rf"for \(i=0, cs=(?P<cs>{_BUFFER}); i<(?P<n>\d+); \+\+i\) \*rr\+\+ = \*cs\+\+;$")
+_SETS_CURSOR = re.compile(r"^(?:for \((?:i=0, )?)?rr=")
 #: a constant assigned to a scalar or a pointer (no buffer read): movable in front of a run
 _CONSTANT = re.compile(r"(?P<v>w\d+|wr\d+) = (?:[-+.e\d]+|casadi_c\d+|arg\[\d+\] \? arg\[\d+\] : casadi_zeros);$")
 _TARGET = re.compile(r"^\(?\*rr\+\+\)?\s*(?P<op>[-+*/]?=)\s*(?P<rhs>.*)$")
 _OPERAND = {"cr": re.compile(r"\(\*cr\+\+\)|\*cr\+\+|\bcr\[i\]"), "cs": re.compile(r"\(\*cs\+\+\)|\*cs\+\+|\bcs\[i\]")}
 _LEFTOVER = re.compile(r"\b(?:rr|cr|cs|ct|i|j)\b")
 _TOKEN = re.compile(r"\b\w+\b")
+_REFERENCE = re.compile(r"@([\w+]+)@")
 _ZERO = re.compile(r"\(?0\.\)?")
 _PRODUCT = re.compile(r"casadi_mtimes_dense\((?P<x>\w+), (?P<nr>\d+), \d+, (?P<y>\w+), (?P<ny>\d+), (?P<z>w\d+), 0\);$")
 _FUNCTION = re.compile(r"^static int casadi_f\d+\(.*\) \{$", re.M)
@@ -53,7 +61,8 @@ static inline casadi_real llnn_fmax(casadi_real x, casadi_real y) { return x > y
 
 @dataclasses.dataclass
 class _Elementwise:
-    """``target[i] = expr`` for i < n; ``expr`` refers to element i of a buffer X as ``@X@``."""
+    """``target[i] = expr`` for i < n; ``expr`` refers to element i of a buffer X as ``@X@``.
+    Buffers are named ``wN``, or ``wN+K`` for the part of wN from element K on."""
 
     target: str
     n: int
@@ -70,6 +79,9 @@ def _parse(line: str) -> _Elementwise | None:
         return _Elementwise(m["x"], int(m["n"]), "0.", frozenset())
     if m := _COPY.match(text):
         return _Elementwise(m["y"], int(m["n"]), f"@{m['x']}@", frozenset([m["x"]]))
+    if m := _SLICE.match(text):
+        part = _part(m["cs"], int(m["a"]))
+        return _Elementwise(m["rr"], int(m["b"]) - int(m["a"]), f"@{part}@", frozenset([part]))
     m = _LOOP.match(text)
     if m is None:
         return None
@@ -85,6 +97,48 @@ def _parse(line: str) -> _Elementwise | None:
     if target["op"] != "=":
         rhs, reads = f"@{m['rr']}@ {target['op'][0]} ({rhs})", reads | {m["rr"]}
     return _Elementwise(m["rr"], int(m["n"]), rhs, frozenset(reads))
+
+
+def _part(name: str, offset: int) -> str:
+    return f"{name}+{offset}" if offset else name
+
+
+def _base(name: str) -> str:
+    return name.split("+")[0]
+
+
+def _element(name: str) -> str:
+    """Element l of buffer ``name`` (``wN`` or ``wN+K``) in C."""
+    base, _, offset = name.partition("+")
+    return f"{base}[l+{offset}]" if offset else f"{base}[l]"
+
+
+def _overlap(a: str, b: str, n: int) -> bool:
+    """Whether elements < n of the parts a and b of one buffer are different but overlap."""
+    if _base(a) != _base(b) or a == b:
+        return False
+    offset = lambda name: int(name.partition("+")[2] or 0)  # noqa: E731
+    return abs(offset(a) - offset(b)) < n
+
+
+def _concatenations(texts: list[str]) -> list:
+    """``texts`` with each concatenation (``rr=wN;`` and the copies after it) as elementwise
+    copies into parts of wN, where nothing after them uses the cursor rr."""
+    out, k = [], 0
+    while k < len(texts):
+        cursor = _CURSOR.match(texts[k].strip())
+        j, copies, offset = k + 1, [], 0
+        while cursor and j < len(texts) and (m := _APPEND.match(texts[j].strip())):
+            copies.append(_Elementwise(_part(cursor["rr"], offset), int(m["n"]), f"@{m['cs']}@", frozenset([m["cs"]])))
+            offset, j = offset + int(m["n"]), j + 1
+        after = next((t.strip() for t in texts[j:] if not t.lstrip().startswith("/*")), "")
+        if copies and ("rr" not in _TOKEN.findall(after) or _SETS_CURSOR.match(after)):
+            out += [_statement_of(op, texts[k + 1 + c]) for c, op in enumerate(copies)]
+            k = j
+        else:
+            out.append(_statement(texts[k]))
+            k += 1
+    return out
 
 
 def _statements(body: str) -> list[str]:
@@ -126,24 +180,29 @@ def _statement(text: str) -> _Statement:
 
 
 def _statement_of(op: _Elementwise, text: str = "") -> _Statement:
-    return _Statement(text, op, set(_TOKEN.findall(op.expr)) | {op.target}, (op.target, op.n, op.reads))
+    return _Statement(text, op, set(_TOKEN.findall(op.expr)) | {op.target, _base(op.target)},
+                      (op.target, op.n, op.reads))
 
 
 def _zero_products(statements: list[_Statement], set_products: bool) -> list[_Statement]:
     """``statements`` with reads of buffers known to be zero replaced by 0, and (``set_products``)
     each product accumulating into a buffer known to be zero (CasADi's ``mac`` with a cleared
     accumulator) by ``llnn_mtimes(..., set = 1)``, which writes the product instead."""
-    zero, out = {}, []  # buffer -> number of leading elements known to be zero
+    zero, out = {}, []  # buffer (part) -> number of leading elements known to be zero
+
+    def forget(base):
+        for name in [name for name in zero if _base(name) == base]:
+            del zero[name]
+
     for st in statements:
         if st.op is not None:
             op = st.op
             known = lambda m: "0." if zero.get(m[1], 0) >= op.n else m[0]  # noqa: E731
-            op = dataclasses.replace(op, expr=re.sub(r"@(\w+)@", known, op.expr),
+            op = dataclasses.replace(op, expr=_REFERENCE.sub(known, op.expr),
                                      reads=frozenset(r for r in op.reads if zero.get(r, 0) < op.n))
+            forget(_base(op.target))
             if _ZERO.fullmatch(op.expr):
-                zero[op.target] = max(zero.get(op.target, 0), op.n)
-            else:
-                zero.pop(op.target, None)
+                zero[op.target] = op.n
             out.append(_statement_of(op, st.text))
             continue
         product = _PRODUCT.match(st.text.strip())
@@ -151,10 +210,10 @@ def _zero_products(statements: list[_Statement], set_products: bool) -> list[_St
             text = st.text.replace("casadi_mtimes_dense(", "llnn_mtimes(").replace(", 0);", ", 0, 1);")
             st = _Statement(text, None, st.tokens, (product["z"], int(product["nr"]) * int(product["ny"]),
                                                     frozenset([product["x"], product["y"]])))
-            zero.pop(product["z"])
+            forget(product["z"])
         else:
             for name in st.tokens:
-                zero.pop(name, None)
+                forget(name)
         out.append(st)
     return out
 
@@ -163,9 +222,10 @@ def _live_after(name: str, n: int, rest: list[_Statement]) -> bool:
     """Whether elements < n of buffer ``name`` may be read by the statements ``rest``: no if the
     first statement naming it overwrites all of them without reading it, or none names it."""
     for st in rest:
-        if name in st.tokens:
+        if _base(name) in st.tokens:
             over = st.overwrites
-            return not (over is not None and over[0] == name and over[1] >= n and name not in over[2])
+            return not (over is not None and over[0] == name and over[1] >= n
+                        and all(_base(r) != _base(name) for r in over[2]))
     return False
 
 
@@ -174,11 +234,11 @@ def _fused_loop(run: list[_Elementwise], live, indent: str) -> str:
     ('' if none is)."""
     current, lines = {}, []
     for k, op in enumerate(run):
-        expr = re.sub(r"@(\w+)@", lambda m: current.get(m[1], f"{m[1]}[l]"), op.expr)
+        expr = _REFERENCE.sub(lambda m: current.get(m[1], _element(m[1])), op.expr)
         expr = re.sub(r"\bcasadi_f(min|max)\(", r"llnn_f\1(", expr)
         lines.append(f"{indent}    casadi_real e{k} = {expr};")
         current[op.target] = f"e{k}"
-    stores = [f"{indent}    {name}[l] = {current[name]};" for name in current if name in live]
+    stores = [f"{indent}    {_element(name)} = {current[name]};" for name in current if name in live]
     if not stores:
         return ""
     return (f"{indent}{{ /* llnn-sym: {len(run)} elementwise loops fused */\n{indent}  casadi_int l;\n"
@@ -189,7 +249,7 @@ def _fused_loop(run: list[_Elementwise], live, indent: str) -> str:
 def _fuse_body(body: str, set_products: bool) -> str:
     texts = _statements(body)
     indent = next((re.match(r"\s*", t)[0] for t in texts if t.strip()), "  ")
-    statements = _zero_products([_statement(t) for t in texts], set_products)
+    statements = _zero_products(_concatenations(texts), set_products)
     out, k = [], 0
     while k < len(statements):
         if statements[k].op is None:
@@ -200,7 +260,9 @@ def _fuse_body(body: str, set_products: bool) -> str:
         while j < len(statements):
             st = statements[j]
             constant = _CONSTANT.match(st.text.strip())
-            if st.op is not None and st.op.n == statements[k].op.n:
+            n = statements[k].op.n
+            if st.op is not None and st.op.n == n and not any(
+                    _overlap(a, b, n) for a in st.op.reads | {st.op.target} for op in run for b in op.reads | {op.target}):
                 run.append(st.op)
                 used |= st.tokens
             elif st.text.lstrip().startswith("/*") or (constant and constant["v"] not in used):

@@ -11,15 +11,16 @@ needs_cc = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
 
 def _elementwise_function(width: int) -> ca.Function:
     """A layer and the elementwise forms CasADi generates (binary, scalar-times, in-place,
-    unary calls, if_else, fmin / fmax, comparisons, fills), on (width, 3) blocks, with products
-    into zeros and into a live accumulator between runs."""
+    unary calls, if_else, fmin / fmax, comparisons, fills, columns copied out, concatenations),
+    on (width, 3) blocks, with products into zeros and into a live accumulator between runs."""
     x, y = ca.MX.sym("x", width, 3), ca.MX.sym("y", width, 3)
     W = ca.MX(ca.DM(np.random.default_rng(0).normal(size=(width, width))))
     a = ca.mtimes(W, x) + 0.5
     b = ca.erf(a * 0.7) * ca.exp(-a * a) + ca.fmin(a, 0.3) - ca.fmax(y, -0.2) / (1 + y * y)
     c = ca.if_else(a > 0, ca.log1p(ca.exp(ca.fmin(a, 20))), ca.tanh(b), False) + ca.sqrt(ca.fabs(y))
     d = ca.mac(W, c, b)  # adds to b, which stays live
-    return ca.Function("f", [x, y], [d * c + ca.DM.ones(width, 3), ca.sum1(b), a >= y])
+    both = ca.mtimes(W, ca.horzcat(ca.erf(d[:, 1]), c[:, 2] * d[:, 0]))  # columns out, concatenated in
+    return ca.Function("f", [x, y], [d * c + ca.DM.ones(width, 3), ca.sum1(b), a >= y, both[:, 0] * both[:, 1]])
 
 
 @needs_cc
@@ -27,7 +28,8 @@ def _elementwise_function(width: int) -> ca.Function:
 def test_fused_code_equals_casadi(tmp_path, width):
     f = _elementwise_function(width)
     build = generate_c({"f": f}, tmp_path, name="fused")
-    assert "elementwise loops fused" in build.source.read_text()
+    source = build.source.read_text()
+    assert "elementwise loops fused" in source and f"[l+{width}]" in source  # a part of a buffer
     rng = np.random.default_rng(1)
     x, y = rng.normal(scale=3, size=(width, 3)), rng.normal(size=(width, 3))
     y[0, 0] = np.nan  # fmax(nan, -0.2) is -0.2 in C99 and in the fused selection
