@@ -46,6 +46,7 @@ _LEFTOVER = re.compile(r"\b(?:rr|cr|cs|ct|i|j)\b")
 _TOKEN = re.compile(r"\b\w+\b")
 _REFERENCE = re.compile(r"@([\w+]+)@")
 _ZERO = re.compile(r"\(?0\.\)?")
+_LITERAL = re.compile(r"\(?[-+.e\d]+\)?")
 _PRODUCT = re.compile(r"casadi_mtimes_dense\((?P<x>\w+), (?P<nr>\d+), \d+, (?P<y>\w+), (?P<ny>\d+), (?P<z>w\d+), 0\);$")
 _FUNCTION = re.compile(r"^static int casadi_f\d+\(.*\) \{$", re.M)
 #: CasADi's helper functions (casadi_sq, casadi_fmin, ...), external by default: static, so that the
@@ -184,32 +185,34 @@ def _statement_of(op: _Elementwise, text: str = "") -> _Statement:
                       (op.target, op.n, op.reads))
 
 
-def _zero_products(statements: list[_Statement], set_products: bool) -> list[_Statement]:
-    """``statements`` with reads of buffers known to be zero replaced by 0, and (``set_products``)
-    each product accumulating into a buffer known to be zero (CasADi's ``mac`` with a cleared
-    accumulator) by ``llnn_mtimes(..., set = 1)``, which writes the product instead."""
-    zero, out = {}, []  # buffer (part) -> number of leading elements known to be zero
+def _constant_folded(statements: list[_Statement], set_products: bool) -> list[_Statement]:
+    """``statements`` with reads of buffers known to hold one constant (fills, clears, copies of
+    them) replaced by that constant, and (``set_products``) each product accumulating into a
+    buffer known to be zero (CasADi's ``mac`` with a cleared accumulator) by
+    ``llnn_mtimes(..., set = 1)``, which writes the product instead."""
+    known, out = {}, []  # buffer (part) -> (number of leading elements known, their value)
 
     def forget(base):
-        for name in [name for name in zero if _base(name) == base]:
-            del zero[name]
+        for name in [name for name in known if _base(name) == base]:
+            del known[name]
 
     for st in statements:
         if st.op is not None:
             op = st.op
-            known = lambda m: "0." if zero.get(m[1], 0) >= op.n else m[0]  # noqa: E731
-            op = dataclasses.replace(op, expr=_REFERENCE.sub(known, op.expr),
-                                     reads=frozenset(r for r in op.reads if zero.get(r, 0) < op.n))
+            value = lambda m: known[m[1]][1] if known.get(m[1], (0,))[0] >= op.n else m[0]  # noqa: E731
+            op = dataclasses.replace(op, expr=_REFERENCE.sub(value, op.expr),
+                                     reads=frozenset(r for r in op.reads if known.get(r, (0,))[0] < op.n))
             forget(_base(op.target))
-            if _ZERO.fullmatch(op.expr):
-                zero[op.target] = op.n
+            if _LITERAL.fullmatch(op.expr):
+                known[op.target] = (op.n, op.expr)
             out.append(_statement_of(op, st.text))
             continue
         product = _PRODUCT.match(st.text.strip())
-        if set_products and product and zero.get(product["z"], 0) >= int(product["nr"]) * int(product["ny"]):
+        size = int(product["nr"]) * int(product["ny"]) if product else 0
+        accumulator = known.get(product["z"], (0, "")) if product else (0, "")
+        if set_products and product and accumulator[0] >= size and _ZERO.fullmatch(accumulator[1]):
             text = st.text.replace("casadi_mtimes_dense(", "llnn_mtimes(").replace(", 0);", ", 0, 1);")
-            st = _Statement(text, None, st.tokens, (product["z"], int(product["nr"]) * int(product["ny"]),
-                                                    frozenset([product["x"], product["y"]])))
+            st = _Statement(text, None, st.tokens, (product["z"], size, frozenset([product["x"], product["y"]])))
             forget(product["z"])
         else:
             for name in st.tokens:
@@ -249,7 +252,7 @@ def _fused_loop(run: list[_Elementwise], live, indent: str) -> str:
 def _fuse_body(body: str, set_products: bool) -> str:
     texts = _statements(body)
     indent = next((re.match(r"\s*", t)[0] for t in texts if t.strip()), "  ")
-    statements = _zero_products(_concatenations(texts), set_products)
+    statements = _constant_folded(_concatenations(texts), set_products)
     out, k = [], 0
     while k < len(statements):
         if statements[k].op is None:
