@@ -8,9 +8,12 @@ operand, e.g. for an activation on a (128, B) block::
     for (i=0, rr=w27, cs=w22; i<16384; ++i) *rr++ = erf( *cs++ );
 
 so an activation and its derivatives make a dozen passes over memory. :func:`fuse_elementwise`
-rewrites each run of consecutive elementwise loops of equal length (with the fills, clears and
-copies between them) as one ``omp simd`` loop: each element is computed through the whole run
-in registers, and only the buffers read after the run are stored. The operations, their
+rewrites each run of consecutive elementwise loops of equal length (with the fills, clears,
+copies, columns copied out of a block and concatenations between them) as one ``omp simd``
+loop: each element is computed through the whole run in registers, and only the buffers read
+after the run are stored. Reads of buffers that hold one constant (a fill, a clear) become that
+constant, and a product into a cleared accumulator (CasADi's ``mac`` of zeros) writes its result
+instead of adding it, so the zeros are neither written nor copied. The operations, their
 operands and their order per element are CasADi's, so the results are the same bit for bit
 (up to the compiler's contraction of products and sums into FMAs, as before).
 
