@@ -21,6 +21,8 @@ model of the paper's two-dof size until it exists: V 3 x 128, encoder/decoder
   matrices (the weights) its products read, both for (c) and (c''), and the rate (d)
   achieves; the time one core needs to read those bytes from cache (a vectorized sum over
   an array of that size, compiled with the same flags): the bound of a one-state ``ode``;
+  and the core's float64 peak (16 independent chains of 8-lane fused multiply-adds in
+  registers, same flags): the bound of any FLOP rate;
 * (e) the batched ``ode_batch`` of the library (exported with ``--batch``, default
   1024 states per call, networks as matrix-matrix products) per state, against the
   torch fast path evaluating the same states as one batch, and its FLOP rate
@@ -75,19 +77,51 @@ double sweep(const double* a, long n, long reps) {
 """
 
 
+_FMA_KERNEL = """
+typedef double v8 __attribute__((vector_size(64)));
+double fma_chains(double m, double c, long reps) {
+  v8 a[16];
+  for (int q = 0; q < 16; ++q) for (int k = 0; k < 8; ++k) a[q][k] = q + k;
+  for (long r = 0; r < reps; ++r)
+    for (int q = 0; q < 16; ++q) a[q] = a[q] * m + c;
+  double t = 0;
+  for (int q = 0; q < 16; ++q) t += a[q][0];
+  return t;
+}
+"""
+
+
+def _compiled(source: str, folder: Path, name: str, argtypes):
+    """The C function ``name`` of ``source``, compiled with the library's flags into ``folder``."""
+    import ctypes
+
+    from export.codegen import compile_library, find_compiler
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.c").write_text(source)
+    compile_library(find_compiler(), [folder / f"{name}.c"], folder / f"lib{name}.so")
+    function = getattr(ctypes.CDLL(str(folder / f"lib{name}.so")), name)
+    function.restype, function.argtypes = ctypes.c_double, argtypes
+    return function
+
+
+def fma_peak(folder: Path) -> float:
+    """FLOP per second of one core's fused multiply-adds on 8 float64 lanes, 16 independent chains
+    in registers (the peak of any kernel), compiled with the library's flags; best of 5."""
+    import ctypes
+
+    chains = _compiled(_FMA_KERNEL, folder, "fma_chains", [ctypes.c_double, ctypes.c_double, ctypes.c_long])
+    reps = 20_000_000
+    return 16 * 8 * 2 * reps / best_time(lambda: chains(1.0000001, 1e-9, reps), 1)
+
+
 def read_bandwidth(nbytes: int, folder: Path) -> float:
     """Bytes per second one core reads from an array of ``nbytes`` that stays in cache (the
     bound of a kernel that streams that many bytes of weights per call), by a vectorized sum
     compiled with the library's flags; best of 5."""
     import ctypes
 
-    from export.codegen import compile_library, find_compiler
-
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "read.c").write_text(_READ_KERNEL)
-    compile_library(find_compiler(), [folder / "read.c"], folder / "libread.so")
-    sweep = ctypes.CDLL(str(folder / "libread.so")).sweep
-    sweep.restype, sweep.argtypes = ctypes.c_double, [ctypes.c_void_p, ctypes.c_long, ctypes.c_long]
+    sweep = _compiled(_READ_KERNEL, folder, "sweep", [ctypes.c_void_p, ctypes.c_long, ctypes.c_long])
     count = nbytes // 256 * 32  # whole 32-double blocks
     data = np.ones(count + 8)
     start = data.ctypes.data + (-data.ctypes.data) % 64
@@ -288,7 +322,7 @@ def main(argv=None) -> dict:
     np.testing.assert_allclose(ad_out, xdot_np, rtol=1e-12)
     bar.update()
     flops, ad_flops = ode_flops(vm), ode_flops(ad_ode)
-    bandwidth = read_bandwidth(flops["weight_bytes"], tmp / "read")
+    bandwidth, peak = read_bandwidth(flops["weight_bytes"], tmp / "read"), fma_peak(tmp / "fma")
     bar.update()
     batched = batched_speed(resolve_run_dir(run), result.c.library, args.batch)
     bar.update()
@@ -309,6 +343,7 @@ def main(argv=None) -> dict:
         "fused_sweeps_speedup": round(ad_s / ext_s, 2),
         "ode_ad_sweeps_flops": ad_flops,
         "cache_read_gb_per_s": round(bandwidth / 1e9, 1),
+        "core_fma_peak_gflops": round(peak / 1e9, 1),
         "ode_weight_read_bound_us": round(flops["weight_bytes"] / bandwidth * 1e6, 2),
         "c_mapped_ode_us_per_state": round(map_s * 1e6, 2),
         "ode_n_instructions": vm.n_instructions(),
