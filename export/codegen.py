@@ -14,14 +14,16 @@ derivatives.
 The networks' cost is in CasADi's dense matrix product kernel
 ``casadi_mtimes_dense``, whose generic loops accumulate into memory through a
 run-time stride and do not vectorize. :func:`generate_c` replaces that one
-kernel's body by an equivalent one (same arguments, same result up to the order
-of summation) that accumulates in registers over contiguous memory, with
-``omp simd`` reductions that ``-fopenmp-simd`` turns into vector instructions
-(without it the pragmas are ignored). Where the toolchain has glibc's vector math
-library, the activations' ``erf``, ``exp``, ... are declared to have SIMD variants, so
-CasADi's elementwise loops evaluate 8 of them per call (:func:`vector_math_flags`; libmvec's
-functions are accurate to 4 ulp). Every compiled library is checked against
-the CasADi functions before it is accepted (``export.folder``).
+kernel's body by a call of an equivalent one, ``llnn_mtimes`` (same arguments, same
+result up to the order of summation), that accumulates in register blocks over contiguous
+memory (32 x 6 blocks for many columns, 64-row panels for one or two), with ``omp simd``
+loops that ``-fopenmp-simd`` turns into vector instructions (without it the pragmas are
+ignored). CasADi's elementwise loops are fused, one loop per run of them, and products into
+cleared accumulators write instead of adding (:mod:`export.fusion`). Where the toolchain has
+glibc's vector math library, the activations' ``erf``, ``exp``, ... are declared to have SIMD
+variants, so the elementwise loops evaluate 8 of them per call (:func:`vector_math_flags`;
+libmvec's functions are accurate to 4 ulp). Every compiled library is checked against the
+CasADi functions before it is accepted (``export.folder``).
 """
 from __future__ import annotations
 
@@ -41,6 +43,8 @@ import casadi as ca
 from llnn_sym.errors import UserError
 from llnn_sym.rom import derivative_functions
 
+from .fusion import fuse_elementwise
+
 #: compiler flags for the shared library; CFLAGS in the environment overrides them
 DEFAULT_CFLAGS = "-O3 -march=native -mprefer-vector-width=512 -fopenmp-simd"
 #: the fallback when a compiler rejects DEFAULT_CFLAGS
@@ -50,9 +54,14 @@ _KERNEL_SIGNATURE = (
     "void casadi_mtimes_dense(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,\n"
     "    const casadi_real* y, casadi_int ncol_y, casadi_real* z, casadi_int tr) {\n"
 )
-_KERNEL_BODY = """  casadi_int i, j, k;
+#: the replacement kernel, ``llnn_mtimes``: ``casadi_mtimes_dense``'s arguments and ``set``: z = x y
+#: instead of z += x y (:func:`export.fusion.fuse_elementwise` calls it so where z is known zero)
+_KERNEL = """static void llnn_mtimes(const casadi_real* x, casadi_int nrow_x, casadi_int ncol_x,
+    const casadi_real* y, casadi_int ncol_y, casadi_real* z, casadi_int tr, int set) {
+  casadi_int i, j, k;
   casadi_real s;
-  /* llnn-sym: z += x y (tr = 0) or z += x' y (tr = 1), dense column-major */
+  /* llnn-sym: z += x y (tr = 0) or z += x' y (tr = 1), dense column-major; z = ... with set */
+#define LLNN_ADD(dst, value) ((dst) = set ? (value) : (dst) + (value))
   if (tr) {
     for (i=0; i<ncol_y; ++i) {
       for (j=0; j<ncol_x; ++j) {
@@ -60,7 +69,26 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         s = 0;
         _Pragma("omp simd reduction(+:s)")
         for (k=0; k<nrow_x; ++k) s += xj[k] * yi[k];
-        z[j + i*ncol_x] += s;
+        LLNN_ADD(z[j + i*ncol_x], s);
+      }
+    }
+  } else if (nrow_x == 1 && ncol_x < 16) {
+    /* row vector times a matrix of few rows (a first layer): all columns in parallel, with a
+       constant stride for two or three rows (vector permutations instead of gathers) */
+    if (set) for (i=0; i<ncol_y; ++i) z[i] = 0;
+    if (ncol_x == 2) {
+      const casadi_real a = x[0], b = x[1];
+      _Pragma("omp simd")
+      for (i=0; i<ncol_y; ++i) z[i] += a * y[2*i] + b * y[2*i+1];
+    } else if (ncol_x == 3) {
+      const casadi_real a = x[0], b = x[1], c = x[2];
+      _Pragma("omp simd")
+      for (i=0; i<ncol_y; ++i) z[i] += a * y[3*i] + b * y[3*i+1] + c * y[3*i+2];
+    } else {
+      for (k=0; k<ncol_x; ++k) {
+        const casadi_real a = x[k], *yk = y + k;
+        _Pragma("omp simd")
+        for (i=0; i<ncol_y; ++i) z[i] += a * yk[i*ncol_x];
       }
     }
   } else if (nrow_x == 1) {
@@ -75,17 +103,17 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         s2 += x[k] * y2[k];
         s3 += x[k] * y3[k];
       }
-      z[i] += s0;
-      z[i+1] += s1;
-      z[i+2] += s2;
-      z[i+3] += s3;
+      LLNN_ADD(z[i], s0);
+      LLNN_ADD(z[i+1], s1);
+      LLNN_ADD(z[i+2], s2);
+      LLNN_ADD(z[i+3], s3);
     }
     for (; i<ncol_y; ++i) {
       const casadi_real *yi = y + i*ncol_x;
       s = 0;
       _Pragma("omp simd reduction(+:s)")
       for (k=0; k<ncol_x; ++k) s += x[k] * yi[k];
-      z[i] += s;
+      LLNN_ADD(z[i], s);
     }
   } else {
     /* matrix times matrix (a network layer on a batch of states, or on a value and its tangent): blocks of 16 rows x 4 columns
@@ -103,18 +131,48 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         const casadi_real *xk = x + j0;
         v8 a[8] = {{0}}, b[8] = {{0}};
         for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          for (q=0; q<8; ++q) __builtin_prefetch(xk + 8*nrow_x + 8*q);  /* 8 columns ahead: +6 % from L2 */
           for (q=0; q<8; ++q) {
             v8 p = *(const v8*)(xk + 8*q);
             a[q] += p * c0[k];
             b[q] += p * c1[k];
           }
         }
-        for (q=0; q<8; ++q) ((v8*)(z + j0))[q] += a[q];
-        if (ncol_y > 1) for (q=0; q<8; ++q) ((v8*)(z + j0 + nrow_x))[q] += b[q];
+        for (q=0; q<8; ++q) LLNN_ADD(((v8*)(z + j0))[q], a[q]);
+        if (ncol_y > 1) for (q=0; q<8; ++q) LLNN_ADD(((v8*)(z + j0 + nrow_x))[q], b[q]);
+      }
+    }
+    /* many columns (a layer on a batch): blocks of 32 rows x 6 columns of z in 24 accumulators,
+       each loaded column of x's 32-row panel (in L1) used for six columns of y */
+    casadi_int i6 = ncol_y >= 6 ? ncol_y - ncol_y % 6 : 0, r32 = i6 ? nrow_x - nrow_x % 32 : 0;
+    casadi_int jj;
+    for (jj=0; jj<r32; jj+=32) {  /* j0 is 0 here: the one- or two-column path did nothing */
+      for (i=0; i<i6; i+=6) {
+        const casadi_real *xk = x + jj, *y0 = y + i*ncol_x;
+        const casadi_real *y1 = y0 + ncol_x, *y2 = y1 + ncol_x, *y3 = y2 + ncol_x, *y4 = y3 + ncol_x, *y5 = y4 + ncol_x;
+        v8 a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, a4 = {0}, a5 = {0};
+        v8 b0 = {0}, b1 = {0}, b2 = {0}, b3 = {0}, b4 = {0}, b5 = {0};
+        v8 c0 = {0}, c1 = {0}, c2 = {0}, c3 = {0}, c4 = {0}, c5 = {0};
+        v8 d0 = {0}, d1 = {0}, d2 = {0}, d3 = {0}, d4 = {0}, d5 = {0};
+        for (k=0; k<ncol_x; ++k, xk += nrow_x) {
+          v8 p = *(const v8*)xk, q = *(const v8*)(xk + 8), r = *(const v8*)(xk + 16), t = *(const v8*)(xk + 24);
+          casadi_real s0 = y0[k], s1 = y1[k], s2 = y2[k], s3 = y3[k], s4 = y4[k], s5 = y5[k];
+          a0 += p * s0; b0 += q * s0; c0 += r * s0; d0 += t * s0;
+          a1 += p * s1; b1 += q * s1; c1 += r * s1; d1 += t * s1;
+          a2 += p * s2; b2 += q * s2; c2 += r * s2; d2 += t * s2;
+          a3 += p * s3; b3 += q * s3; c3 += r * s3; d3 += t * s3;
+          a4 += p * s4; b4 += q * s4; c4 += r * s4; d4 += t * s4;
+          a5 += p * s5; b5 += q * s5; c5 += r * s5; d5 += t * s5;
+        }
+#define LLNN_STORE(c, A, B, C, D) { casadi_real *zc = z + jj + (i+c)*nrow_x; \
+          LLNN_ADD(*(v8*)zc, A); LLNN_ADD(*(v8*)(zc + 8), B); LLNN_ADD(*(v8*)(zc + 16), C); LLNN_ADD(*(v8*)(zc + 24), D); }
+        LLNN_STORE(0, a0, b0, c0, d0) LLNN_STORE(1, a1, b1, c1, d1) LLNN_STORE(2, a2, b2, c2, d2)
+        LLNN_STORE(3, a3, b3, c3, d3) LLNN_STORE(4, a4, b4, c4, d4) LLNN_STORE(5, a5, b5, c5, d5)
+#undef LLNN_STORE
       }
     }
     for (; j0+16<=nrow_x; j0+=16) {
-      for (i=0; i<ncol_y; i+=4) {
+      for (i=j0<r32 ? i6 : 0; i<ncol_y; i+=4) {  /* the columns left over in the 32-row panels */
         casadi_int c, nc = ncol_y-i < 4 ? ncol_y-i : 4;
         const casadi_real *y0 = y + i*ncol_x, *xk = x + j0;
         const casadi_real *y1 = nc > 1 ? y0 + ncol_x : y0, *y2 = nc > 2 ? y0 + 2*ncol_x : y0;
@@ -129,14 +187,14 @@ _KERNEL_BODY = """  casadi_int i, j, k;
         }
         for (c=0; c<nc; ++c) {
           v8 *zc = (v8*)(z + j0 + (i+c)*nrow_x);
-          zc[0] += c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3;
-          zc[1] += c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3;
+          LLNN_ADD(zc[0], c == 0 ? a0 : c == 1 ? a1 : c == 2 ? a2 : a3);
+          LLNN_ADD(zc[1], c == 0 ? b0 : c == 1 ? b1 : c == 2 ? b2 : b3);
         }
       }
     }
 #endif
-    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && ncol_y > nrow_x) {
-      /* few rows (an output layer on a batch): dot products of x's rows, transposed once, with y's columns */
+    if (j0 == 0 && nrow_x < 16 && nrow_x*ncol_x <= 4096 && (ncol_y > nrow_x || ncol_x >= 16)) {
+      /* few rows (an output layer): dot products of x's rows, transposed once, with y's columns */
       casadi_real xt[4096];
       for (k=0; k<ncol_x; ++k) for (j=0; j<nrow_x; ++j) xt[j*ncol_x + k] = x[j + k*nrow_x];
       for (i=0; i<ncol_y; ++i) {
@@ -146,21 +204,24 @@ _KERNEL_BODY = """  casadi_int i, j, k;
           s = 0;
           _Pragma("omp simd reduction(+:s)")
           for (k=0; k<ncol_x; ++k) s += xj[k] * yi[k];
-          z[j + i*nrow_x] += s;
+          LLNN_ADD(z[j + i*nrow_x], s);
         }
       }
       return;
     }
     for (i=0; i<ncol_y; ++i) {  /* the rows left over */
       casadi_real *zi = z + i*nrow_x;
+      if (set) for (j=j0; j<nrow_x; ++j) zi[j] = 0;
       for (k=0; k<ncol_x; ++k) {
         const casadi_real *xk = x + k*nrow_x, a = y[k + i*ncol_x];
         for (j=j0; j<nrow_x; ++j) zi[j] += xk[j] * a;
       }
     }
   }
+#undef LLNN_ADD
 }
 """
+_KERNEL_BODY = "  llnn_mtimes(x, nrow_x, ncol_x, y, ncol_y, z, tr, 0);\n}\n"
 
 
 #: the elementwise math of the activations declared vectorizable (glibc's libmvec has SIMD
@@ -174,16 +235,17 @@ _VECTOR_MATH_DECLARATIONS = f"""
 _MATH_INCLUDE = "#include <math.h>\n"
 
 
-def tune_dense_product(source: str) -> tuple[str, bool]:
-    """``source`` with the body of ``casadi_mtimes_dense`` replaced and the vector math declared
-    (:data:`VECTOR_MATH_MACRO`); False if the kernel was not found."""
+def tune_source(source: str) -> tuple[str, bool]:
+    """``source`` with the body of ``casadi_mtimes_dense`` replaced, the vector math declared
+    (:data:`VECTOR_MATH_MACRO`) and the elementwise loops fused (:mod:`export.fusion`); False
+    (and ``source`` unchanged) if the kernel was not found."""
     start = source.find(_KERNEL_SIGNATURE)
     if start < 0:
         return source, False
     body = start + len(_KERNEL_SIGNATURE)
     end = source.index("\n}\n", body) + 3
-    source = source[:body] + _KERNEL_BODY + source[end:]
-    return source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True
+    source = source[:start] + _KERNEL + source[start:body] + _KERNEL_BODY + source[end:]
+    return fuse_elementwise(source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True), True
 
 
 class CompileError(UserError):
@@ -241,7 +303,7 @@ def _write_unit(functions, c_dir: Path, name: str, tune: bool) -> tuple[Path, Pa
     cg.generate(str(c_dir) + os.sep)
     source, header = c_dir / f"{name}.c", c_dir / f"{name}.h"
     if tune:
-        text, _ = tune_dense_product(source.read_text())
+        text, _ = tune_source(source.read_text())
         source.write_text(text)
     return source, header
 
@@ -257,12 +319,12 @@ def generate_c(
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.
 
-    With ``tune``, the dense product kernel is replaced (see the module docstring).
+    With ``tune``, the dense product kernel is replaced and the elementwise loops are fused (see the
+    module docstring).
     ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
     library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
     ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
-    ``NAME_batch.c`` of the same library, compiled at -O2 where the flags say -O3 (as fast, in
-    half the compile time).
+    ``NAME_batch.c`` of the same library.
 
     Raises
     ------
@@ -305,8 +367,7 @@ def compile_build(build: CBuild, name: str = "rom") -> CBuild:
         return dataclasses.replace(
             build, message="no C compiler found (set CC, or install gcc); C sources written, library not compiled")
     library = build.source.parent / f"lib{name}.so"
-    moderate = [build.batch_source] if build.batch_source else []
-    command = compile_library(compiler, build_sources(build), library, moderate=moderate)
+    command = compile_library(compiler, build_sources(build), library)
     return dataclasses.replace(build, library=library, compiler=compiler, command=command,
                                message=f"compiled {library.name}")
 
@@ -342,11 +403,8 @@ def vector_math_flags() -> str:
     return wanted if ran else ""
 
 
-def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=(), moderate=()) -> str:
+def compile_library(compiler: str, sources, library: Path, flag_sets=None, include_dirs=()) -> str:
     """Compile C ``sources`` (in ``library``'s folder) to the shared ``library``; the commands run.
-
-    Sources in ``moderate`` get -O2 where the flags say -O3 (large units whose speed does not
-    gain from -O3, at half the compile time: the batched functions').
 
     Each source is compiled to an object file by its own compiler process, as many at
     a time as there are cores, then linked; the objects are removed. The flag sets
@@ -360,8 +418,7 @@ def compile_library(compiler: str, sources, library: Path, flag_sets=None, inclu
     folder, includes = Path(library).parent, [f"-I{d}" for d in include_dirs]
     objects = [folder / f"{Path(s).stem}.o" for s in sources]
     for flags in flag_sets or compile_flags():
-        level = {s: ["-O2" if f == "-O3" and s in moderate else f for f in shlex.split(flags)] for s in sources}
-        commands = [[compiler, *level[s], "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
+        commands = [[compiler, *shlex.split(flags), "-fPIC", *includes, "-c", Path(s).name, "-o", o.name]
                     for s, o in zip(sources, objects)]
         with ThreadPoolExecutor(max_workers=min(len(commands), os.cpu_count() or 1)) as pool:
             runs = list(pool.map(lambda cmd: subprocess.run(cmd, cwd=folder, capture_output=True, text=True),
