@@ -36,6 +36,8 @@ def main(args: argparse.Namespace) -> int:
         first = failures[0]
         print(f"{len(failures)} validation rollout(s) scored inf (never selected), first at epoch "
               f"{first['epoch']}: {first['problem']}; all are listed in metrics.json (rollout_failures)")
-    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, alpha {m['alpha']:.4g}, "
-          f"beta {m['beta']:.4g}, {m['train_seconds']:.1f} s")
+    rayleigh = f"alpha {m['alpha']:.4g}, beta {m['beta']:.4g}"
+    if cfg.model.damping in ("constant", "quadratic"):  # alpha, beta are only the Rayleigh part of C
+        rayleigh = f"{cfg.model.damping} learned damping on top of {rayleigh}"
+    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, {rayleigh}, {m['train_seconds']:.1f} s")
     return 0
