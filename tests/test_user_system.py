@@ -119,6 +119,15 @@ def test_a_relative_system_file_in_a_config_is_taken_from_the_configs_folder(tmp
     assert cfg.data.system == f"{tmp_path / 'here.py'}:stiff"  # --set: the working directory
 
 
+def test_the_fast_example_is_two_dof_fast_with_the_system_changed():
+    from training.config import load_config
+
+    fast = load_config(EXAMPLE / "cart_pendulum_fast.toml")
+    shipped = load_config(Path(__file__).parents[1] / "training" / "configs" / "two_dof_fast.toml")
+    assert fast.data.system == f"{SYSTEM}:make" and shipped.data.system == "two-dof"
+    assert (fast.model, fast.train) == (shipped.model, shipped.train)
+
+
 def test_a_dataset_records_the_user_system_and_the_files_hash(spring):
     import hashlib
 
