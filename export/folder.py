@@ -22,6 +22,8 @@ import hashlib
 import json
 import os
 import platform
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -159,23 +161,38 @@ def export_rom(
 
             build, library_difference = None, {}
             if c:
-                tic = time.perf_counter()
+                def checked_build(folder: Path, tune: bool):
+                    tic = time.perf_counter()
+                    try:
+                        built = generate_c(functions, folder, derivatives=library_derivatives(system.n) if derivatives
+                                           else None, batched=batched, tune=tune)
+                    except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
+                        raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "
+                                           + str(exc).replace(f"{tmp}{os.sep}", "")) from None
+                    seconds["codegen_compile"] = seconds.get("codegen_compile", 0.0) + _lap(stages, tic)
+                    tic, difference = time.perf_counter(), {}
+                    if built.library is not None:
+                        loaded = load_library(built.library, functions)
+                        symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
+                        difference = compare(loaded, symbolic, verify_samples, library_rtol, "compiled C vs CasADi")
+                        difference.update(_checked_derivatives(loaded, functions, system, samples, library_rtol))
+                        difference.update(_checked_batch(load_library(built.library, batched), functions["ode"],
+                                                         states, "compiled C"))
+                    seconds["library_check"] = seconds.get("library_check", 0.0) + _lap(stages, tic)
+                    return built, difference
+
                 try:
-                    build = generate_c(functions, tmp / "c", derivatives=library_derivatives(system.n) if derivatives else None,
-                                       batched=batched)
-                except CompileError as exc:  # name the sources as the user knows them, not the temporary folder
-                    raise CompileError(f"export to {rom_dir} stopped, the folder is unchanged: "
-                                       + str(exc).replace(f"{tmp}{os.sep}", "")) from None
-                seconds["codegen_compile"] = _lap(stages, tic)
-                tic = time.perf_counter()
-                if build.library is not None:
-                    loaded = load_library(build.library, functions)
-                    symbolic = lambda name, args: evaluate_casadi(functions[name], args)  # noqa: E731
-                    library_difference = compare(loaded, symbolic, verify_samples, library_rtol, "compiled C vs CasADi")
-                    library_difference.update(_checked_derivatives(loaded, functions, system, samples, library_rtol))
-                    library_difference.update(_checked_batch(load_library(build.library, batched), functions["ode"],
-                                                             states, "compiled C"))
-                seconds["library_check"] = _lap(stages, tic)
+                    build, library_difference = checked_build(tmp / "c", tune=True)
+                except VerificationError as exc:  # a fault of our C tuning: CasADi's own C is exact
+                    note = (f"the tuned C failed its check against CasADi ({exc}); built from CasADi's own C "
+                            "instead (exact, slower)")
+                    print(f"warning: export: {note}", file=sys.stderr)
+                    stages.total += 2
+                    # a fresh path: the rejected library stays loaded (dlopen) under the old one
+                    build, library_difference = checked_build(tmp / "c-plain", tune=False)
+                    shutil.rmtree(tmp / "c")
+                    (tmp / "c-plain").rename(tmp / "c")
+                    build = dataclasses.replace(_relocated(build, tmp / "c"), message=f"{build.message}; {note}")
 
             meta = _metadata(system, config, run_dir, torch_difference, library_difference, build, dataset)
             meta["batch"] = ({"size": None, "reason": unsupported} if unsupported else
@@ -186,12 +203,16 @@ def export_rom(
             meta["files"] = {p.relative_to(tmp).as_posix(): file_sha256(p) for p in _written(tmp, build, batched)}
             (tmp / ROM_FILE).write_text(json.dumps(sealed(meta), indent=2) + "\n")
         if build is not None:  # the paths of the folder's final place
-            build = dataclasses.replace(
-            build, **{k: rom_dir / "c" / p.name for k in ("source", "header", "library", "batch_source", "batch_header")
-                      if (p := getattr(build, k))},
-            **{k: tuple(rom_dir / "c" / p.name for p in getattr(build, k))
-               for k in ("derivative_sources", "derivative_headers")})
+            build = _relocated(build, rom_dir / "c")
         return ExportResult(rom_dir, torch_difference, library_difference, build, seconds, unsupported or "")
+
+
+def _relocated(build: CBuild, folder: Path) -> CBuild:
+    """``build`` with its files' paths in ``folder`` (same names)."""
+    return dataclasses.replace(
+        build, **{k: folder / p.name for k in ("source", "header", "library", "batch_source", "batch_header")
+                  if (p := getattr(build, k))},
+        **{k: tuple(folder / p.name for p in getattr(build, k)) for k in ("derivative_sources", "derivative_headers")})
 
 
 def _checked_derivatives(loaded, functions, system, samples: int, rtol: float) -> dict[str, float]:

@@ -115,6 +115,33 @@ def test_compiled_library_was_checked(exported):
     np.testing.assert_allclose(np.array(ode(x, u)), np.array(f(x, u)), rtol=1e-13)
 
 
+@needs_cc
+def test_a_tuned_library_that_fails_its_check_is_rebuilt_from_casadis_own_c(tmp_path, monkeypatch, capsys):
+    import export.folder as folder
+
+    real, calls = folder.compare, []
+
+    def first_library_check_fails(functions, reference, samples, rtol, what):
+        calls.append(what)
+        if what == "compiled C vs CasADi" and calls.count(what) == 1:
+            raise VerificationError(f"{what}: function ode differs by 1 (relative), more than {rtol:g}")
+        return real(functions, reference, samples, rtol, what)
+
+    monkeypatch.setattr(folder, "compare", first_library_check_fails)
+    run = make_run(tmp_path / "run", "structured")
+    result = export_rom(run, tmp_path / "rom", derivatives=False, batch=None, samples=8, progress=False)
+    assert calls.count("compiled C vs CasADi") == 2  # the plain library was checked for real
+    assert "the tuned C failed its check" in capsys.readouterr().err
+    meta = json.loads((result.rom_dir / "rom.json").read_text())
+    assert "CasADi's own C" in meta["c"]["message"] and sorted(p.name for p in (tmp_path / "rom" / "c").iterdir()) == \
+        ["librom.so", "rom.c", "rom.h"]
+    assert "llnn_mtimes" not in (tmp_path / "rom" / "c" / "rom.c").read_text()  # untuned
+    load_rom(result.rom_dir)  # every listed file is in place with its hash
+    ode, f = ca.external("ode", str(result.c.library)), ca.Function.load(str(result.rom_dir / "ode.casadi"))
+    x, u = np.array([0.1, -0.2, 0.3, 0.0]), np.array([0.5, -0.5])
+    np.testing.assert_allclose(np.array(ode(x, u)), np.array(f(x, u)), rtol=1e-13)
+
+
 def test_missing_and_corrupted_files_are_named(exported, tmp_path):
     _, result = exported["mlp"]
     rom = tmp_path / "rom"
