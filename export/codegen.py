@@ -235,17 +235,18 @@ _VECTOR_MATH_DECLARATIONS = f"""
 _MATH_INCLUDE = "#include <math.h>\n"
 
 
-def tune_source(source: str) -> tuple[str, bool]:
+def tune_source(source: str, fuse: bool = True) -> tuple[str, bool]:
     """``source`` with the body of ``casadi_mtimes_dense`` replaced, the vector math declared
-    (:data:`VECTOR_MATH_MACRO`) and the elementwise loops fused (:mod:`export.fusion`); False
-    (and ``source`` unchanged) if the kernel was not found."""
+    (:data:`VECTOR_MATH_MACRO`) and, with ``fuse``, the elementwise loops fused
+    (:mod:`export.fusion`); False (and ``source`` unchanged) if the kernel was not found."""
     start = source.find(_KERNEL_SIGNATURE)
     if start < 0:
         return source, False
     body = start + len(_KERNEL_SIGNATURE)
     end = source.index("\n}\n", body) + 3
     source = source[:start] + _KERNEL + source[start:body] + _KERNEL_BODY + source[end:]
-    return fuse_elementwise(source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1), True), True
+    source = source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1)
+    return (fuse_elementwise(source, True) if fuse else source), True
 
 
 class CompileError(UserError):

@@ -14,7 +14,8 @@ the same ``ode``, ``output`` and ``lift`` as the exported folder and its C libra
 CasADi's :meth:`casadi.DaeBuilder.export_fmu` writes the FMU's sources (the model and
 its forward and adjoint directional derivatives in C, the FMI 3.0 wrapper, the model
 description with dependencies); the model's dense product kernel is tuned as in
-``export.codegen``; the export's C build (:func:`export.codegen.compile_library`)
+``export.codegen`` (not the loop fusion of :mod:`export.fusion`: a ROM folder's library is
+checked against CasADi after its build, the FMU's binary is not); the export's C build (:func:`export.codegen.compile_library`)
 compiles them for this platform with flags meant for shipping (:data:`FMU_CFLAGS`,
 no ``-march=native``), and the whole is zipped into the ``.fmu``, written atomically.
 The unit needs neither CasADi nor torch to run; its sources are inside it
@@ -171,7 +172,7 @@ def build_fmu(system: MechanicalSystem, out: str | Path, *, q0=None, qdot0=None,
     with tempfile.TemporaryDirectory(prefix="llnn-fmu-") as tmp, contextlib.chdir(tmp):
         files = dae.export_fmu({"no_warning": True, "with_serialization": False})
         model_c = Path(f"{ident}.c")
-        model_c.write_text(tune_source(model_c.read_text())[0])
+        model_c.write_text(tune_source(model_c.read_text(), fuse=False)[0])  # unfused: nothing here checks it
         _clean_description(Path("modelDescription.xml"), system, dofs, start)
         seconds["sources"] = time.perf_counter() - tic
 

@@ -14,8 +14,13 @@ loop: each element is computed through the whole run in registers, and only the 
 after the run are stored. Reads of buffers that hold one constant (a fill, a clear) become that
 constant, and a product into a cleared accumulator (CasADi's ``mac`` of zeros) writes its result
 instead of adding it, so the zeros are neither written nor copied. The operations, their
-operands and their order per element are CasADi's, so the results are the same bit for bit
-(up to the compiler's contraction of products and sums into FMAs, as before).
+operands and their order per element are CasADi's; but with the intermediates in registers the
+compiler may contract a product and a sum of two CasADi operations into one FMA (gcc does by
+default, ``-ffp-contract=fast``; within one operation it did before), so results equal
+CasADi's to rounding, not bit for bit: an exact cancellation (p - p = 0) can come out as the
+product's rounding error, ~1e-17 relative, and flip a comparison on it. ``-ffp-contract=off``
+in ``CFLAGS`` restores CasADi's rounding (slower products). Every library is checked against
+CasADi after its build (``export.folder``), and FMUs are not fused.
 
 Correctness rests on what the code generator guarantees: each loop of a run touches element i
 of its buffers only (it is matched by its exact form; anything else ends a run), the work

@@ -61,3 +61,25 @@ def test_only_buffers_read_later_are_stored():
     assert "w2[l] =" not in loop  # overwritten by the erf loop before any read
     assert fused.index("w3 = 2.;") < fused.index("3 elementwise loops fused")
     assert "erf(" not in fused[fused.index("casadi_copy"):]  # nothing reads w2 after it
+
+
+@needs_cc
+def test_contraction_across_fused_operations_is_rounding_and_off_restores_casadis(tmp_path, monkeypatch):
+    """d = a y - (a y through a product) is exactly 0 in CasADi; fused, gcc may merge the product
+    and the difference into one FMA (the product's rounding error), and -ffp-contract=off undoes it."""
+    n = 8
+    x, y = ca.MX.sym("x", n, 2), ca.MX.sym("y", n, 2)
+    a = ca.sin(x)
+    through = ca.mtimes(ca.DM.eye(n), a * y)  # the rounded product, stored
+    d = ca.fmax(a, through - 1e300) * y - through  # fmax(...) is a, computed after the product
+    f = ca.Function("f", [x, y], [d])
+    rng = np.random.default_rng(0)
+    X, Y = rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    assert not np.any(np.array(f(X, Y)))
+    fused = np.array(ca.external("f", str(generate_c({"f": f}, tmp_path / "a", name="f").library))(X, Y))
+    assert np.abs(fused).max() < 1e-15  # at most the rounding of a product of O(1) numbers
+    from export.codegen import DEFAULT_CFLAGS, vector_math_flags
+
+    monkeypatch.setenv("CFLAGS", f"{DEFAULT_CFLAGS} {vector_math_flags()} -ffp-contract=off")
+    exact = np.array(ca.external("f", str(generate_c({"f": f}, tmp_path / "b", name="f").library))(X, Y))
+    assert not np.any(exact)
