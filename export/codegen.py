@@ -246,7 +246,7 @@ def tune_source(source: str, fuse: bool = True) -> tuple[str, bool]:
     end = source.index("\n}\n", body) + 3
     source = source[:start] + _KERNEL + source[start:body] + _KERNEL_BODY + source[end:]
     source = source.replace(_MATH_INCLUDE, _MATH_INCLUDE + _VECTOR_MATH_DECLARATIONS, 1)
-    return (fuse_elementwise(source, True) if fuse else source), True
+    return (fuse_elementwise(source, set_products=True) if fuse else source), True
 
 
 class CompileError(UserError):

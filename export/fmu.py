@@ -15,8 +15,8 @@ CasADi's :meth:`casadi.DaeBuilder.export_fmu` writes the FMU's sources (the mode
 its forward and adjoint directional derivatives in C, the FMI 3.0 wrapper, the model
 description with dependencies); the model's dense product kernel is tuned as in
 ``export.codegen`` (not the loop fusion of :mod:`export.fusion`: a ROM folder's library is
-checked against CasADi after its build, the FMU's binary is not); the export's C build (:func:`export.codegen.compile_library`)
-compiles them for this platform with flags meant for shipping (:data:`FMU_CFLAGS`,
+checked against CasADi after its build, the FMU's binary is not); the export's C build
+(:func:`export.codegen.compile_library`) compiles them for this platform with flags meant for shipping (:data:`FMU_CFLAGS`,
 no ``-march=native``), and the whole is zipped into the ``.fmu``, written atomically.
 The unit needs neither CasADi nor torch to run; its sources are inside it
 (``sources/``), so a tool or user can rebuild it for another platform.
