@@ -50,6 +50,8 @@ import casadi as ca
 import numpy as np
 from tqdm.auto import tqdm
 
+from llnn_sym.buffered import BufferedFunction
+
 STATES = 10_000
 
 
@@ -226,16 +228,14 @@ def batched_speed(run_dir: Path, library: Path, batch: int) -> dict:
     config, arrays = read_model_config(run_dir), read_weights(run_dir)
     rng = np.random.default_rng(2)
     X, U = rng.uniform(-0.5, 0.5, (4, batch)), rng.uniform(-1, 1, (2, batch))
-    buffer, evaluate = load_library(library, ["ode_batch"])["ode_batch"].buffer()
-    x_rows, u_rows, xdot_rows = np.ascontiguousarray(X.T), np.ascontiguousarray(U.T), np.zeros((batch, 4))
-    buffer.set_arg(0, memoryview(x_rows))  # row j of these is column j of CasADi's column-major x, u, xdot
-    buffer.set_arg(1, memoryview(u_rows))
-    buffer.set_res(0, memoryview(xdot_rows))
+    ode_batch = BufferedFunction(load_library(library, ["ode_batch"])["ode_batch"])
+    (x_rows, u_rows), (xdot_rows,) = ode_batch.inputs, ode_batch.outputs  # row j: column j of x, u, xdot
+    x_rows[...], u_rows[...] = X.T, U.T
     model = torch_model(config, arrays).eval()
     fast = torch_fast_ode(model)
     xt, ut = torch.tensor(X.T), torch.tensor(U.T)
     with torch.no_grad():
-        c_s, torch_s = alternating_best([(evaluate, 20), (lambda: fast(xt, ut), 3)])
+        c_s, torch_s = alternating_best([(ode_batch.evaluate, 20), (lambda: fast(xt, ut), 3)])
         np.testing.assert_allclose(xdot_rows, fast(xt, ut).numpy(), rtol=1e-9, atol=1e-9 * np.abs(xdot_rows).max())
     # the same graph unchunked (llnn_sym.batched evaluates it in chunks, one call each): no call nodes
     flops = ode_flops(batched_functions(config, arrays, batch, chunk=batch)["ode_batch"])
@@ -293,11 +293,9 @@ def main(argv=None) -> dict:
     bar.update()
     ext = load_library(result.c.library, ["ode"])["ode"]
     ext_dm_s = best_time(lambda: ext(x, u), 2000)
-    x_np, u_np, xdot_np = np.array(x).ravel(), np.array(u).ravel(), np.zeros(4)
-    buffer, evaluate = ext.buffer()  # CasADi's low-overhead calling path: no DM conversions
-    buffer.set_arg(0, memoryview(x_np))
-    buffer.set_arg(1, memoryview(u_np))
-    buffer.set_res(0, memoryview(xdot_np))
+    buffered = BufferedFunction(ext)  # CasADi's low-overhead calling path: no DM conversions
+    for a, value in zip(buffered.inputs, (x, u)):
+        a[...] = np.array(value).T
     X = ca.DM(np.random.default_rng(0).uniform(-0.5, 0.5, (4, STATES)))
     U = ca.DM(np.random.default_rng(1).uniform(-1, 1, (2, STATES)))
     mapped = ext.map(STATES)
@@ -308,18 +306,17 @@ def main(argv=None) -> dict:
     plain_s = best_time(lambda: load_library(plain.library, ["ode"])["ode"](x, u), 300)
     ad_ode = rom_functions(dataclasses.replace(rom, potential_derivatives=None))["ode"]
     ad_build = generate_c({"ode": ad_ode}, tmp / "ad", name="ad")
-    ad_ext, ad_out = load_library(ad_build.library, ["ode"])["ode"], np.zeros(4)
-    ad_buffer, ad_evaluate = ad_ext.buffer()
-    ad_buffer.set_arg(0, memoryview(x_np))
-    ad_buffer.set_arg(1, memoryview(u_np))
-    ad_buffer.set_res(0, memoryview(ad_out))
-    calls = [(evaluate, 5000), (ad_evaluate, 5000)]
+    ad_buffered = BufferedFunction(load_library(ad_build.library, ["ode"])["ode"])
+    for a, b in zip(ad_buffered.inputs, buffered.inputs):
+        a[...] = b
+    calls = [(buffered.evaluate, 5000), (ad_buffered.evaluate, 5000)]
     fast_torch = torch_calls.get("training.loss fast path")
     with torch.no_grad():
         ext_s, ad_s, *fast_s = alternating_best(calls + ([(fast_torch, 20)] if fast_torch else []))
     torch_times.update({"training.loss fast path": fast_s[0]} if fast_s else {})
-    np.testing.assert_allclose(xdot_np, np.array(ext(x, u)).ravel(), rtol=1e-15)
-    np.testing.assert_allclose(ad_out, xdot_np, rtol=1e-12)
+    xdot, ad_xdot = buffered.outputs[0].ravel(), ad_buffered.outputs[0].ravel()
+    np.testing.assert_allclose(xdot, np.array(ext(x, u)).ravel(), rtol=1e-15)
+    np.testing.assert_allclose(ad_xdot, xdot, rtol=1e-12)
     bar.update()
     flops, ad_flops = ode_flops(vm), ode_flops(ad_ode)
     bandwidth, peak = read_bandwidth(flops["weight_bytes"], tmp / "read"), fma_peak(tmp / "fma")

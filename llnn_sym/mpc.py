@@ -59,6 +59,7 @@ import scipy.linalg
 
 from .errors import UserError
 from .batched import column_jacobians
+from .buffered import BufferedFunction
 from .integrate import EXPLICIT_SCHEMES, discretize, explicit_steps, stable_steps
 from .linearize import state_space_matrices
 from .mechanics import MechanicalSystem
@@ -712,27 +713,24 @@ class _Sensitive:
 
 
 class _DenseCall:
-    """Calls a Function of dense inputs and outputs through its buffer (no casadi.DM in between):
-    the inputs copied into, the outputs read from numpy arrays it keeps.
+    """Calls a Function of dense inputs and outputs on numpy arrays, through a
+    :class:`~llnn_sym.buffered.BufferedFunction` (no casadi.DM in between).
 
-    ``call(*args)`` returns the outputs as ndarrays, a matrix (rows, cols) or a vector (rows,)
-    where the output is one column; they are overwritten by the next call.
+    ``call(*args)`` copies the arguments (rows, cols) or (rows,) in and returns the outputs as
+    ndarrays, a matrix (rows, cols) or a vector (rows,) where the output is one column; they
+    are overwritten by the next call.
     """
 
     def __init__(self, f: ca.Function):
         self.function = f
-        self._buffer, self._evaluate = f.buffer()
-        self._args = [np.zeros(f.nnz_in(i)) for i in range(f.n_in())]
-        self._res = [np.zeros((f.size2_out(i), f.size1_out(i))) for i in range(f.n_out())]  # column-major
-        for i, a in enumerate(self._args):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, r in enumerate(self._res):
-            self._buffer.set_res(i, memoryview(r))
+        self._buffered = BufferedFunction(f)
+        self._args = [a.reshape(-1) for a in self._buffered.inputs]  # views, column-major
+        self._res = self._buffered.outputs  # (cols, rows)
 
     def __call__(self, *args) -> list[np.ndarray]:
         for a, value in zip(self._args, args):
             a[:] = np.ravel(value, order="F")
-        self._evaluate()
+        self._buffered.evaluate()
         return [r[0] if r.shape[0] == 1 else r.T for r in self._res]
 
 

@@ -19,6 +19,7 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg
 
+from .buffered import BufferedFunction
 from .mechanics import ConstantDamping, MechanicalSystem
 
 #: Below this size the modes come from a dense eigensolver, above it from ARPACK.
@@ -158,25 +159,21 @@ def structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
 class BatchTangent:
     """``tangent`` of S states at once: q (S, n) -> f_int (S, n), K nonzeros (S, nnz).
 
-    Through CasADi's buffer API on ``tangent.map(S, "thread", cores)``: the states are shared
-    among this process's cores (each state's evaluation is the serial one, so the result does
-    not depend on the thread count: 1.47x on two idle cores for beam-335's 40 series, the
-    larger part of its data generation). Row-major (S, k) numpy arrays are column-major (k, S)
-    CasADi matrices, read and written in place. The nonzeros of each K are in the order of
-    :attr:`ConstantMassForm.tangent_sparsity`.
+    A :class:`~llnn_sym.buffered.BufferedFunction` of ``tangent.map(S, "thread", cores)``: the
+    states are shared among this process's cores (each state's evaluation is the serial one, so
+    the result does not depend on the thread count: 1.47x on two idle cores for beam-335's 40
+    series, the larger part of its data generation). Row-major (S, k) numpy arrays are
+    column-major (k, S) CasADi matrices, read and written in place. The nonzeros of each K are
+    in the order of :attr:`ConstantMassForm.tangent_sparsity`.
     """
 
     def __init__(self, tangent: ca.Function, series: int):
-        n, nnz = tangent.size1_in(0), tangent.nnz_out(1)
-        self._q, self._f, self._k = np.zeros((series, n)), np.zeros((series, n)), np.zeros((series, nnz))
         cores = min(series, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-        mapped = tangent.map(series, "thread", cores) if cores > 1 else tangent.map(series)
-        self._buffer, self._eval = mapped.buffer()
-        self._buffer.set_arg(0, memoryview(self._q))
-        self._buffer.set_res(0, memoryview(self._f))
-        self._buffer.set_res(1, memoryview(self._k))
+        self._mapped = BufferedFunction(tangent.map(series, "thread", cores) if cores > 1 else tangent.map(series))
+        (self._q,), (self._f, k) = self._mapped.inputs, self._mapped.outputs
+        self._k = k.reshape(series, tangent.nnz_out(1))  # a view: K's nonzeros, state by state
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self._q[...] = q
-        self._eval()
+        self._mapped.evaluate()
         return self._f.copy(), self._k.copy()

@@ -30,6 +30,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from llnn_sym import __version__
+from llnn_sym.buffered import BufferedFunction
 from llnn_sym.errors import DatasetError, UserError
 from llnn_sym.systems import get_system, is_user_spec
 from llnn_sym.systems.user import resolve_spec, spec_sha256
@@ -424,24 +425,21 @@ def _forcing(amplitude: np.ndarray, omega: np.ndarray, t) -> np.ndarray:
 
 
 class _BatchODE:
-    """``ode`` of S states at once, (S, 2n) and (S, n) -> (S, 2n), through CasADi's buffer API.
+    """``ode`` of S states at once, (S, 2n) and (S, n) -> (S, 2n), a
+    :class:`~llnn_sym.buffered.BufferedFunction` of ``ode.map(S)``.
 
     Row-major (S, k) numpy arrays are column-major (k, S) CasADi matrices, so
     ``ode.map(S)`` reads and writes them in place without conversions.
     """
 
     def __init__(self, ode, S: int):
-        n2, n = ode.size1_in(0), ode.size1_in(1)
-        self._x, self._u, self._out = np.zeros((S, n2)), np.zeros((S, n)), np.zeros((S, n2))
-        self._buffer, self._eval = ode.map(S).buffer()
-        self._buffer.set_arg(0, memoryview(self._x))
-        self._buffer.set_arg(1, memoryview(self._u))
-        self._buffer.set_res(0, memoryview(self._out))
+        self._mapped = BufferedFunction(ode.map(S))
+        (self._x, self._u), (self._out,) = self._mapped.inputs, self._mapped.outputs
 
     def __call__(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         self._x[...] = x
         self._u[...] = u
-        self._eval()
+        self._mapped.evaluate()
         return self._out.copy()
 
 
