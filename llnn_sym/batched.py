@@ -36,8 +36,8 @@ from .architecture import ModelConfig
 from .integrate import explicit_steps
 from .mechanics import _INNER, ConstantDamping, MechanicalSystem, RayleighDamping
 from .nets import mlp_from_arrays
-from .polynomial import array_name, polynomial_tangents, symmetrize
-from .rom import cholesky_entries, renamed, rom_from_arrays
+from .polynomial import polynomial_tangents
+from .rom import cholesky_entries, potential_tensors, renamed, rom_from_arrays
 
 #: name -> (input names, output names) of the batched functions of an exported ROM folder
 BATCH_CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
@@ -133,8 +133,7 @@ class _BatchedModel:
         self.kinetic_mass = structured_mass_entries(kinetic, system.m, p["kinetic_scale"], p["mass_epsilon"], rows)
         self.potential = mlp_from_arrays(arrays, "potential", config.layer_sizes("potential"), config.activation)
         self.energy_scale = p["energy_scale"]  # V = energy_scale * (network + polynomial)
-        self.tensors = [symmetrize(np.asarray(arrays[array_name(d)], float))
-                        for d in range(1, config.potential_degree + 1)]
+        self.tensors = potential_tensors(config, arrays)
 
     def potential_derivatives(self, Z, V=None):
         """(dV/dZ, (d2V/dZ2) V or None), (m, B) each: the rebuilt system's, in this layout."""

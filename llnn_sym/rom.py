@@ -110,6 +110,19 @@ def _vector(arrays: Mapping[str, np.ndarray], key: str, size: int) -> np.ndarray
     return _array(arrays, key, (size,))
 
 
+def potential_tensors(config: ModelConfig, arrays: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+    """The tensors of V's polynomial part (:mod:`llnn_sym.polynomial`): ``tensors[d - 1]`` is
+    T_d (m,) * d, d = 1 .. ``config.potential_degree`` (none for 0), symmetrized (saved so
+    already) as the closed-form derivatives and the fit assume.
+
+    Raises
+    ------
+    ModelFolderError
+        If an array ``potential.polynomial.{d}`` is missing or not (m,) * d.
+    """
+    return [symmetrize(_array(arrays, array_name(d), (config.m,) * d)) for d in range(1, config.potential_degree + 1)]
+
+
 def cholesky_entries(out, m: int) -> dict:
     """L's nonzero entries {(r, c): expr} from the m(m+1)/2 output rows, tril order, diagonal
     through softplus; for outputs (m(m+1)/2, B) of B states each entry is a (1, B) row."""
@@ -178,8 +191,7 @@ def rom_from_arrays(
             out = out + ca.mtimes(ca.DM(theta), quadratic_features(z))
         return ca.DM(shift) + ca.DM(scale) * out
 
-    # symmetrized (saved so already), as the closed-form gradient and the fit assume
-    tensors = [symmetrize(_array(arrays, array_name(d), (m,) * d)) for d in range(1, config.potential_degree + 1)]
+    tensors = potential_tensors(config, arrays)
 
     def potential(z):
         return energy_scale * (pot(z) + polynomial_expr(tensors, z))

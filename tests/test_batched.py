@@ -9,7 +9,8 @@ import pytest
 from export.codegen import compile_library, find_compiler
 from llnn_sym.architecture import ModelConfig
 from llnn_sym.batched import batch_unsupported, batched_functions, batched_linearization, batched_ode, cholesky_solve
-from llnn_sym.errors import UserError
+from llnn_sym.errors import ModelFolderError, UserError
+from llnn_sym.polynomial import array_name
 from llnn_sym.rom import read_weights, rom_from_arrays, rom_functions, write_random_run
 from llnn_sym.rom_folder import load_compiled
 
@@ -89,6 +90,23 @@ def test_batched_functions_match_the_one_state_ones(tmp_path, damping, chunk, de
         k4 = np.array(ode(x + dt * k3, u)).ravel()
         want = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         np.testing.assert_allclose(got[:, j], want, rtol=0, atol=1e-12 * np.abs(want).max())
+
+
+def test_batched_linearization_and_the_rom_read_the_polynomial_tensors_alike(tmp_path):
+    """Saved tensors that are not symmetric: the one-state ROM and the batched linearization's
+    closed-form tangents symmetrize them alike (one reader, rom.potential_tensors), so the
+    Jacobians agree; a tensor of the wrong shape is named."""
+    _, config, arrays = _model(tmp_path, potential_degree=3)
+    rng = np.random.default_rng(4)
+    arrays = {**arrays, **{array_name(d): rng.normal(size=(2,) * d) for d in (2, 3)}}
+    X, U = _states(2)
+    _, dx, _ = (np.array(a) for a in batched_linearization(config, arrays, B, np.eye(3), False)(X, U))
+    ode = rom_functions(rom_from_arrays(config, arrays))["ode"]
+    for j in range(B):
+        jx = np.array(ode.jacobian()(X[:, j], U[:, j], 0)[0])
+        np.testing.assert_allclose(dx[:, 4 * j:4 * j + 4], jx, rtol=0, atol=1e-12 * np.abs(jx).max())
+    with pytest.raises(ModelFolderError, match=r"potential\.polynomial\.3 has shape \(2, 2\), expected \(2, 2, 2\)"):
+        batched_ode(config, {**arrays, array_name(3): np.zeros((2, 2))}, B)
 
 
 def test_cholesky_solve_against_numpy():
