@@ -81,9 +81,10 @@ class MultiSine:
             raise UserError(f"the disturbance's load has {b.size} entries, the plant n = {n}")
         return b
 
-    def signal(self, t):
-        """s(t) at time ``t`` (a float or a CasADi symbol)."""
-        return sum(a * ca.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
+    def signal(self, t, sin=ca.sin):
+        """s(t) at time ``t``: a float or a CasADi symbol (``sin=ca.sin``), or at times (N,) -> (N,)
+        (``sin=np.sin``)."""
+        return sum(a * sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
 
     def force(self, t, n: int):
         """The (n,) force at time ``t`` (a float or a CasADi symbol)."""
@@ -92,8 +93,7 @@ class MultiSine:
     def samples(self, t: np.ndarray, n: int) -> np.ndarray:
         """(N, n) force on the times ``t`` (N,)."""
         t = np.ravel(np.asarray(t, float))
-        values = sum(a * np.sin(w * t + p) for a, w, p in zip(self.amplitudes, self.frequencies, self.phases))
-        return np.asarray(values)[:, None] * self.shape(n)[None, :]
+        return np.asarray(self.signal(t, np.sin))[:, None] * self.shape(n)[None, :]
 
 
 def plant_step(plant: MechanicalSystem, period: float, disturbance: MultiSine | None = None,

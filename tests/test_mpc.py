@@ -59,6 +59,19 @@ def test_mpc_on_a_model_with_encoder_decoder_controls_the_true_plant(cost):
     assert np.all(np.abs(result.u) <= 2.0)
 
 
+def test_multisine_force_symbolic_and_sampled_is_the_sum_of_sines():
+    """MultiSine's one sum: the symbolic force (ca.sin), a float time and the sampled force (np.sin)."""
+    push = MultiSine(amplitudes=(0.5, -2.0), frequencies=(3.0, 0.7), phases=(0.1, 2.0), load=(1.0, -0.5, 0.0))
+    t = np.array([0.0, 0.4, 1.3])
+    want = (0.5 * np.sin(3.0 * t + 0.1) - 2.0 * np.sin(0.7 * t + 2.0))[:, None] * [1.0, -0.5, 0.0]
+    np.testing.assert_allclose(push.samples(t, 3), want, rtol=1e-15, atol=1e-15)
+    tau = ca.MX.sym("t")
+    symbolic = ca.Function("f", [tau], [push.force(tau, 3)])
+    for k, tk in enumerate(t):
+        np.testing.assert_allclose(np.array(symbolic(tk)).ravel(), want[k], rtol=1e-15, atol=1e-15)
+        np.testing.assert_allclose(push.signal(tk), want[k, 0], rtol=1e-15)
+
+
 def test_failed_solves_are_reported_and_the_loop_goes_on_with_the_fallback():
     plant = two_dof()
     # max_iter = 1: every solve fails; "zero" leaves the plant at rest
