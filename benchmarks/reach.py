@@ -475,6 +475,8 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     if d.smooth:
         data = smooth(data, d.smooth)
     train, val = data.split(d.validation_fraction, seed=d.seed)
+    if cfg.train.mirror:  # the baselines' training data are the L-LNN's: the series and their mirror images
+        train = train.mirrored(truth.mirror)
 
     cases = spec.held_out.cases(truth, short=args.quick)
     truth_runs, truth_s, truth_error = {}, {}, {}
@@ -489,7 +491,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
         paper = (pcase, simulate_truth(spec.system, pcase))
 
     out = dict(system=name, truth=spec.system, n=truth.n, m=m,
-               data=dict(recipe=d.recipe, series=d.series, train_series=train.series,
+               data=dict(recipe=d.recipe, series=d.series, train_series=train.series, mirrored=cfg.train.mirror,
                          validation_series=val.series, generate_s=gen_s),
                truth_integrator=_describe(spec.simulate_truth), truth_s=truth_s,
                truth_peak=_peaks(truth, truth_runs), cases={k: c.description for k, c in cases.items()},

@@ -79,6 +79,40 @@ def _const(like: Expr, value) -> Expr:
     return type(like)(ca.DM(value)) if isinstance(like, (ca.SX, ca.MX)) else ca.DM(value)
 
 
+# --------------------------------------------------------------------------- symmetry
+@dataclasses.dataclass(frozen=True, eq=False)
+class Mirror:
+    """A mirror symmetry of a system: the signed permutation R, (R q)_i = sign_i q_perm_i, an
+    involution under which the equations of motion are invariant (R M R = M, V(R q) = V(q),
+    R C R = C), so R q(t) is a motion under the force R f(t) whenever q(t) is one under f(t).
+
+    Parameters
+    ----------
+    perm : (n,) int array
+    sign : (n,) array of +-1
+    """
+
+    perm: np.ndarray
+    sign: np.ndarray
+
+    def __post_init__(self):
+        perm, sign = np.asarray(self.perm, int), np.asarray(self.sign, float)
+        n = perm.size
+        if perm.shape != (n,) or sign.shape != (n,) or not np.array_equal(np.sort(perm), np.arange(n)):
+            raise ValueError(f"a mirror needs a permutation of range(n) and n signs, got shapes "
+                             f"{np.shape(self.perm)}, {np.shape(self.sign)}")
+        if not (np.array_equal(perm[perm], np.arange(n)) and np.all(np.abs(sign) == 1)
+                and np.all(sign[perm] == sign)):
+            raise ValueError("a mirror must be its own inverse: perm[perm] = identity, sign +-1 with "
+                             "sign[perm] = sign")
+        object.__setattr__(self, "perm", perm)
+        object.__setattr__(self, "sign", sign)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """R x along the last axis: (..., n) -> (..., n)."""
+        return np.asarray(x)[..., self.perm] * self.sign
+
+
 # --------------------------------------------------------------------------- the system
 @dataclasses.dataclass(frozen=True)
 class MechanicalSystem:
@@ -119,6 +153,10 @@ class MechanicalSystem:
         With ``ode_batch``: the ode at u = input_matrix v and its Jacobians per state,
         ``(x (2m, B), v (n_v, B)) -> (xdot, dxdot_dx (2m, 2m B), dxdot_dv (2m, n_v B))``
         (:func:`llnn_sym.batched.batched_linearization`; the MPC's real-time iteration).
+    mirror : Mirror, optional
+        A mirror symmetry of the system's coordinates, where it has one (a clamped-clamped
+        beam's reflection about midspan); training can augment its data with the mirror
+        images (``train.mirror``).
     """
 
     name: str
@@ -137,6 +175,7 @@ class MechanicalSystem:
     params: dict = dataclasses.field(default_factory=dict)
     ode_batch: Callable[..., Any] | None = None
     ode_linearization_batch: Callable[..., Any] | None = None
+    mirror: Mirror | None = None
 
     def __post_init__(self):
         if (self.kinetic is None) == (self.mass is None):

@@ -195,6 +195,24 @@ def _quadratic_damping_features(z: np.ndarray, zdot: np.ndarray) -> np.ndarray:
     return F + (rows != cols) * G[:, cols, :].transpose(0, 2, 1) * y[:, None, rows]
 
 
+#: samples per block of :func:`fit_lagrangian`'s equations (its memory is one block's, ~8 m P
+#: bytes per sample for P unknowns, not the whole N m x P system)
+_FIT_BLOCK = 2048
+
+
+def _stacked_qr(blocks) -> tuple[np.ndarray, np.ndarray]:
+    """R and Q^T b of the QR factorization of A = [A_1; A_2; ...], b = [b_1; b_2; ...] given as
+    row blocks (A_i (r_i, P), b_i (r_i,)), one block at a time: min ||A x - b|| = min ||R x - Q^T b||
+    (plus a constant), with R (<= P, P) and the singular values of A."""
+    R, y = None, None
+    for A, b in blocks:
+        if R is not None:
+            A, b = np.vstack([R, A]), np.concatenate([y, b])
+        Q, R = np.linalg.qr(A)
+        y = Q.T @ b
+    return R, y
+
+
 def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed: int = 0,
                    ridge: float = 0.0, damping: str = "constant", damping_ridge: float = 1e-3,
                    balance: bool = False, known_mass=None, known_damping=None, trim: float = 0.0) -> dict:
@@ -254,50 +272,57 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
     if damping not in ("constant", "quadratic"):
         raise ValueError(f"damping must be 'constant' or 'quadratic', got {damping!r}")
     monomials = _monomials(m, degree)
-    Fm = _symmetric_features(zddot)
-    if known_damping is not None:
-        Fd = np.zeros((N, m, 0))
-    else:
-        Fd = _symmetric_features(zdot) if damping == "constant" else _quadratic_damping_features(z, zdot)
     kd_size = m + m * (m + 1) // 2 if damping == "quadratic" else m  # the damping matrix's size
-    k, kd = Fm.shape[2], kd_size * (kd_size + 1) // 2
-    known = np.zeros(N * m)
+    k, kd = m * (m + 1) // 2, kd_size * (kd_size + 1) // 2
+    known = np.zeros((N, m))
     if known_mass is not None:
-        known += np.einsum("nip,p->ni", Fm, _upper(known_mass, m, "known_mass")).reshape(-1)
-        Fm = Fm[:, :, :0]
+        known += zddot @ _symmetric_matrix(_upper(known_mass, m, "known_mass"), m)
     if known_damping is not None:  # its force directly: the (N, m, kd) features of P are large
         Dk = np.asarray(known_damping, float)
         _upper(Dk, kd_size, "known_damping")
         if damping == "quadratic":
             G = np.concatenate([np.broadcast_to(np.eye(m), (N, m, m)), feature_jacobian_np(z)], axis=1)
-            known += np.einsum("nai,na->ni", G, np.einsum("nai,ni->na", G, zdot) @ Dk).reshape(-1)
+            known += np.einsum("nai,na->ni", G, np.einsum("nai,ni->na", G, zdot) @ Dk)
+            del G
         else:
-            known += (zdot @ Dk).reshape(-1)
-        Fd = Fd[:, :, :0]
-    A = np.concatenate([Fm, Fd, _gradient_features(z, monomials)], axis=2).reshape(N * m, -1)
-    b = force.reshape(-1)
+            known += zdot @ Dk
+    w = np.ones(m)
     if balance:  # by what the fitted terms balance: the force less the known terms
-        rms = np.sqrt(np.mean((force - known.reshape(N, m))**2, axis=0))
-        w = np.tile(1.0 / np.where(rms > 0, rms, 1.0), N)
-        A, b, known = A * w[:, None], b * w, known * w
-    norms = np.linalg.norm(A, axis=0)
-    norms[norms == 0] = 1.0
-    k_fit, kd_fit = Fm.shape[2], Fd.shape[2]
-    weights = np.zeros(A.shape[1])
+        rms = np.sqrt(np.mean((force - known)**2, axis=0))
+        w = 1.0 / np.where(rms > 0, rms, 1.0)
+
+    def rows(part):
+        """The weighted equations of the samples ``part``: A (len * m, columns), b - known."""
+        features = [_symmetric_features(zddot[part])[:, :, :0 if known_mass is not None else k]]
+        if known_damping is None:
+            features.append(_symmetric_features(zdot[part]) if damping == "constant"
+                            else _quadratic_damping_features(z[part], zdot[part]))
+        features.append(_gradient_features(z[part], monomials))
+        A = np.concatenate(features, axis=2) * w[None, :, None]
+        return A.reshape(-1, A.shape[2]), ((force[part] - known[part]) * w).reshape(-1)
+
+    k_fit = 0 if known_mass is not None else k
+    kd_fit = 0 if known_damping is not None else kd
+    weights = np.zeros(k_fit + kd_fit + len(monomials))
     weights[k_fit + kd_fit:] = ridge
     weights[k_fit:k_fit + kd_fit] = damping_ridge if damping == "quadratic" else 0.0
-    scaled, rhs = A / norms, b - known
+    parts = [slice(i, i + _FIT_BLOCK) for i in range(0, N, _FIT_BLOCK)]
+    R, y = _stacked_qr(rows(part) for part in parts)
+    norms = np.linalg.norm(R, axis=0)  # those of A's columns (A = Q R)
+    norms[norms == 0] = 1.0
+    scaled, rhs = R / norms, y
     if weights.any():
         penalty = np.diag(np.sqrt(weights))[weights > 0]
         scaled, rhs = np.vstack([scaled, penalty]), np.concatenate([rhs, np.zeros(penalty.shape[0])])
     coef = np.linalg.lstsq(scaled, rhs, rcond=1e-12)[0] / norms
+    misfit = np.concatenate([np.linalg.norm((b - A @ coef).reshape(-1, m), axis=1)
+                             for A, b in (rows(part) for part in parts)])
     if trim > 0:
-        misfit = np.linalg.norm((b - known - A @ coef).reshape(N, m), axis=1)
         keep = misfit <= np.quantile(misfit, 1.0 - trim)
         return fit_lagrangian(z[keep], zdot[keep], zddot[keep], force[keep], degree, samples=N, ridge=ridge,
                               damping=damping, damping_ridge=damping_ridge, balance=balance,
                               known_mass=known_mass, known_damping=known_damping)
-    residual = float(np.linalg.norm(b - known - A @ coef) / max(np.linalg.norm(b), 1e-300))
+    residual = float(np.linalg.norm(misfit) / max(np.linalg.norm(force * w), 1e-300))
     mass_values = _upper(known_mass, m, "known_mass") if known_mass is not None else coef[:k_fit]
     damping_values = (_upper(known_damping, kd_size, "known_damping") if known_damping is not None
                       else coef[k_fit:k_fit + kd_fit])

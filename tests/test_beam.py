@@ -133,3 +133,34 @@ def test_names_sizes_and_errors():
             get_system(bad)
     with pytest.raises(ValueError, match="beam-N"):
         get_system("beam")
+
+
+def test_the_clamped_clamped_mirror_is_a_symmetry_of_the_nonlinear_beam():
+    """R M R = M, R C R = C and V(R q) = V(q), f_int(R q) = R f_int(q) far in the nonlinear range;
+    a cantilever has no mirror."""
+    beam = Beam(elements=7)
+    mirror, system = beam.mirror, beam.system
+    assert system.mirror is mirror and Beam(elements=4, support="clamped-free").mirror is None
+    R = np.zeros((beam.n, beam.n))
+    R[np.arange(beam.n), mirror.perm] = mirror.sign
+    np.testing.assert_allclose(R @ R, np.eye(beam.n))
+    for A in (beam.mass_matrix.toarray(), beam.damping_matrix.toarray()):
+        np.testing.assert_allclose(R @ A @ R, A, atol=1e-12 * np.abs(A).max())
+    q = np.random.default_rng(1).standard_normal(beam.n) * 5 * beam.thickness
+    V = system.potential_function
+    assert float(V(mirror(q))) == pytest.approx(float(V(q)), rel=1e-12)
+    f = np.asarray(system.tangent_function(q)[0]).ravel()
+    np.testing.assert_allclose(np.asarray(system.tangent_function(mirror(q))[0]).ravel(), mirror(f),
+                               atol=1e-10 * np.abs(f).max())
+    # the w DOF of node 1 is that of node N - 1, the rotations change sign
+    w, theta = beam.dofs("w"), beam.dofs("theta")
+    assert mirror(q)[w[0]] == q[w[-1]] and mirror(q)[theta[0]] == -q[theta[-1]]
+
+
+def test_a_mirror_must_be_a_signed_permutation_that_is_its_own_inverse():
+    from llnn_sym.mechanics import Mirror
+
+    Mirror([1, 0, 2], [1, 1, -1])
+    for perm, sign in (([1, 2, 0], [1, 1, 1]), ([1, 0, 2], [1, -1, 1]), ([0, 0, 2], [1, 1, 1]), ([1, 0], [2, 2])):
+        with pytest.raises(ValueError, match="mirror"):
+            Mirror(perm, sign)

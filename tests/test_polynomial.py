@@ -32,6 +32,29 @@ def exact_samples(tensors, M, D, count: int, rng):
     return Z, Zd, Zdd, Zdd @ M + Zd @ D + np.array(grad.map(count)(Z.T)).T
 
 
+def test_the_blockwise_fit_solves_the_whole_least_squares_problem(monkeypatch):
+    """fit_lagrangian factors its equations a block of samples at a time (llnn_sym.polynomial._stacked_qr):
+    R and Q^T b give numpy's least-squares solution of the stacked system, and the fit with blocks of
+    7 samples is the fit with one block, trimmed, balanced and with a ridge."""
+    import llnn_sym.polynomial as polynomial
+
+    rng = np.random.default_rng(3)
+    A, b = rng.normal(size=(500, 30)), rng.normal(size=500)
+    R, y = polynomial._stacked_qr((A[i:i + 45], b[i:i + 45]) for i in range(0, 500, 45))
+    np.testing.assert_allclose(np.linalg.solve(R, y), np.linalg.lstsq(A, b, rcond=None)[0], rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.abs(np.linalg.svd(R, compute_uv=False)), np.linalg.svd(A, compute_uv=False))
+    tensors, M, D = random_lagrangian(3, rng)
+    Z, Zd, Zdd, F = exact_samples(tensors, M, D, 200, rng)
+    F = F + 0.1 * rng.standard_normal(F.shape)  # off the model: the trim and the ridge matter
+    kw = dict(balance=True, trim=0.1, ridge=1e-3, damping="quadratic")
+    whole = fit_lagrangian(Z, Zd, Zdd, F, 4, **kw)
+    monkeypatch.setattr(polynomial, "_FIT_BLOCK", 7)
+    blocks = fit_lagrangian(Z, Zd, Zdd, F, 4, **kw)
+    for a, c in zip([whole["M"], whole["P"], *whole["tensors"]], [blocks["M"], blocks["P"], *blocks["tensors"]]):
+        np.testing.assert_allclose(c, a, rtol=1e-8, atol=1e-10 * np.abs(a).max())
+    assert blocks["residual"] == pytest.approx(whole["residual"], rel=1e-10)
+
+
 @pytest.mark.parametrize("balance", [False, True])
 def test_fit_recovers_an_exact_quartic_lagrangian(balance):
     rng = np.random.default_rng(0)

@@ -1,5 +1,6 @@
 """Training at scale: global normalization, the POD autoencoder (one coordinate map), the
 consistent force projection and selection on global errors, on a small Duffing chain."""
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -7,10 +8,12 @@ import pytest
 import torch
 
 from llnn_sym.architecture import ModelConfig
-from llnn_sym.errors import ConfigError
+from llnn_sym.errors import ConfigError, DatasetError
+from llnn_sym.mechanics import Mirror
 from llnn_sym.metrics import global_error
 from llnn_sym.pod import pod_basis
-from training.config import RunConfig, TrainConfig
+from llnn_sym.systems import Beam
+from training.config import DataConfig, RunConfig, TrainConfig
 from training.datasets import generate
 from training.loss import LossScales, consistent_force, loss_terms, physical_force
 from training.model import LLNN
@@ -124,6 +127,32 @@ def test_mass_weighted_pod_is_mass_orthonormal_and_one_coordinate_map():
     np.testing.assert_allclose(J_enc, J_dec.T @ M / gram[0, 0], rtol=1e-8, atol=1e-12)  # encoder = Phi^T M / ...
     with pytest.raises(ConfigError, match="pod_inner = 'mass'"):
         system_matrices("no-such-system", 3)
+
+
+def test_mirrored_training_data_give_a_symmetric_pod_basis_and_a_clear_error_without_a_mirror(tmp_path):
+    """train.mirror on a clamped-clamped beam: the dataset gains the series' mirror images, and each
+    POD mode of the run is symmetric or antisymmetric; on a system without a mirror, a ConfigError."""
+    data = generate("beam-6", recipe="modal", series=3, seed=0, progress=False)
+    mirror = Beam(elements=6).mirror
+    doubled = data.mirrored(mirror)
+    assert doubled.series == 6 and doubled.meta["mirrored"]
+    np.testing.assert_array_equal(doubled.q[3:], mirror(data.q))
+    np.testing.assert_array_equal(doubled.f[:3], data.f)
+    with pytest.raises(DatasetError, match="n = 15 DOFs with a mirror of 3"):
+        data.mirrored(Mirror([1, 0, 2], [1, 1, 1]))
+    model = ModelConfig(n=data.n, m=3, encoder_depth=0, decoder_depth=0, potential_depth=1,
+                        potential_width=8, kinetic="structured", kinetic_width=8)
+    tc = TrainConfig(epochs=1, rollout_seconds=0.0, pod=True, pod_inner="mass", scale="global",
+                     center=False, mirror=True)
+    cfg = RunConfig(model=model, data=DataConfig(system="beam-6", series=3), train=tc)
+    result = train(cfg, tmp_path / "run", data=data, progress=False)
+    J_dec = (result.model.decoder[0].weight * result.model.q_scale[:, None]).detach().double().numpy()
+    for mode in J_dec.T:
+        parity = min(np.abs(mirror(mode) - mode).max(), np.abs(mirror(mode) + mode).max())
+        assert parity < 1e-6 * np.abs(mode).max()
+    chain = dataclasses.replace(cfg, data=DataConfig(system="duffing-15", series=3))
+    with pytest.raises(ConfigError, match="train.mirror = true needs a system with a mirror symmetry"):
+        train(chain, tmp_path / "chain", data=dataclasses.replace(data, meta={}), progress=False)
 
 
 CONFIGS = Path(__file__).parents[1] / "training" / "configs"

@@ -139,6 +139,15 @@ class TrainConfig:
         ``data.system`` (the standard for FE structures, whose consistent mass is not a
         multiple of I: the basis is mass-orthonormal and the latent mass of the projected
         data is exactly Phi^T M Phi = I; see :func:`training.trainer.fix_pod_autoencoder`).
+    mirror : bool
+        Train on the training series and their mirror images R q(t) under R f(t), where
+        ``data.system`` has a mirror symmetry R (``MechanicalSystem.mirror``: clamped-clamped
+        beams): exact motions of the same structure that double the data without simulating.
+        The POD basis, the manifold and the fit then respect the symmetry (each mode symmetric
+        or antisymmetric), and a symmetric start cannot leak into the antisymmetric modes. On
+        beam-335 at m = 8 it took static-decay's worst DOF (a rotation next to midspan) from
+        11.5 % to 1.2 % and modal-decay's from 47 % to 3.7 % (benchmarks/RESULTS.md, "A mirror
+        symmetry"). The validation series are not mirrored.
     projection : {"paper", "consistent"}
         What the force term fits. ``paper``: f_q = J_enc^T f_z against the measured f
         (eq. 14), while Algorithm 2 drives the latent ODE with J_dec^T f: two models
@@ -224,6 +233,7 @@ class TrainConfig:
     center: bool = True
     pod: bool = False
     pod_inner: str = "euclidean"
+    mirror: bool = False
     projection: str = "paper"
     selection: str = "active"
     init: str = "default"

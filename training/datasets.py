@@ -204,6 +204,18 @@ class Dataset:
         """The series ``index`` (int array or slice) as a new dataset."""
         return Dataset(**{k: a[index] for k, a in self.arrays().items()}, meta=dict(self.meta))
 
+    def mirrored(self, mirror) -> "Dataset":
+        """The series followed by their mirror images under ``mirror`` (a
+        ``llnn_sym.mechanics.Mirror`` of the data's system): q, qdot, qddot, f and the
+        amplitudes mapped by R, the frequencies permuted. ``meta["mirrored"]`` is True."""
+        if mirror.perm.size != self.n:
+            raise DatasetError(f"cannot mirror a dataset of n = {self.n} DOFs with a mirror of "
+                               f"{mirror.perm.size} (another system's?)")
+        image = dict(t=self.t, forcing_omega=self.forcing_omega[..., mirror.perm],
+                     **{k: mirror(getattr(self, k)) for k in ("q", "qdot", "qddot", "f", "forcing_amplitude")})
+        return Dataset(**{k: np.concatenate([a, image[k]]) for k, a in self.arrays().items()},
+                       meta={**self.meta, "mirrored": True})
+
     def split(self, validation_fraction: float = 0.2, seed: int = 0) -> tuple["Dataset", "Dataset"]:
         """Split by series into (train, validation), seeded.
 

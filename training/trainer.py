@@ -192,6 +192,12 @@ def fix_pod_autoencoder(model: LLNN, q: np.ndarray, f: np.ndarray, mass=None) ->
     return dict(captured=basis.captured(), energy_scale=energy_scale)
 
 
+#: alpha and beta (softplus-parametrized, so never exactly 0) where the learned damping carries it
+#: all: beta K damps mode k by beta omega_k / 2, and 1e-6 s (the value before) added 1e-4 to the
+#: damping ratio of beam-335's third mode (omega 178 rad/s): modal-decay 3.0 % instead of 2.7 %
+RAYLEIGH_OFF = 1e-12
+
+
 def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch.Tensor,
                   f: torch.Tensor, ridge: float = 0.0, balance: bool = False,
                   mass=None, damping=None, samples: int = 5000, trim: float = 0.0) -> float:
@@ -265,7 +271,7 @@ def init_from_fit(model: LLNN, q: torch.Tensor, qdot: torch.Tensor, qddot: torch
         z0 = model.encode(q.new_zeros(1, cfg.n)).double().numpy()[0]
         K0 = polynomial_hessian(fit["tensors"], z0)
         if cfg.damping_size:  # all of the damping in P (its PSD part), Rayleigh ~ 0
-            alpha = beta = 1e-6
+            alpha = beta = RAYLEIGH_OFF
             w, v = np.linalg.eigh(fit["P"] if cfg.damping == "quadratic" else fit["D"])
             ds = float(np.abs(w).max()) or 1.0
             model.damping_scale.fill_(ds)
@@ -320,6 +326,18 @@ def system_matrices(name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
         raise ConfigError(f"train.pod_inner = 'mass' / train.fit_known: data.system = {name!r} has "
                           f"n = {form.M.shape[0]} DOFs, the data n = {n}; set data.system to the data's system")
     return form.M.toarray(), form.C.toarray()
+
+
+def system_mirror(name: str):
+    """The mirror symmetry (``llnn_sym.mechanics.Mirror``) of the system ``name``
+    (``train.mirror``)."""
+    from llnn_sym.systems import get_system
+
+    mirror = get_system(name).mirror if name else None
+    if mirror is None:
+        raise ConfigError(f"train.mirror = true needs a system with a mirror symmetry (a clamped-clamped "
+                          f"beam); data.system = {name!r} has none")
+    return mirror
 
 
 def _evaluate(loss: Callable[..., LossTerms], tensors, chunk: int = 8192):
@@ -384,6 +402,8 @@ def train(
     if not cfg.data.system and data.meta.get("system"):  # the run's config records the data's system
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, system=data.meta["system"]))
     train_ds, val_ds = data.split(cfg.data.validation_fraction, seed=cfg.data.seed)
+    if tc.mirror:
+        train_ds = train_ds.mirrored(system_mirror(cfg.data.system))
     train_t, val_t = _flat(train_ds, dtype), _flat(val_ds, dtype)
 
     torch.manual_seed(tc.seed)
@@ -612,7 +632,7 @@ def _kept(epoch: int | None, run_dir: Path) -> str:
 
 
 #: [train] keys that shape the model before the first epoch: fixed for a run's life
-_SETUP_KEYS = ("normalize", "scale", "pod", "pod_inner", "init")
+_SETUP_KEYS = ("normalize", "scale", "pod", "pod_inner", "mirror", "init")
 
 
 def _metrics(cfg: RunConfig, state: dict, n_train: int, stop_reason, saved: dict) -> dict:

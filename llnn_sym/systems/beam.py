@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg
 
-from ..mechanics import ConstantDamping, MechanicalSystem
+from ..mechanics import ConstantDamping, MechanicalSystem, Mirror
 from ..structural import linear_modes, to_casadi, to_scipy
 
 #: Name prefix of :func:`llnn_sym.systems.get_system` -> boundary conditions.
@@ -315,7 +315,18 @@ class Beam:
             sym=self.sym,
             coordinate_names=names,
             params=dict(self.params, rayleigh_a=a, rayleigh_b=b),
+            mirror=self.mirror,
         )
+
+    @functools.cached_property
+    def mirror(self) -> Mirror | None:
+        """The reflection x -> L - x of a clamped-clamped beam (node k to node N - k; u and theta
+        change sign, w does not); None for a cantilever."""
+        if self.support != "clamped-clamped":
+            return None
+        node = self.free_dofs // 3
+        mirrored = 3 * (self.elements - node) + self.free_dofs % 3  # full-vector index of the image
+        return Mirror(np.searchsorted(self.free_dofs, mirrored), np.where(self.free_dofs % 3 == KINDS.index("w"), 1.0, -1.0))
 
 
 def beam_of(system: MechanicalSystem) -> Beam:
