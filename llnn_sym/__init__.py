@@ -2,7 +2,8 @@
 
 Importable without torch. The public API:
 
-- :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`
+- :class:`MechanicalSystem`, :class:`ConstantDamping`, :class:`RayleighDamping`, :class:`Mirror`
+  (a structure's mirror symmetry, ``train.mirror``)
 - benchmark systems: :func:`two_dof`, :func:`five_dof`, :func:`duffing_chain`, :func:`get_system`
 - learned ROMs: :func:`rom_from_arrays`, :func:`rom_from_run`, :func:`load_rom`, :func:`rom_functions`,
   :func:`load_compiled` (a ROM folder's C library, compiled by us into a per-user cache, checked), :func:`compiled_system`
@@ -14,7 +15,7 @@ Importable without torch. The public API:
   scenarios, :mod:`llnn_sym.adapters` (do-mpc, acados); not imported here (python-control)
 """
 from .errors import ConfigError, DatasetError, ModelFolderError, UserError
-from .mechanics import ConstantDamping, MechanicalSystem, RayleighDamping
+from .mechanics import ConstantDamping, MechanicalSystem, Mirror, RayleighDamping
 from .rom import load_rom, rom_from_arrays, rom_from_run, rom_functions
 from .rom_folder import compiled_system, load_compiled
 from .integrate import Trajectory, discretize, simulate
@@ -27,6 +28,7 @@ __all__ = [
     "ConstantDamping",
     "DatasetError",
     "MechanicalSystem",
+    "Mirror",
     "ModelFolderError",
     "RayleighDamping",
     "Trajectory",
