@@ -101,6 +101,8 @@ ROWS = [
     ("--set into a scalar table", ["train", "{scalar.toml}", "--out", "{out}", "--quiet", "--set", "model.n=2"],
      ["--set", "model = 3"]),
     ("width 1e8", ["train", "{wide.toml}", "--data", "{data.npz}", "--out", "{out}", "--quiet"], ["weights", "at most"]),
+    ("mirror without a symmetry", ["train", "{tiny.toml}", "--data", "{data.npz}", "--out", "{out}", "--quiet",
+                                   "--set", "train.mirror=true"], ["train.mirror = true", "'two-dof' has none"]),
     ("--noise nan", ["data", "two-dof", "--series", "1", "--noise", "nan", "--out", "{out}.npz"], ["--noise", "nan"]),
     ("truth:duffing-0", ["equilibria", "truth:duffing-0"], ["duffing-0", "1 to"]),
     ("truth:duffing-100000", ["equilibria", "truth:duffing-100000"], ["duffing-100000", "1 to 2000"]),

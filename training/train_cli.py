@@ -39,5 +39,7 @@ def main(args: argparse.Namespace) -> int:
     rayleigh = f"alpha {m['alpha']:.4g}, beta {m['beta']:.4g}"
     if cfg.model.damping in ("constant", "quadratic"):  # alpha, beta are only the Rayleigh part of C
         rayleigh = f"{cfg.model.damping} learned damping on top of {rayleigh}"
-    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, {rayleigh}, {m['train_seconds']:.1f} s")
+    mirrored = ", on the training series and their mirror images" if cfg.train.mirror else ""
+    print(f"{args.out}: {m['epochs']} epochs ({m['stop_reason']}), {best}, {rayleigh}{mirrored}, "
+          f"{m['train_seconds']:.1f} s")
     return 0
