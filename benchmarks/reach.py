@@ -79,7 +79,7 @@ from llnn_sym.metrics import global_error, worst_active_error  # noqa: E402
 from llnn_sym.pod import pod_basis  # noqa: E402
 from llnn_sym.systems import get_system  # noqa: E402
 from training.config import load_config  # noqa: E402
-from training.datasets import RECIPES, _recipe, generate, smooth  # noqa: E402
+from training.datasets import RECIPES, _recipe, generate, smooth, system_mirror  # noqa: E402
 from training.run_folder import read_config  # noqa: E402
 from training.validate import Case, paper_case, relative_errors, simulate_truth  # noqa: E402
 
@@ -476,7 +476,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
         data = smooth(data, d.smooth)
     train, val = data.split(d.validation_fraction, seed=d.seed)
     if cfg.train.mirror:  # the baselines' training data are the L-LNN's: the series and their mirror images
-        train = train.mirrored(truth.mirror)
+        train = train.mirrored(system_mirror(d.system))
 
     cases = spec.held_out.cases(truth, short=args.quick)
     truth_runs, truth_s, truth_error = {}, {}, {}

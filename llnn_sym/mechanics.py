@@ -83,8 +83,10 @@ def _const(like: Expr, value) -> Expr:
 @dataclasses.dataclass(frozen=True, eq=False)
 class Mirror:
     """A mirror symmetry of a system: the signed permutation R, (R q)_i = sign_i q_perm_i, an
-    involution under which the equations of motion are invariant (R M R = M, V(R q) = V(q),
-    R C R = C), so R q(t) is a motion under the force R f(t) whenever q(t) is one under f(t).
+    involution under which the equations of motion are invariant (R M(q) R = M(R q), V(R q) = V(q),
+    the damping likewise), so R q(t) is a motion under the force R f(t) whenever q(t) is one under
+    f(t). Only the involution is checked here; the invariance is the system's to declare (tests
+    check the shipped beams').
 
     Parameters
     ----------
@@ -98,7 +100,8 @@ class Mirror:
     def __post_init__(self):
         perm, sign = np.asarray(self.perm, int), np.asarray(self.sign, float)
         n = perm.size
-        if perm.shape != (n,) or sign.shape != (n,) or not np.array_equal(np.sort(perm), np.arange(n)):
+        if (perm.shape != (n,) or sign.shape != (n,) or not np.array_equal(perm, np.asarray(self.perm))
+                or not np.array_equal(np.sort(perm), np.arange(n))):
             raise ValueError(f"a mirror needs a permutation of range(n) and n signs, got shapes "
                              f"{np.shape(self.perm)}, {np.shape(self.sign)}")
         if not (np.array_equal(perm[perm], np.arange(n)) and np.all(np.abs(sign) == 1)
@@ -184,6 +187,9 @@ class MechanicalSystem:
             raise ValueError(f"{self.name}: sym must be 'SX' or 'MX', got {self.sym!r}")
         if self.n is None:
             object.__setattr__(self, "n", self.m)
+        if self.mirror is not None and (not isinstance(self.mirror, Mirror) or self.mirror.perm.size != self.n):
+            raise ValueError(f"{self.name}: mirror must be a Mirror of the n = {self.n} physical coordinates, "
+                             f"got {self.mirror!r:.80}")
         if (self.encoder is None) != (self.decoder is None):
             raise ValueError(f"{self.name}: give both `encoder` and `decoder`, or neither")
         if self.encoder is None and self.n != self.m:

@@ -203,7 +203,7 @@ _FIT_BLOCK = 2048
 def _stacked_qr(blocks) -> tuple[np.ndarray, np.ndarray]:
     """R and Q^T b of the QR factorization of A = [A_1; A_2; ...], b = [b_1; b_2; ...] given as
     row blocks (A_i (r_i, P), b_i (r_i,)), one block at a time: min ||A x - b|| = min ||R x - Q^T b||
-    (plus a constant), with R (<= P, P) and the singular values of A."""
+    (plus a constant); R is (min(rows, P), P) with the singular values of A."""
     R, y = None, None
     for A, b in blocks:
         if R is not None:
@@ -265,6 +265,8 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
         raise ValueError(f"trim must be in [0, 1), got {trim}")
     z, zdot, zddot, force = (np.asarray(a, float) for a in (z, zdot, zddot, force))
     N, m = z.shape
+    if N == 0:
+        raise ValueError("fit_lagrangian needs at least one sample")
     if N > samples:
         pick = np.random.default_rng(seed).choice(N, samples, replace=False)
         z, zdot, zddot, force = z[pick], zdot[pick], zddot[pick], force[pick]

@@ -1,4 +1,6 @@
 """The von Karman FE beam: frequencies, static hardening, derivatives, loads, names."""
+import dataclasses
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -135,10 +137,11 @@ def test_names_sizes_and_errors():
         get_system("beam")
 
 
-def test_the_clamped_clamped_mirror_is_a_symmetry_of_the_nonlinear_beam():
+@pytest.mark.parametrize("elements", [6, 7])  # a node at midspan (its own image) or none
+def test_the_clamped_clamped_mirror_is_a_symmetry_of_the_nonlinear_beam(elements):
     """R M R = M, R C R = C and V(R q) = V(q), f_int(R q) = R f_int(q) far in the nonlinear range;
     a cantilever has no mirror."""
-    beam = Beam(elements=7)
+    beam = Beam(elements=elements)
     mirror, system = beam.mirror, beam.system
     assert system.mirror is mirror and Beam(elements=4, support="clamped-free").mirror is None
     R = np.zeros((beam.n, beam.n))
@@ -161,6 +164,10 @@ def test_a_mirror_must_be_a_signed_permutation_that_is_its_own_inverse():
     from llnn_sym.mechanics import Mirror
 
     Mirror([1, 0, 2], [1, 1, -1])
-    for perm, sign in (([1, 2, 0], [1, 1, 1]), ([1, 0, 2], [1, -1, 1]), ([0, 0, 2], [1, 1, 1]), ([1, 0], [2, 2])):
+    for perm, sign in (([1, 2, 0], [1, 1, 1]), ([1, 0, 2], [1, -1, 1]), ([0, 0, 2], [1, 1, 1]), ([1, 0], [2, 2]),
+                       ([0.7, 0.2, 2], [1, 1, 1])):
         with pytest.raises(ValueError, match="mirror"):
             Mirror(perm, sign)
+    beam = Beam(elements=3)
+    with pytest.raises(ValueError, match="mirror must be a Mirror of the n = 6"):
+        dataclasses.replace(beam.system, mirror=Mirror([1, 0, 2], [1, 1, 1]))

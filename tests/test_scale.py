@@ -140,6 +140,8 @@ def test_mirrored_training_data_give_a_symmetric_pod_basis_and_a_clear_error_wit
     np.testing.assert_array_equal(doubled.f[:3], data.f)
     with pytest.raises(DatasetError, match="n = 15 DOFs with a mirror of 3"):
         data.mirrored(Mirror([1, 0, 2], [1, 1, 1]))
+    with pytest.raises(DatasetError, match="already holds mirror images"):
+        doubled.mirrored(mirror)
     model = ModelConfig(n=data.n, m=3, encoder_depth=0, decoder_depth=0, potential_depth=1,
                         potential_width=8, kinetic="structured", kinetic_width=8)
     tc = TrainConfig(epochs=1, rollout_seconds=0.0, pod=True, pod_inner="mass", scale="global",

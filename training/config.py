@@ -146,8 +146,9 @@ class TrainConfig:
         The POD basis, the manifold and the fit then respect the symmetry (each mode symmetric
         or antisymmetric), and a symmetric start cannot leak into the antisymmetric modes. On
         beam-335 at m = 8 it took static-decay's worst DOF (a rotation next to midspan) from
-        11.5 % to 1.2 % and modal-decay's from 47 % to 3.7 % (benchmarks/RESULTS.md, "A mirror
-        symmetry"). The validation series are not mirrored.
+        11.5 % to 1.3 % and modal-decay's from 47 % to 3.8 % (benchmarks/RESULTS.md, "A mirror
+        symmetry"). The validation series are not mirrored. The fit is exactly symmetric on all
+        samples (``fit_samples = 0``); a random subset of the doubled data is so only on average.
     projection : {"paper", "consistent"}
         What the force term fits. ``paper``: f_q = J_enc^T f_z against the measured f
         (eq. 14), while Algorithm 2 drives the latent ODE with J_dec^T f: two models

@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from llnn_sym import __version__
 from llnn_sym.buffered import BufferedFunction
-from llnn_sym.errors import DatasetError, UserError
+from llnn_sym.errors import ConfigError, DatasetError, UserError
 from llnn_sym.systems import get_system, is_user_spec
 from llnn_sym.systems.user import resolve_spec, spec_sha256
 
@@ -208,6 +208,8 @@ class Dataset:
         """The series followed by their mirror images under ``mirror`` (a
         ``llnn_sym.mechanics.Mirror`` of the data's system): q, qdot, qddot, f and the
         amplitudes mapped by R, the frequencies permuted. ``meta["mirrored"]`` is True."""
+        if self.meta.get("mirrored"):
+            raise DatasetError("this dataset already holds mirror images (meta 'mirrored'): mirror the original")
         if mirror.perm.size != self.n:
             raise DatasetError(f"cannot mirror a dataset of n = {self.n} DOFs with a mirror of "
                                f"{mirror.perm.size} (another system's?)")
@@ -263,6 +265,18 @@ class Dataset:
         except BaseException:
             tmp.unlink(missing_ok=True)
             raise
+
+
+def system_mirror(name: str):
+    """The mirror symmetry (``llnn_sym.mechanics.Mirror``) of the system ``name``
+    (``train.mirror``)."""
+    if not name:
+        raise ConfigError("train.mirror = true needs the data's system: set data.system")
+    mirror = get_system(name).mirror
+    if mirror is None:
+        raise ConfigError(f"train.mirror = true needs a system with a mirror symmetry (a clamped-clamped "
+                          f"beam); data.system = {name!r} has none")
+    return mirror
 
 
 # --------------------------------------------------------------------------- generation

@@ -38,8 +38,8 @@ from llnn_sym.errors import ConfigError, UserError
 from llnn_sym.folders import check_writable_folder
 
 from . import run_folder as rf
-from .config import RunConfig
-from .datasets import Dataset, generate, smooth
+from .config import RunConfig, TrainConfig
+from .datasets import Dataset, generate, smooth, system_mirror
 from .loss import LossScales, LossTerms, loss_terms
 from .model import LLNN, _inv_softplus, linear_layers, load_weight_arrays, weight_arrays
 from .rollout import rollout
@@ -328,18 +328,6 @@ def system_matrices(name: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     return form.M.toarray(), form.C.toarray()
 
 
-def system_mirror(name: str):
-    """The mirror symmetry (``llnn_sym.mechanics.Mirror``) of the system ``name``
-    (``train.mirror``)."""
-    from llnn_sym.systems import get_system
-
-    mirror = get_system(name).mirror if name else None
-    if mirror is None:
-        raise ConfigError(f"train.mirror = true needs a system with a mirror symmetry (a clamped-clamped "
-                          f"beam); data.system = {name!r} has none")
-    return mirror
-
-
 def _evaluate(loss: Callable[..., LossTerms], tensors, chunk: int = 8192):
     """Mean loss terms over a whole split, without gradients (the fast path needs none);
     ``loss`` is :func:`_batch_loss`'s."""
@@ -451,7 +439,8 @@ def train(
                     f"cannot resume {run_dir}: its [{table}] table differs from this config's; "
                     "only [train] keys may change on --resume"
                 )
-        changed = [k for k in _SETUP_KEYS if saved["train"].get(k) != cfg.to_dict()["train"][k]]
+        defaults = dataclasses.asdict(TrainConfig())  # a run saved before a key existed had its default
+        changed = [k for k in _SETUP_KEYS if saved["train"].get(k, defaults[k]) != cfg.to_dict()["train"][k]]
         if changed:
             raise ConfigError(f"cannot resume {run_dir}: train.{', train.'.join(changed)} set up the model "
                               "at the start (normalization, basis, initialization) and cannot change on --resume")
