@@ -26,6 +26,7 @@ class BufferedFunction:
 
     Attributes
     ----------
+    function : casadi.Function
     inputs, outputs : tuple of ndarray
     evaluate : callable
         ``evaluate()`` runs the function on the arrays: CasADi's own evaluator, no Python frame

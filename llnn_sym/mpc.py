@@ -722,7 +722,6 @@ class _DenseCall:
     """
 
     def __init__(self, f: ca.Function):
-        self.function = f
         self._buffered = BufferedFunction(f)
         self._args = [a.reshape(-1) for a in self._buffered.inputs]  # views, column-major
         self._res = self._buffered.outputs  # (cols, rows)

@@ -295,7 +295,7 @@ def fit_lagrangian(z, zdot, zddot, force, degree: int, samples: int = 5000, seed
 
     def rows(part):
         """The weighted equations of the samples ``part``: A (len * m, columns), b - known."""
-        features = [_symmetric_features(zddot[part])[:, :, :0 if known_mass is not None else k]]
+        features = [] if known_mass is not None else [_symmetric_features(zddot[part])]
         if known_damping is None:
             features.append(_symmetric_features(zdot[part]) if damping == "constant"
                             else _quadratic_damping_features(z[part], zdot[part]))

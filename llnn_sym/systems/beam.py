@@ -325,8 +325,9 @@ class Beam:
         if self.support != "clamped-clamped":
             return None
         node = self.free_dofs // 3
-        mirrored = 3 * (self.elements - node) + self.free_dofs % 3  # full-vector index of the image
-        return Mirror(np.searchsorted(self.free_dofs, mirrored), np.where(self.free_dofs % 3 == KINDS.index("w"), 1.0, -1.0))
+        kind = self.free_dofs % 3
+        image = np.searchsorted(self.free_dofs, 3 * (self.elements - node) + kind)  # index of the mirrored DOF
+        return Mirror(image, np.where(kind == KINDS.index("w"), 1.0, -1.0))
 
 
 def beam_of(system: MechanicalSystem) -> Beam:
