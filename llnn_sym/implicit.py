@@ -37,15 +37,16 @@ Each step is solved for q1 by Newton's method with the exact tangent
 c_m M + c_c C + K(q1), c_m = (1 - am) / ((1 - af) beta h^2), c_c = gamma / (beta h), and a
 backtracking line search on the 2-norm of each unconverged series' residual (halving the
 step until it decreases, at most :data:`_REDUCTIONS` times; without it Newton fails from
-8 thicknesses on beam-17 at steps of T1 / 100). The S systems form one block-diagonal
-banded matrix (bandwidth of the union of the M, C and K patterns: 5 for the beam's
-node-major DOFs), factored by LAPACK's banded Cholesky (``scipy.linalg.solveh_banded``;
-banded LU if a matrix is not positive definite).
+8 thicknesses on beam-17 at steps of T1 / 100). The series not converged yet form one
+block-diagonal banded matrix (bandwidth of the union of the M, C and K patterns: 5 for the
+beam's node-major DOFs), solved by LAPACK's banded Cholesky (``dpbsv``; banded LU if a
+matrix is not positive definite).
 
-Convergence: the iterate at which the residual was last evaluated is accepted when the
-Newton correction from it satisfies max_i |dq_i| <= atol + rtol max_i |q_i| in every series,
-with max_i |q_i| floored at the largest it has been in that series (a motion through q = 0
-is not judged on round-off).
+Convergence: a series' iterate at which its residual was last evaluated is accepted when the
+Newton correction from it satisfies max_i |dq_i| <= atol + rtol max_i |q_i|, with max_i |q_i|
+floored at the largest it has been in that series (a motion through q = 0 is not judged on
+round-off); the series then leaves the step's iteration, whose residuals (the larger part of
+the cost) are evaluated for the others only.
 The returned accelerations are those of the equation of motion at each sample's state
 and force, q'' = M^-1 (f - C q' - f_int(q)) (the datasets' convention).
 """
@@ -79,7 +80,7 @@ class ImplicitSolution:
     q, qdot, qddot : (S, N, n) ndarray
         qddot from the equation of motion at each sample.
     newton_iterations : int
-        Residual evaluations (of all S series at once) over all steps.
+        Residual evaluations over all steps (each of the series not converged yet).
     """
 
     t: np.ndarray
@@ -113,35 +114,50 @@ class GeneralizedAlpha:
 
 
 class _Banded:
-    """Block-diagonal banded matrices of S copies of an (n, n) symmetric pattern."""
+    """Block-diagonal banded systems: copies of one symmetric (n, n) pattern, one per series.
 
-    def __init__(self, form: ConstantMassForm, series: int):
+    One block's upper band is an (n, bw + 1) array whose row j is column j of LAPACK's upper
+    band storage (entry K[i, j], i <= j, at column bw + i - j): s blocks side by side are the
+    Fortran-ordered (bw + 1, s n) band of their block-diagonal matrix, no copy.
+    """
+
+    def __init__(self, form: ConstantMassForm):
         n = form.n
         rows, cols = form.tangent_sparsity
         pattern = (abs(form.M) + abs(form.C) + sp.csc_matrix(
             (np.ones(rows.size), (rows, cols)), shape=(n, n))).tocoo()
         self.bw = int(np.max(np.abs(pattern.row - pattern.col), initial=0))
-        self.n, self.series = n, series
-        width = series * n
-        global_cols = (np.arange(series) * n)[:, None] + cols[None, :]  # (S, nnz)
-        self._flat = ((self.bw + rows - cols)[None, :] * width + global_cols).ravel()
+        self.n = n
+        upper = rows <= cols
+        self._upper = np.flatnonzero(upper)  # the K nonzeros of the upper triangle
+        self._at = cols[upper] * (self.bw + 1) + self.bw + rows[upper] - cols[upper]
 
     def band(self, matrix: sp.spmatrix) -> np.ndarray:
-        """(2 bw + 1, S n) LAPACK band storage of blockdiag(matrix, ..., matrix)."""
-        coo = sp.coo_matrix(matrix)
-        ab = np.zeros((2 * self.bw + 1, self.n))
-        np.add.at(ab, (self.bw + coo.row - coo.col, coo.col), coo.data)
-        return np.tile(ab, (1, self.series))
+        """(n, bw + 1): one block's upper band of the symmetric ``matrix`` (see the class)."""
+        coo = sp.triu(matrix).tocoo()
+        ab = np.zeros((self.n, self.bw + 1))
+        np.add.at(ab, (coo.col, self.bw + coo.row - coo.col), coo.data)
+        return ab
+
+    def _upper_band(self, base: np.ndarray, k_values: np.ndarray) -> np.ndarray:
+        """The Fortran-ordered (bw + 1, s n) upper band of blockdiag(base + K_s)."""
+        s = k_values.shape[0]
+        ab = np.empty((s, base.size))
+        ab[:] = base.reshape(-1)
+        ab[:, self._at] += k_values[:, self._upper]
+        return ab.reshape(s * self.n, self.bw + 1).T
 
     def solve(self, base: np.ndarray, k_values: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """Solve blockdiag(base + K_s) x = rhs; K_s's nonzeros (S, nnz), rhs (S, n) -> (S, n)."""
-        ab = base.copy()
-        ab.reshape(-1)[self._flat] += k_values.reshape(-1)
+        """Solve blockdiag(base + K_s) x = rhs for s series; K_s's nonzeros (s, nnz), rhs (s, n) -> (s, n)."""
         b = rhs.reshape(-1)
-        try:
-            x = scipy.linalg.solveh_banded(ab[: self.bw + 1], b, check_finite=False)
-        except np.linalg.LinAlgError:  # not positive definite: banded LU
-            x = scipy.linalg.solve_banded((self.bw, self.bw), ab, b, check_finite=False)
+        _, x, info = scipy.linalg.lapack.dpbsv(self._upper_band(base, k_values), b, lower=0, overwrite_ab=1)
+        if info != 0:  # not positive definite: banded LU on the full band
+            upper, bw = self._upper_band(base, k_values), self.bw
+            full = np.zeros((2 * bw + 1, upper.shape[1]))
+            full[: bw + 1] = upper
+            for d in range(1, bw + 1):  # A[j + d, j] = A[j, j + d]
+                full[bw + d, :-d] = upper[bw - d, d:]
+            x = scipy.linalg.solve_banded((bw, bw), full, b, check_finite=False)
         return x.reshape(rhs.shape)
 
 
@@ -212,9 +228,9 @@ def integrate_implicit(
     am, af, gamma, beta = method.am, method.af, method.gamma, method.beta
     M, C = form.M, form.C
     tangent = form.batch_tangent(S)
-    banded = _Banded(form, S)
+    banded = _Banded(form)
     base = banded.band((1 - am) / ((1 - af) * beta * h**2) * M + gamma / (beta * h) * C)
-    mass_band = banded.band(M)[: banded.bw + 1, :n]  # upper band of one block
+    mass_band = banded.band(M).T  # (bw + 1, n) upper band
 
     def accelerate(f_ext, v_, f_int):
         """M^-1 (f - C v - f_int), (S, n)."""
@@ -227,12 +243,12 @@ def integrate_implicit(
             raise ValueError(f"force(t) must return an (S, n) = ({S}, {n}) array, got {f_ext.shape}")
         return f_ext
 
-    def check_finite(q1, step, time, it):
+    def check_finite(q1, step, time, it, rows):
         finite = np.isfinite(step) & np.isfinite(q1).all(axis=1)
         if not finite.all():
             raise SimulationError(
                 f"{form.system.name}: non-finite state at t = {time:.6g} in series "
-                f"{int(np.flatnonzero(~finite)[0])} (Newton iteration {it + 1}); reduce the "
+                f"{int(rows[np.flatnonzero(~finite)[0]])} (Newton iteration {it + 1}); reduce the "
                 "step (substeps), the load or the initial amplitude")
 
     qdd = accelerate(checked_force(t[0]), v, tangent(q)[0])
@@ -250,44 +266,50 @@ def integrate_implicit(
             v_known = v + (1 - gamma) * h * a  # v1 = v_known + gamma h a1
             qdd_known = (am * a - af * qdd) / (1 - af)  # + (1 - am) / (1 - af) a1
 
-            def residual(q1):
-                """(R (S, n), |R| (S,), f_int (S, n), K nonzeros, a1, v1) at q1."""
-                a1 = (q1 - q_known) / (beta * h**2)
-                v1 = v_known + gamma * h * a1
+            def residual(q1, rows):
+                """(R, |R|, f_int, K nonzeros, a1, v1) of the series ``rows`` at their q1 (s, n)."""
+                a1 = (q1 - q_known[rows]) / (beta * h**2)
+                v1 = v_known[rows] + gamma * h * a1
                 f_int, k_values = tangent(q1)
-                qdd1 = qdd_known + (1 - am) / (1 - af) * a1
-                r = qdd1 @ M.T + v1 @ C.T + f_int - f1
+                qdd1 = qdd_known[rows] + (1 - am) / (1 - af) * a1
+                r = qdd1 @ M.T + v1 @ C.T + f_int - f1[rows]
                 return r, np.linalg.norm(r, axis=1), f_int, k_values, a1, v1
 
+            # Newton on the series not yet converged (``live``); a converged series keeps the
+            # iterate at which its residual was last evaluated
+            live = np.arange(S)
             q1 = q + h * v + 0.5 * h**2 * a
-            r, norm, f_int, k_values, a1, v1 = residual(q1)
+            r, norm, f_int, k_live, a1, v1 = residual(q1, live)  # (S, n), then updated row by row
             iterations += 1
             for it in range(max_iterations):
-                dq = -banded.solve(base, k_values, r)
+                dq = -banded.solve(base, k_live, r)
                 step = np.abs(dq).max(axis=1)
-                check_finite(q1, step, time, it)
-                done = step <= atol + rtol * np.maximum(np.abs(q1).max(axis=1), peak)
-                if done.all():
+                check_finite(q1[live], step, time, it, live)
+                tolerance = atol + rtol * np.maximum(np.abs(q1[live]).max(axis=1), peak[live])
+                going = step > tolerance
+                if not going.any():
                     break
-                # backtracking on the 2-norm of each unconverged series' residual: halve the
-                # step until it decreases
-                lam = np.ones(S)
+                if it == max_iterations - 1:
+                    worst = int(np.argmax(step / (tolerance + 1e-300)))
+                    raise SimulationError(
+                        f"{form.system.name}: Newton did not converge in {max_iterations} iterations "
+                        f"at t = {time:.6g} (series {live[worst]}: last correction {step[worst]:.3g} "
+                        f"against atol {atol:g} + rtol {rtol:g} x max|q|); reduce the step (substeps), "
+                        "the load or the initial amplitude")
+                live, dq, norm = live[going], dq[going], norm[going]
+                start = q1[live]
+                # backtracking on the 2-norm of each series' residual: halve the step until it
+                # decreases
+                lam = np.ones(live.size)
                 for reduction in range(_REDUCTIONS + 1):
-                    trial = residual(q1 + lam[:, None] * dq)
+                    trial = residual(start + lam[:, None] * dq, live)
                     iterations += 1
-                    worse = ~done & ~(trial[1] < norm)  # or non-finite
+                    worse = ~(trial[1] < norm)  # or non-finite
                     if not worse.any() or reduction == _REDUCTIONS:
                         break
                     lam[worse] *= 0.5
-                q1 = q1 + lam[:, None] * dq
-                r, norm, f_int, k_values, a1, v1 = trial
-            else:
-                worst = int(np.argmax(step / (atol + rtol * np.maximum(np.abs(q1).max(axis=1), peak) + 1e-300)))
-                raise SimulationError(
-                    f"{form.system.name}: Newton did not converge in {max_iterations} iterations "
-                    f"at t = {time:.6g} (series {worst}: last correction {step[worst]:.3g} against "
-                    f"atol {atol:g} + rtol {rtol:g} x max|q|); reduce the step (substeps), the load "
-                    "or the initial amplitude")
+                q1[live] = start + lam[:, None] * dq
+                r, norm, f_int[live], k_live, a1[live], v1[live] = trial
             qdd = accelerate(f1, v1, f_int)
             q, v, a = q1, v1, a1
             peak = np.maximum(peak, np.abs(q).max(axis=1))

@@ -157,23 +157,37 @@ def structural_form(system: MechanicalSystem) -> ConstantMassForm | None:
 
 
 class BatchTangent:
-    """``tangent`` of S states at once: q (S, n) -> f_int (S, n), K nonzeros (S, nnz).
+    """``tangent`` of up to S states at once: q (s, n) -> f_int (s, n), K nonzeros (s, nnz).
 
-    A :class:`~llnn_sym.buffered.BufferedFunction` of ``tangent.map(S, "thread", cores)``: the
-    states are shared among this process's cores (each state's evaluation is the serial one, so
-    the result does not depend on the thread count: 1.47x on two idle cores for beam-335's 40
-    series, the larger part of its data generation). Row-major (S, k) numpy arrays are
-    column-major (k, S) CasADi matrices, read and written in place. The nonzeros of each K are
+    :class:`~llnn_sym.buffered.BufferedFunction` s of ``tangent.map(size, "thread", cores)``:
+    the states are shared among this process's cores (each state's evaluation is the serial one,
+    so the result depends neither on the thread count nor on the other states: 1.47x on two idle
+    cores for beam-335's 40 series, the larger part of its data generation). s states are
+    evaluated by the map of the next multiple of the core count (made on first use), so that a
+    Newton solver pays only for its unconverged series. Row-major (s, k) numpy arrays are
+    column-major (k, s) CasADi matrices, read and written in place. The nonzeros of each K are
     in the order of :attr:`ConstantMassForm.tangent_sparsity`.
     """
 
     def __init__(self, tangent: ca.Function, series: int):
-        cores = min(series, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-        self._mapped = BufferedFunction(tangent.map(series, "thread", cores) if cores > 1 else tangent.map(series))
-        (self._q,), (self._f, k) = self._mapped.inputs, self._mapped.outputs
-        self._k = k.reshape(series, tangent.nnz_out(1))  # a view: K's nonzeros, state by state
+        self._tangent, self.series = tangent, series
+        affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        self._cores = max(1, min(series, affinity))
+        self._maps: dict[int, BufferedFunction] = {}
+
+    def _mapped(self, size: int) -> BufferedFunction:
+        if size not in self._maps:
+            cores = min(size, self._cores)
+            self._maps[size] = BufferedFunction(
+                self._tangent.map(size, "thread", cores) if cores > 1 else self._tangent.map(size))
+        return self._maps[size]
 
     def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        self._q[...] = q
-        self._mapped.evaluate()
-        return self._f.copy(), self._k.copy()
+        s = len(q)
+        if not 1 <= s <= self.series:
+            raise ValueError(f"BatchTangent takes 1 to {self.series} states, got {s}")
+        mapped = self._mapped(min(self.series, -(-s // self._cores) * self._cores))
+        (states,), (f_int, k) = mapped.inputs, mapped.outputs
+        states[:s], states[s:] = q, 0.0
+        mapped.evaluate()
+        return f_int[:s].copy(), k.reshape(len(states), -1)[:s].copy()

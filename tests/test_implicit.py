@@ -6,11 +6,12 @@ import casadi as ca
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.sparse as sp
 from scipy.integrate import solve_ivp
 
 from llnn_sym import get_system
 from llnn_sym.errors import SimulationError
-from llnn_sym.implicit import DEFAULT_RHO_INF, GeneralizedAlpha, integrate_implicit
+from llnn_sym.implicit import DEFAULT_RHO_INF, GeneralizedAlpha, _Banded, integrate_implicit
 from llnn_sym.mechanics import ConstantDamping, MechanicalSystem
 from llnn_sym.structural import ConstantMassForm
 from llnn_sym.systems import Beam
@@ -238,3 +239,32 @@ def test_batch_tangent_on_threads_equals_each_state_alone():
         f_j, K_j = system.tangent_function(q[j])
         np.testing.assert_array_equal(f[j], np.array(f_j).ravel())
         np.testing.assert_array_equal(k[j], np.array(K_j.nonzeros()))
+    for s in (1, 2, 3):  # fewer states: the same rows
+        f_s, k_s = tangent(q[:s])
+        np.testing.assert_array_equal(f_s, f[:s])
+        np.testing.assert_array_equal(k_s, k[:s])
+    with pytest.raises(ValueError, match="1 to 5 states"):
+        tangent(np.zeros((6, system.n)))
+
+
+@pytest.mark.parametrize("shift", [0.0, -1.5], ids=["positive definite", "indefinite (banded LU)"])
+def test_banded_solve_against_a_dense_solve(shift):
+    """_Banded.solve of two series equals numpy's dense solve of each block, also when a block
+    is not positive definite (base + K with K's eigenvalues shifted below -base)."""
+    system = get_system("beam-17")
+    form = ConstantMassForm.from_system(system)
+    banded = _Banded(form)
+    rng = np.random.default_rng(1)
+    _, k_values = form.batch_tangent(2)(rng.normal(scale=1e-3, size=(2, system.n)))
+    K0 = form.linear_stiffness.toarray()
+    scale = np.abs(K0).max()
+    base_matrix = form.M * (scale / np.abs(form.M).max()) + sp.eye(system.n) * (shift * scale)
+    rhs = rng.normal(size=(2, system.n))
+    x = banded.solve(banded.band(base_matrix), k_values, rhs)
+    rows, cols = form.tangent_sparsity
+    for j in range(2):
+        A = base_matrix.toarray()
+        np.add.at(A, (rows, cols), k_values[j])
+        if shift:
+            assert np.linalg.eigvalsh(A).min() < 0
+        np.testing.assert_allclose(x[j], np.linalg.solve(A, rhs[j]), rtol=1e-9, atol=1e-12 * np.abs(x[j]).max())
