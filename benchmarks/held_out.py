@@ -346,7 +346,7 @@ class Structure:
         """An initial state with a beam's axial DOFs in balance (a chain: unchanged)."""
         if self.beam is None:
             return q, qdot
-        q1, v1 = self.beam.condense_axial(q[None], qdot[None])
+        q1, v1 = self.beam.condense_axial(q[None], qdot[None], self.system.tangent_function)
         return q1[0], v1[0]
 
     def describe(self, x: float) -> str:

@@ -126,7 +126,7 @@ def generate_modal(system: MechanicalSystem, rec: ModalRecipe, S: int, seed: int
     q0 = shape0 * (initial * scale / np.where(peak > 0, peak, 1.0))[:, None]
     qdot0 = np.zeros_like(q0)
     if _is_beam(system) and rec.initial_level[1] > 0:
-        q0, qdot0 = beam_of(system).condense_axial(q0, qdot0)
+        q0, qdot0 = beam_of(system).condense_axial(q0, qdot0, system.tangent_function)
 
     amplitude = level * unit[None, :]  # (S, J)
 

@@ -236,18 +236,21 @@ class Beam:
         a, b = self.rayleigh
         return sp.csc_matrix(a * self.mass_matrix + b * self.linear_stiffness)
 
-    def condense_axial(self, q: np.ndarray, qdot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def condense_axial(self, q: np.ndarray, qdot: np.ndarray,
+                       tangent: ca.Function | None = None) -> tuple[np.ndarray, np.ndarray]:
         """States (S, n) with the axial DOFs in static balance with the transverse ones.
 
         V is quadratic in u, so u = argmin_u V(u, w, theta) is one exact Newton step
         K_uu du = -dV/du; the axial velocity follows by differentiating that balance,
         K_uu udot = -K_u,(w,theta) (wdot, thetadot). A displaced shape in the span of
         the bending modes is thus released without exciting the (stiff) axial modes.
+        ``tangent``: the beam system's ``tangent_function`` if one is built already
+        (default: :attr:`system`'s; building it takes ~2 s at n = 1000).
         """
         q, qdot = np.array(q, float), np.array(qdot, float)
         u = self.dofs("u")
         bending = np.setdiff1d(np.arange(self.n), u)
-        tangent = self.system.tangent_function
+        tangent = self.system.tangent_function if tangent is None else tangent
         for s in range(q.shape[0]):
             f_int, K = tangent(q[s])
             K = to_scipy(K)
@@ -331,9 +334,15 @@ class Beam:
 
 
 def beam_of(system: MechanicalSystem) -> Beam:
-    """The :class:`Beam` a beam system was built from (from its ``params``)."""
+    """The :class:`Beam` a beam system was built from (from its ``params``; one per process
+    for equal params, so that its matrices and modes are computed once)."""
     params = {k: v for k, v in system.params.items() if not k.startswith("rayleigh_")}
     try:
-        return Beam(**params)
+        return _beam(tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in params.items())))
     except TypeError:
         raise ValueError(f"{system.name} is not a finite-element beam") from None
+
+
+@functools.lru_cache(maxsize=8)
+def _beam(params: tuple) -> Beam:
+    return Beam(**dict(params))
