@@ -20,7 +20,7 @@ the SAME training split (``Dataset.split`` with the config's fraction and seed):
 and simulate every model on every held-out case (benchmarks/held_out.py, outside the
 training distribution of the entry's recipe) under the same force function, against one
 truth simulation per case: CVODES (rtol 1e-10, atol 1e-12) or, for the stiff FE beams, the
-energy-conserving AVF integrator (llnn_sym.implicit, :class:`Implicit`; ``--truth-check``
+generalized-alpha integrator (llnn_sym.implicit, :class:`Implicit`; ``--truth-check``
 adds its Richardson error estimate). The n-sized linearized model uses the truth's
 integrator; POD-Galerkin CVODES (BDF, rtol 1e-8, atol 1e-10); OpInf its own ``predict``
 (scipy solve_ivp, DOP853, or BDF on the stiff beams). Errors (llnn_sym.metrics):
@@ -102,7 +102,7 @@ def cvodes(system: MechanicalSystem, case: Case, tolerances=TRUTH_TOLERANCES):
 
 @dataclasses.dataclass(frozen=True)
 class Implicit:
-    """The truth integrator of a stiff FE model: llnn_sym.implicit (energy-conserving AVF).
+    """The truth integrator of a stiff FE model: llnn_sym.implicit (generalized-alpha).
 
     ``substeps`` steps per sample; Newton tolerance rtol 1e-10 x max|q| + ``atol`` (in the
     units of q: without an absolute floor the test fails on round-off when a nearly
@@ -184,7 +184,7 @@ BEAM_HELD_OUT = GlobalHeldOut(BEAM_RECIPE, point=0.35, level=35.0, band_factors=
 CHAIN_HELD_OUT = GlobalHeldOut(RECIPES["duffing-N"]["global"], point=1.0, level=0.3, band_factors=(1.2, 1.5),
                                slow_level=0.15, slow_factors=(0.2, 0.35), chirp_level=0.1, chirp=(0.5, 1.3),
                                static_peak=0.25, modal_peak=0.3)
-#: AVF steps per sample of the beams' truth (dt = T1 / 50; Richardson error estimates in
+#: generalized-alpha steps per sample of the beams' truth (dt = T1 / 50; Richardson error estimates in
 #: benchmarks/RESULTS.md), Newton atol 1e-12 m (1e-9 h)
 BEAM_TRUTH = Implicit(substeps=32, atol=1e-12)
 
@@ -454,7 +454,7 @@ def linear_entry(truth, spec: SystemSpec, score) -> dict:
 
 def _describe(integrator) -> str:
     if isinstance(integrator, Implicit):
-        return f"AVF (llnn_sym.implicit), {integrator.substeps} steps per sample, Newton atol {integrator.atol:g}"
+        return f"generalized-alpha (llnn_sym.implicit), {integrator.substeps} steps per sample, Newton atol {integrator.atol:g}"
     return "CVODES BDF, rtol 1e-10, atol 1e-12"
 
 
