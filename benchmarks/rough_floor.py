@@ -3,8 +3,8 @@
 The fitted L-LNN (training/configs/five_dof_fit.toml, trained here in seconds) and POD-Galerkin
 with the true physics on the same 4-mode POD basis of the training displacements, simulated
 from benchmarks/held_out.py's rough-decay start scaled by each factor, per-DOF e_q against the
-truth; ``ratio`` is each latent coordinate's largest |z| over the case divided by its largest
-|z| in the training data, ``goal`` whether every DOF is within issue 13's 1.25 x POD-Galerkin
+truth; ``ratio`` is each latent coordinate's largest |z - z(0)| over the case divided by its
+largest one in the training data (z(0): the equilibrium's), ``goal`` whether every DOF is within issue 13's 1.25 x POD-Galerkin
 + 0.01. The fitted quartic potential is known only where the data go.
 
     python benchmarks/rough_floor.py [--scales 1,0.5,0.2] [--json]
@@ -48,9 +48,10 @@ def measure(scales=(1.0, 0.5, 0.2, 0.1)) -> list[dict]:
         train(cfg, run, data=data, progress=False)
         rom = load_model(run)
     x = ca.SX.sym("x", truth.n)
-    E = np.array(ca.Function("encoder", [x], [rom.encoder(x)])(np.eye(truth.n)))  # (m, n), linear
+    encoder = ca.Function("encoder", [x], [rom.encoder(x)])
+    E = np.array(encoder(np.eye(truth.n))) - np.array(encoder(np.zeros(truth.n)))  # affine: z - z(0) = E q
     Q = train_split.q.reshape(-1, truth.n)
-    reach = np.abs(Q @ E.T).max(axis=0)
+    extent = np.abs(Q @ E.T).max(axis=0)
     galerkin = galerkin_rom(truth, pod_basis(Q, rom.m))
     rows = []
     for scale in scales:
@@ -58,7 +59,7 @@ def measure(scales=(1.0, 0.5, 0.2, 0.1)) -> list[dict]:
         q_true = cvodes(truth, scaled)[0]
         e_llnn = dof_errors(q_true, cvodes(rom, scaled, ROM_TOLERANCES)[0])
         e_pod = dof_errors(q_true, cvodes(galerkin, scaled, ROM_TOLERANCES)[0])
-        rows.append(dict(scale=scale, ratio=(np.abs(q_true @ E.T).max(axis=0) / reach).tolist(),
+        rows.append(dict(scale=scale, ratio=(np.abs(q_true @ E.T).max(axis=0) / extent).tolist(),
                          llnn=e_llnn.tolist(), pod_galerkin=e_pod.tolist(),
                          goal=bool(np.all(e_llnn <= 1.25 * e_pod + 0.01))))
     return rows

@@ -114,7 +114,8 @@ class GeneralizedAlpha:
 
 
 class _Banded:
-    """Block-diagonal banded systems: copies of one symmetric (n, n) pattern, one per series.
+    """Block-diagonal banded systems: copies of one symmetric (n, n) pattern, one per series
+    (M, C and K are symmetric: only their upper triangles are read).
 
     One block's upper band is an (n, bw + 1) array whose row j is column j of LAPACK's upper
     band storage (entry K[i, j], i <= j, at column bw + i - j): s blocks side by side are the
@@ -223,6 +224,8 @@ def integrate_implicit(
         raise ValueError("t must be a uniform grid (N,) with N >= 2")
     if int(substeps) != substeps or substeps < 1:
         raise ValueError(f"substeps must be a positive integer, got {substeps}")
+    if int(max_iterations) != max_iterations or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive integer, got {max_iterations}")
     S = q.shape[0]
     h = (t[1] - t[0]) / substeps
     am, af, gamma, beta = method.am, method.af, method.gamma, method.beta
@@ -243,8 +246,9 @@ def integrate_implicit(
             raise ValueError(f"force(t) must return an (S, n) = ({S}, {n}) array, got {f_ext.shape}")
         return f_ext
 
-    def check_finite(q1, step, time, it, rows):
-        finite = np.isfinite(step) & np.isfinite(q1).all(axis=1)
+    def check_finite(time, it, rows, *arrays):
+        """Raise naming the first series ``rows[i]`` with a non-finite entry in any (s, ...) array."""
+        finite = np.logical_and.reduce([np.isfinite(x).reshape(len(rows), -1).all(axis=1) for x in arrays])
         if not finite.all():
             raise SimulationError(
                 f"{form.system.name}: non-finite state at t = {time:.6g} in series "
@@ -282,9 +286,10 @@ def integrate_implicit(
             r, norm, f_int, k_live, a1, v1 = residual(q1, live)  # (S, n), then updated row by row
             iterations += 1
             for it in range(max_iterations):
+                check_finite(time, it, live, q1[live], r)  # before the solve, which would spread it
                 dq = -banded.solve(base, k_live, r)
                 step = np.abs(dq).max(axis=1)
-                check_finite(q1[live], step, time, it, live)
+                check_finite(time, it, live, step)
                 tolerance = atol + rtol * np.maximum(np.abs(q1[live]).max(axis=1), peak[live])
                 going = step > tolerance
                 if not going.any():

@@ -218,6 +218,14 @@ def test_failures_are_clear_errors():
     with pytest.raises(SimulationError, match="did not converge"):
         integrate_implicit(system, lambda tt: np.full((1, 5), 1e9), t, np.zeros((1, 5)),
                            np.zeros((1, 5)), max_iterations=2)
+    for bad in (1, 2):  # the series named is the one that failed, not the first of the batch
+        load = np.zeros((3, 5))
+        load[bad] = 1e9 if bad == 1 else 1e300
+        with pytest.raises(SimulationError, match=f"series {bad}"):
+            integrate_implicit(system, lambda tt: load, t, np.zeros((3, 5)), np.zeros((3, 5)), max_iterations=3)
+    with pytest.raises(ValueError, match="max_iterations must be a positive integer"):
+        integrate_implicit(system, lambda tt: np.zeros((1, 5)), t, np.zeros((1, 5)), np.zeros((1, 5)),
+                           max_iterations=0)
     with pytest.raises(ValueError, match=r"\(S, 5\)"):
         integrate_implicit(system, lambda tt: np.zeros((1, 5)), t, np.zeros(5), np.zeros(5))
     with pytest.raises(ValueError, match=r"rho_inf must be in \[0, 1\]"):
