@@ -40,7 +40,10 @@ errors of the truth projected on the ROM's own coordinates (the L-LNN: decode(en
 Galerkin ROMs: their basis or manifold), the best any ROM on those coordinates can do; and each
 system has ``own_pod_floor``, per case the errors of the case's OWN best m-dim subspace (the first m
 singular vectors of its truth q). A small own floor under a large projection error says that the
-training data's coordinates, not their number m, keep a ROM from the case.
+training data's coordinates, not their number m, keep a ROM from the case. Where the truth has a
+constant mass, the L-LNN's cases also have ``static_correction`` (row "llnn + R f"): the errors of
+its displacements plus the mode-acceleration correction R f of the truth's K(0)
+(llnn_sym.recovery: the quasi-static response of the modes its coordinates leave out).
 
     python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,qm-galerkin,opinf,linear]
                                [--config SYSTEM=PATH] [--m SYSTEM=M] [--evaluate [--run SYSTEM=PATH]]
@@ -347,10 +350,13 @@ def train_llnn(config: str, overrides: list[str], data_path: Path, run_dir: Path
     return dict(wall_s=wall, metrics=metrics, peak_rss_mb=usage.ru_maxrss / 1024)  # ru_maxrss: KiB
 
 
-def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -> dict:
+def llnn_entry(run: str, truth, cases, truth_runs, paper, trained: dict | None, keep) -> dict:
     """The L-LNN's CasADi rebuild (equal to the torch model to ~1e-15, see llnn export) on the
     cases, by CVODES BDF like POD-Galerkin: adaptive and stiff-safe, and much faster than
-    scipy's solve_ivp stepping the torch model."""
+    scipy's solve_ivp stepping the torch model. Per case also ``static_correction``: the errors
+    of q + R f, the mode-acceleration correction of the truth's K(0) (llnn_sym.recovery), where
+    the truth has a constant mass."""
+    from llnn_sym.recovery import StaticCorrection
     from llnn_sym.rom import rom_from_run
 
     run_dir = _resolve(run)
@@ -364,7 +370,19 @@ def llnn_entry(run: str, cases, truth_runs, paper, trained: dict | None, keep) -
                               wall_s=trained["wall_s"] if trained else None,
                               integrator="CVODES BDF, rtol 1e-8, atol 1e-10",
                               projection=projection_errors(rom.round_trip, truth_runs)))
-    return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep)
+    try:
+        correct = StaticCorrection(truth, rom)
+    except (ValueError, np.linalg.LinAlgError):  # no constant-mass form, or J0^T K0 J0 singular
+        correct = None
+
+    def corrected(case, q, q_true):
+        if correct is None or not np.isfinite(q).all():
+            return {}
+        q_c = q + correct(np.stack([np.asarray(case.force(t), float) for t in case.t]))
+        return dict(static_correction=dict(global_e_q=global_error(q_true, q_c), worst_active_e_q=_worst(q_true, q_c)))
+
+    return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep,
+                   corrected)
 
 
 def _resolve(run: str):
@@ -373,12 +391,14 @@ def _resolve(run: str):
     return resolve_run_dir(run)
 
 
-def _scored(entry: dict, simulate_case, cases, truth_runs, paper, keep=None) -> dict:
-    """``entry`` with the errors of ``simulate_case`` on every case; q of the case ``keep`` in "_q"."""
+def _scored(entry: dict, simulate_case, cases, truth_runs, paper, keep=None, more=None) -> dict:
+    """``entry`` with the errors of ``simulate_case`` on every case (and the fields of
+    ``more(case, q, q_true)``); q of the case ``keep`` in "_q"."""
     entry["cases"] = {}
     for name, case in cases.items():
         (q, v), seconds = timed(simulate_case, case)
-        entry["cases"][name] = dict(**_errors(*truth_runs[name], q, v), simulate_s=seconds)
+        entry["cases"][name] = dict(**_errors(*truth_runs[name], q, v), simulate_s=seconds,
+                                    **(more(case, q, truth_runs[name][0]) if more else {}))
         if name == keep:
             entry["_q"] = q
     if paper is not None:
@@ -518,7 +538,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
                 data.save(work / "data.npz")
                 run = work / "llnn"
                 trained = train_llnn(config, overrides, work / "data.npz", run)
-            out["models"].append(llnn_entry(str(run), cases, truth_runs, paper, trained, keep))
+            out["models"].append(llnn_entry(str(run), truth, cases, truth_runs, paper, trained, keep))
             continue
         key = model.replace("-", "_")
         jobs = [lambda size=size, key=key: baselines[key](size) for size in _sizes(m, args.floor)] \
@@ -568,6 +588,10 @@ def format_table(result: dict) -> str:
                 e = mdl["cases"].get(c)
                 cells.append("-" if e is None else f"{e['global_e_q']:.3g} / {e['worst_active_e_q']:.3g}")
             lines.append("| " + " | ".join(cells) + " |")
+            if any("static_correction" in e for e in mdl["cases"].values()):
+                fixed = [mdl["cases"].get(c, {}).get("static_correction") for c in case_names]
+                lines.append("| " + " | ".join([s["system"], f"{mdl['model']} + R f", "", "", "", ""] + [
+                    "-" if e is None else f"{e['global_e_q']:.3g} / {e['worst_active_e_q']:.3g}" for e in fixed]) + " |")
     lines += ["", "| system | truth | data (s) | truth integrator | truth (s) per case | truth peak / scale per case |",
               "|---|---|---|---|---|---|"]
     lines += [f"| {s['system']} | {s['truth']} ({s['data']['recipe']}, {s['data']['series']} series) | "
