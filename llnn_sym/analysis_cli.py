@@ -167,6 +167,11 @@ def add_simulate_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--truth", metavar="NAME",
                         help="also simulate truth:NAME (NAME may be FILE.py[:FACTORY], which runs that file) "
                              "and print Algorithm 2's relative errors")
+    parser.add_argument("--static-correction", action="store_true",
+                        help="add to a ROM's displacements the mode-acceleration static correction R f of the "
+                             "FE model (--truth, or the system the SPEC's folder records): the quasi-static "
+                             "response of the modes its coordinates leave out, for loads below their "
+                             "frequencies (llnn_sym.recovery)")
     parser.add_argument("--plot", metavar="FILE.png", help="plot q(t) and qdot(t)")
     parser.add_argument("--json", action="store_true", help="last line: t, y (and errors with --truth)")
 
@@ -226,6 +231,8 @@ def main_simulate(args) -> int:
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method,  # noqa: E731
                              rtol=args.rtol, atol=args.atol)
     traj = run(system)
+    if args.static_correction:
+        traj = _statically_corrected(args, system, traj)
     print(f"{system.name}: {case.name}, {case.t.size} samples to t = {case.t[-1]:g}, {args.method}")
     print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")
     out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
@@ -262,6 +269,29 @@ def main_simulate(args) -> int:
     if args.json:
         print(json.dumps(out))
     return 0
+
+
+def _statically_corrected(args, system, traj):
+    """``traj`` with R f of the FE model (--truth, or the SPEC's recorded system) added to q."""
+    import dataclasses
+
+    from .recovery import StaticCorrection
+    from .specs import recorded_system
+
+    if system.encoder is None:
+        raise UserError(f"--static-correction corrects a ROM's displacements; {args.spec} is a full-order model")
+    name = args.truth or ("" if args.spec.startswith("truth:") else recorded_system(args.spec))
+    if not name:
+        raise UserError(f"--static-correction needs the FE model: give --truth NAME ({args.spec} records none)")
+    fe = _truth(args) if args.truth else _load(f"truth:{name}")
+    try:
+        correct = StaticCorrection(fe, system)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise UserError(f"--static-correction with truth:{name}: {exc}") from None
+    y = traj.y.copy()
+    y[:, : system.n] += correct(traj.u)
+    print(f"q includes the static correction R f of truth:{name} (mode acceleration)")
+    return dataclasses.replace(traj, y=y)
 
 
 def _beam(args, system, truth):

@@ -55,3 +55,29 @@ def test_it_needs_a_rom_of_that_model(beam):
         StaticCorrection(truth, truth)
     with pytest.raises(ValueError, match="n = 48 physical DOFs"):
         StaticCorrection(get_system("beam-5"), rom)
+
+
+def test_llnn_simulate_adds_it_to_a_roms_displacements(capsys):
+    """--static-correction: q of the ROM plus R f of the system its folder records, at every sample;
+    a full-order model is refused."""
+    import json
+
+    from llnn_sym.cli import main as llnn
+    from llnn_sym.specs import load_model
+
+    argv = ["simulate", "pretrained:five-dof", "--force", "5=0.3*sin(0.5*t)", "--t-end", "2", "--json"]
+    assert llnn(argv) == 0
+    plain = np.array(json.loads(capsys.readouterr().out.strip().splitlines()[-1])["y"])
+    assert llnn(argv + ["--static-correction"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    fixed = np.array(json.loads(lines[-1])["y"])
+    assert any("static correction R f of truth:five-dof" in line for line in lines)
+    t = np.linspace(0, 2, 201)
+    u = np.zeros((t.size, 5))
+    u[:, 4] = 0.3 * np.sin(0.5 * t)
+    R_f = StaticCorrection(get_system("five-dof"), load_model("pretrained:five-dof"))(u)
+    assert np.abs(R_f).max() > 1e-5
+    np.testing.assert_allclose(fixed[:, :5] - plain[:, :5], R_f, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(fixed[:, 5:], plain[:, 5:])  # velocities as simulated
+    assert llnn(["simulate", "truth:five-dof", "--force", "5=1", "--t-end", "1", "--static-correction"]) == 2
+    assert "is a full-order model" in capsys.readouterr().err
