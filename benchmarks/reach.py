@@ -41,9 +41,9 @@ Galerkin ROMs: their basis or manifold), the best any ROM on those coordinates c
 system has ``own_pod_floor``, per case the errors of the case's OWN best m-dim subspace (the first m
 singular vectors of its truth q). A small own floor under a large projection error says that the
 training data's coordinates, not their number m, keep a ROM from the case. Where the truth has a
-constant mass, the L-LNN's cases also have ``static_correction`` (row "llnn + R f"): the errors of
-its displacements plus the mode-acceleration correction R f of the truth's K(0)
-(llnn_sym.recovery: the quasi-static response of the modes its coordinates leave out).
+constant mass, the cases of the L-LNN and the Galerkin ROMs also have ``static_correction`` (rows
+"MODEL + R f"): the errors of their displacements plus the mode-acceleration correction R f of the
+truth's K(0) (llnn_sym.recovery: the quasi-static response of the modes their coordinates leave out).
 
     python benchmarks/reach.py [--systems five-dof,beam-17,...] [--models llnn,pod-galerkin,qm-galerkin,opinf,linear]
                                [--config SYSTEM=PATH] [--m SYSTEM=M] [--evaluate [--run SYSTEM=PATH]]
@@ -80,6 +80,7 @@ from llnn_sym.integrate import simulate  # noqa: E402
 from llnn_sym.mechanics import MechanicalSystem  # noqa: E402
 from llnn_sym.metrics import global_error, worst_active_error  # noqa: E402
 from llnn_sym.pod import pod_basis  # noqa: E402
+from llnn_sym.recovery import StaticCorrection  # noqa: E402
 from llnn_sym.systems import get_system  # noqa: E402
 from training.config import load_config  # noqa: E402
 from training.datasets import RECIPES, _recipe, generate, smooth, system_mirror  # noqa: E402
@@ -353,10 +354,7 @@ def train_llnn(config: str, overrides: list[str], data_path: Path, run_dir: Path
 def llnn_entry(run: str, truth, cases, truth_runs, paper, trained: dict | None, keep) -> dict:
     """The L-LNN's CasADi rebuild (equal to the torch model to ~1e-15, see llnn export) on the
     cases, by CVODES BDF like POD-Galerkin: adaptive and stiff-safe, and much faster than
-    scipy's solve_ivp stepping the torch model. Per case also ``static_correction``: the errors
-    of q + R f, the mode-acceleration correction of the truth's K(0) (llnn_sym.recovery), where
-    the truth has a constant mass."""
-    from llnn_sym.recovery import StaticCorrection
+    scipy's solve_ivp stepping the torch model; per case also :func:`static_corrected`'s errors."""
     from llnn_sym.rom import rom_from_run
 
     run_dir = _resolve(run)
@@ -370,19 +368,24 @@ def llnn_entry(run: str, truth, cases, truth_runs, paper, trained: dict | None, 
                               wall_s=trained["wall_s"] if trained else None,
                               integrator="CVODES BDF, rtol 1e-8, atol 1e-10",
                               projection=projection_errors(rom.round_trip, truth_runs)))
+    return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep,
+                   static_corrected(truth, rom))
+
+
+def static_corrected(truth, rom):
+    """:func:`_scored`'s ``more`` for a ROM of a constant-mass truth: per case the errors of its
+    q + R f (llnn_sym.recovery) as ``static_correction``; None for any other truth."""
     try:
         correct = StaticCorrection(truth, rom)
     except (ValueError, np.linalg.LinAlgError):  # no constant-mass form, or J0^T K0 J0 singular
-        correct = None
+        return None
 
-    def corrected(case, q, q_true):
-        if correct is None or not np.isfinite(q).all():
+    def more(case, q, q_true):
+        if not np.isfinite(q).all():
             return {}
         q_c = q + correct(np.stack([np.asarray(case.force(t), float) for t in case.t]))
         return dict(static_correction=dict(global_e_q=global_error(q_true, q_c), worst_active_e_q=_worst(q_true, q_c)))
-
-    return _scored(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), cases, truth_runs, paper, keep,
-                   corrected)
+    return more
 
 
 def _resolve(run: str):
@@ -439,7 +442,7 @@ def galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
                  details=dict(pod_energy_captured=basis.captured(),
                               projection=projection_errors(lambda q: basis.reconstruct(basis.project(q)), truth_runs),
                               integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
-    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
+    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), static_corrected(truth, rom))
 
 
 def qm_galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
@@ -452,7 +455,7 @@ def qm_galerkin_entry(truth, train, m: int, truth_runs, score) -> dict:
                  details=dict(projection=projection_errors(lambda q: manifold.reconstruct(manifold.project(q)),
                                                            truth_runs),
                               integrator="CVODES BDF, rtol 1e-8, atol 1e-10"))
-    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)))
+    return score(entry, _guarded(lambda c: cvodes(rom, c, ROM_TOLERANCES)), static_corrected(truth, rom))
 
 
 def opinf_entry(truth, train, val, m: int, quick: bool, method: str, score) -> dict:
@@ -522,7 +525,7 @@ def run_system(name: str, spec: SystemSpec, args) -> dict:
     if paper is not None:
         out["paper_case"] = paper[0].description
     keep = spec.plot_case if args.plot else None
-    score = lambda entry, sim: _scored(entry, sim, cases, truth_runs, paper, keep)  # noqa: E731
+    score = lambda entry, sim, more=None: _scored(entry, sim, cases, truth_runs, paper, keep, more)  # noqa: E731
     baselines = dict(
         pod_galerkin=lambda size: galerkin_entry(truth, train, size, truth_runs, score),
         qm_galerkin=lambda size: qm_galerkin_entry(truth, train, size, truth_runs, score),

@@ -31,7 +31,7 @@ def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
     for entry in models.values():
         assert {"n", "m", "train_s", "peak_rss_mb"} <= set(entry)
         assert set(entry["cases"]) == set(system["cases"])
-        extra = {"static_correction"} if entry["model"] == "llnn" else set()  # the chain has a constant mass
+        extra = {"static_correction"} if entry["model"] != "linear" else set()  # the chain has a constant mass
         assert all(set(c) == CASE_KEYS | extra for c in entry["cases"].values())
         assert all(len(c["e_q"]) == 5 and max(c["e_q"]) >= c["worst_active_e_q"] for c in entry["cases"].values())
     assert models["llnn"]["peak_rss_mb"] > 50 and models["llnn"]["train_s"] > 0
@@ -41,8 +41,8 @@ def test_quick_json_schema_and_exact_galerkin_at_full_size(capsys):
     assert models["linear"]["cases"]["static-decay"]["global_e_q"] > 1e-2  # the cubic springs matter
     for floor in [system["own_pod_floor"], models["pod-galerkin"]["details"]["projection"]]:
         assert set(floor) == set(system["cases"]) and max(e["global_e_q"] for e in floor.values()) < 1e-10  # m = n
-    for c in models["llnn"]["cases"].values():  # m = n: no mode is left out, R f = 0
-        np.testing.assert_allclose(c["static_correction"]["global_e_q"], c["global_e_q"], rtol=1e-8)
+    for c in [*models["llnn"]["cases"].values(), *galerkin]:  # m = n: no mode is left out, R f = 0
+        np.testing.assert_allclose(c["static_correction"]["global_e_q"], c["global_e_q"], rtol=1e-8, atol=1e-12)
     llnn = models["llnn"]["details"]["projection"]  # two epochs: the network autoencoder is not yet an identity
     assert set(llnn) == set(system["cases"]) and all(np.isfinite(e["global_e_q"]) for e in llnn.values())
 
