@@ -4,8 +4,8 @@ The fitted L-LNN (training/configs/five_dof_fit.toml, trained here in seconds) a
 with the true physics on the same 4-mode POD basis of the training displacements, simulated
 from benchmarks/held_out.py's rough-decay start scaled by each factor, per-DOF e_q against the
 truth; ``ratio`` is each latent coordinate's largest |z - z(0)| over the case divided by its
-largest one in the training data (z(0): the equilibrium's), ``goal`` whether every DOF is within issue 13's 1.25 x POD-Galerkin
-+ 0.01. The fitted quartic potential is known only where the data go.
+largest one in the training data (z(0): the equilibrium's), ``goal`` whether every DOF is within
+issue 13's 1.25 x POD-Galerkin + 0.01. The fitted quartic potential is known only where the data go.
 
     python benchmarks/rough_floor.py [--scales 1,0.5,0.2] [--json]
 """

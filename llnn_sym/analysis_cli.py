@@ -230,9 +230,10 @@ def main_simulate(args) -> int:
         raise UserError(f"--rtol and --atol must be in (0, 1), got {args.rtol:g} and {args.atol:g}")
     run = lambda s: simulate(s, None, case.t, case.force, y0=(case.q0, case.qdot0), method=args.method,  # noqa: E731
                              rtol=args.rtol, atol=args.atol)
+    truth = _truth(args) if args.truth else None
     traj = run(system)
     if args.static_correction:
-        traj = _statically_corrected(args, system, traj)
+        traj = _statically_corrected(args, system, traj, truth)
     print(f"{system.name}: {case.name}, {case.t.size} samples to t = {case.t[-1]:g}, {args.method}")
     print(f"final q = {_vec(traj.q[-1])}  qdot = {_vec(traj.qdot[-1])}")
     out = {"t": traj.t.tolist(), "y": traj.y.tolist()}
@@ -241,9 +242,7 @@ def main_simulate(args) -> int:
         print(f"q0 is {100 * outside:.3g} % off the ROM's coordinates (|q0 - decode(encode(q0))| / |q0|)"
               + (": a part of the state no trajectory of the ROM reaches" if outside > Q0_WARN else ""))
     ref = None
-    truth = None
-    if args.truth:
-        truth = _truth(args)
+    if truth is not None:
         ref = run(truth)
         e_q, e_qd = relative_errors(traj, ref)
         print(f"relative errors vs truth:{args.truth} (Algorithm 2)")
@@ -271,8 +270,8 @@ def main_simulate(args) -> int:
     return 0
 
 
-def _statically_corrected(args, system, traj):
-    """``traj`` with R f of the FE model (--truth, or the SPEC's recorded system) added to q."""
+def _statically_corrected(args, system, traj, truth):
+    """``traj`` with R f of the FE model (``truth`` from --truth, or the SPEC's recorded system) added to q."""
     import dataclasses
 
     from .recovery import StaticCorrection
@@ -283,7 +282,7 @@ def _statically_corrected(args, system, traj):
     name = args.truth or ("" if args.spec.startswith("truth:") else recorded_system(args.spec))
     if not name:
         raise UserError(f"--static-correction needs the FE model: give --truth NAME ({args.spec} records none)")
-    fe = _truth(args) if args.truth else _load(f"truth:{name}")
+    fe = truth if truth is not None else _load(f"truth:{name}")
     try:
         correct = StaticCorrection(fe, system)
     except (ValueError, np.linalg.LinAlgError) as exc:

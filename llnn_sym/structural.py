@@ -164,9 +164,9 @@ class BatchTangent:
     so the result depends neither on the thread count nor on the other states: 1.47x on two idle
     cores for beam-335's 40 series, the larger part of its data generation). s states are
     evaluated by the map of the next multiple of the core count, at most S (made on first use;
-    the pad rows are zero states), so that a Newton solver pays only for its unconverged series. Row-major (s, k) numpy arrays are
-    column-major (k, s) CasADi matrices, read and written in place. The nonzeros of each K are
-    in the order of :attr:`ConstantMassForm.tangent_sparsity`.
+    the pad rows are zero states), so that a Newton solver pays only for its unconverged series.
+    Row-major (s, k) numpy arrays are column-major (k, s) CasADi matrices, read and written in
+    place. The nonzeros of each K are in the order of :attr:`ConstantMassForm.tangent_sparsity`.
     """
 
     def __init__(self, tangent: ca.Function, series: int):

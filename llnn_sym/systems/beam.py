@@ -338,16 +338,12 @@ def beam_of(system: MechanicalSystem) -> Beam:
     equal params, so that its matrices and modes are computed once: shared, not to be mutated."""
     params = {k: v for k, v in system.params.items() if not k.startswith("rayleigh_")}
     key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in params.items()))
-    try:
-        hash(key)
+    try:  # TypeError: params no Beam takes, or unhashable ones (no beam's)
+        return _beam(key)
     except TypeError:
         raise ValueError(f"{system.name} is not a finite-element beam") from None
-    return _beam(key, system.name)
 
 
 @functools.lru_cache(maxsize=8)
-def _beam(params: tuple, name: str) -> Beam:
-    try:
-        return Beam(**dict(params))
-    except TypeError:
-        raise ValueError(f"{name} is not a finite-element beam") from None
+def _beam(params: tuple) -> Beam:
+    return Beam(**dict(params))
