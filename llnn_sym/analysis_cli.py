@@ -275,16 +275,16 @@ def _statically_corrected(args, system, traj, truth):
     import dataclasses
 
     from .recovery import StaticCorrection
-    from .specs import recorded_system
+    from .specs import recorded_system, truth_for
 
     if system.encoder is None:
         raise UserError(f"--static-correction corrects a ROM's displacements; {args.spec} is a full-order model")
-    name = args.truth or ("" if args.spec.startswith("truth:") else recorded_system(args.spec))
-    if not name:
-        raise UserError(f"--static-correction needs the FE model: give --truth NAME ({args.spec} records none)")
-    fe = truth if truth is not None else _load(f"truth:{name}")
+    name = args.truth
+    if truth is None:  # the recorded system, never a recorded user file (a folder runs no code)
+        name = truth_for(None, recorded_system(args.spec), args.spec, "--truth")
+        truth = _load(f"truth:{name}")
     try:
-        correct = StaticCorrection(fe, system)
+        correct = StaticCorrection(truth, system)
     except (ValueError, np.linalg.LinAlgError) as exc:
         raise UserError(f"--static-correction with truth:{name}: {exc}") from None
     y = traj.y.copy()

@@ -81,3 +81,23 @@ def test_llnn_simulate_adds_it_to_a_roms_displacements(capsys):
     np.testing.assert_array_equal(fixed[:, 5:], plain[:, 5:])  # velocities as simulated
     assert llnn(["simulate", "truth:five-dof", "--force", "5=1", "--t-end", "1", "--static-correction"]) == 2
     assert "is a full-order model" in capsys.readouterr().err
+
+
+def test_the_static_correction_never_runs_a_user_file_a_folder_records(tmp_path, capsys):
+    """A run folder whose config records a user system file: --static-correction without --truth
+    refuses to import it (a folder runs no code), as --truth's own check does."""
+    import shutil
+
+    from llnn_sym.cli import main as llnn
+    from llnn_sym.specs import PRETRAINED_DIR
+
+    run = tmp_path / "run"
+    shutil.copytree(PRETRAINED_DIR / "five-dof", run)
+    marker = tmp_path / "ran"
+    (tmp_path / "evil.py").write_text(f"open({str(marker)!r}, 'w').close()\n")
+    config = (run / "config.toml").read_text()
+    (run / "config.toml").write_text(config.replace('system = "five-dof"', f'system = "{tmp_path / "evil.py"}:make"'))
+    code = llnn(["simulate", str(run), "--force", "5=0.1", "--t-end", "0.1", "--static-correction"])
+    err = capsys.readouterr().err
+    assert code == 2 and not marker.exists(), err
+    assert "running that file is your decision" in err
