@@ -5,11 +5,14 @@
 Exports the run twice (with and without the derivative units), measuring the wall
 time of code generation + compilation and the compiler's CPU time (user + system of
 the child processes, which a loaded machine inflates less than wall time), and the
-size of the sources and of the library. Then times, per call from Python, the
-Jacobian and the Hessian (of a fixed linear combination of ``ode``'s outputs)
-through ``casadi.external`` of the library against the same derivatives of the
-CasADi functions on CasADi's virtual machine (per-call CPU time of this thread), and
-checks they agree.
+size of the sources and of the library. Above ``llnn_sym.rom.FULL_JACOBIAN_MAX_N``
+physical DOFs, where the library leaves out ``jac_ode`` and ``jac_ode_implicit``, a third
+export puts them back ("with_full_jacobians", the library before that limit). Then times,
+per call from Python, the Jacobian of ``ode`` in [x; u], its Jacobian in [x; a] for one
+actuator (u = e_k a, k the middle DOF) and the Hessian (of a fixed linear combination of
+``ode``'s outputs) through ``casadi.external`` of each library against the same
+derivatives of the CasADi functions on CasADi's virtual machine (per-call CPU time of
+this thread), and checks they agree.
 """
 from __future__ import annotations
 
@@ -43,12 +46,20 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
 
     from export.folder import export_rom
+    from llnn_sym import rom as rom_module
     from llnn_sym.rom_folder import load_compiled, load_rom_folder
+    from llnn_sym.specs import resolve_run_dir
 
     tmp = Path(tempfile.mkdtemp(prefix="llnn-c-derivatives-"))
     report = {"run": args.run, "cflags": os.environ.get("CFLAGS", "default"), "cores": os.cpu_count(),
               "load_average": os.getloadavg()[0]}
-    for label, derivatives in (("with_derivatives", True), ("without_derivatives", False)):
+    variants = [("with_derivatives", True), ("without_derivatives", False)]
+    n = rom_module.read_model_config(resolve_run_dir(args.run)).n
+    if n > rom_module.FULL_JACOBIAN_MAX_N:
+        variants.insert(1, ("with_full_jacobians", True))
+    limit = rom_module.FULL_JACOBIAN_MAX_N
+    for label, derivatives in variants:
+        rom_module.FULL_JACOBIAN_MAX_N = n if label == "with_full_jacobians" else limit
         cpu, tic = children_cpu(), time.perf_counter()
         result = export_rom(args.run, tmp / label, derivatives=derivatives, progress=False)
         report[label] = {
@@ -60,22 +71,34 @@ def main(argv=None) -> dict:
             "command": result.c.command.split("; ")[0],
         }
         print(label, report[label], flush=True)
-    rom = tmp / "with_derivatives"
-    system, compiled = load_rom_folder(rom), load_compiled(rom, trust=True)  # its own export
-    x, u = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n)
+    rom_module.FULL_JACOBIAN_MAX_N = limit
+    system = load_rom_folder(tmp / "with_derivatives")
+    x, u, a = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n), ca.MX.sym("a")
+    actuator = ca.DM.zeros(system.n)
+    actuator[system.n // 2] = 1.0
     w = ca.DM(np.linspace(1.0, 2.0, 2 * system.m))
-    point = (np.array(system.lift(system.params["q_shift"], np.zeros(system.n))).ravel(), np.ones(system.n))
+    state = np.array(system.lift(system.params["q_shift"], np.zeros(system.n))).ravel()
+    points = {"jacobian": (state, np.ones(system.n)), "actuator_jacobian": (state, 1.0), "hessian": (state, np.ones(system.n))}
+    odes = {f"c_{label}": load_compiled(tmp / label, trust=True)["ode"]  # each its own export
+            for label, derivatives in variants if derivatives}
     timings = {}
-    for label, ode in (("c", compiled["ode"]), ("casadi_vm", system.ode)):
-        jac = ca.Function("jacobian_ode", [x, u], [ca.jacobian(ode(x, u), ca.vertcat(x, u))])
-        hess = ca.Function("hessian_ode", [x, u], [ca.hessian(ca.dot(w, ode(x, u)), ca.vertcat(x, u))[0]])
-        timings[label] = {"jacobian": (jac, np.array(jac(*point))), "hessian": (hess, np.array(hess(*point)))}
-    for kind in ("jacobian", "hessian"):
-        got, want = timings["c"][kind][1], timings["casadi_vm"][kind][1]
-        report[f"{kind}_relative_difference"] = float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
-        for label in ("c", "casadi_vm"):
+    for label, ode in (*odes.items(), ("casadi_vm", system.ode)):
+        timings[label] = {k: (f, np.array(f(*points[k]))) for k, f in {
+            "jacobian": ca.Function("jacobian_ode", [x, u], [ca.jacobian(ode(x, u), ca.vertcat(x, u))]),
+            "actuator_jacobian": ca.Function("actuator_jacobian_ode", [x, a],
+                                             [ca.jacobian(ode(x, actuator * a), ca.vertcat(x, a))]),
+            "hessian": ca.Function("hessian_ode", [x, u], [ca.hessian(ca.dot(w, ode(x, u)), ca.vertcat(x, u))[0]]),
+        }.items()}
+    for kind in points:
+        want = timings["casadi_vm"][kind][1]
+        for label in odes:
+            got = timings[label][kind][1]
+            report[f"{kind}_{label}_relative_difference"] = float(np.max(np.abs(got - want)) / np.max(np.abs(want)))
+        for label in timings:
             f = timings[label][kind][0]
-            report[f"{kind}_{label}_us"] = round(1e6 * best_time(lambda: f(*point), 200), 1)
+            call = lambda: f(*points[kind])  # noqa: E731
+            once = best_time(call, 1, repeat=1)
+            report[f"{kind}_{label}_us"] = round(1e6 * best_time(call, max(1, min(200, int(0.2 / once)))), 1)
     for key, value in report.items():
         print(f"{key:32s} {value}")
     if args.json:

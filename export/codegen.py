@@ -272,8 +272,8 @@ class CBuild:
         The units of the derivative functions, one per differentiated function.
     batch_source, batch_header : Path or None
         The unit ``NAME_batch.c`` of the batched functions (``llnn_sym.batched``), if any.
-    derivatives : dict of str to int
-        The highest derivative order in the library, per function.
+    derivatives : dict of str to list of str
+        The derivative functions in the library (prefixes ``jac``, ``fwd1``, ...), per function.
     """
 
     source: Path
@@ -322,9 +322,9 @@ def generate_c(
 
     With ``tune``, the dense product kernel is replaced and the elementwise loops are fused (see the
     module docstring).
-    ``derivatives`` maps names of ``functions`` to the derivative order (1 or 2) the
-    library carries for them (:func:`llnn_sym.rom.derivative_functions`), each in its own unit
-    ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
+    ``derivatives`` maps names of ``functions`` to the derivative functions the library carries
+    for them (prefixes such as ``jac``, ``fwd1``: :func:`llnn_sym.rom.derivative_functions`),
+    each function's in its own unit ``NAME_F_derivatives.c``. ``batched`` functions (``llnn_sym.batched``) go into the unit
     ``NAME_batch.c`` of the same library.
 
     Raises
@@ -339,8 +339,8 @@ def generate_c(
     if unknown:
         raise ValueError(f"derivatives of {', '.join(unknown)} asked for, but no such function is generated")
     source, header = _write_unit(functions.values(), c_dir, name, tune)
-    units = [_write_unit(derivative_functions(functions[f], order), c_dir, f"{name}_{f}_derivatives", tune)
-             for f, order in derivatives.items()]
+    units = [_write_unit(derivative_functions(functions[f], kinds), c_dir, f"{name}_{f}_derivatives", tune)
+             for f, kinds in derivatives.items()]
     parts = dict(derivative_sources=tuple(s for s, _ in units), derivative_headers=tuple(h for _, h in units),
                  derivatives=derivatives)
     if batched:

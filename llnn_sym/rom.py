@@ -71,16 +71,30 @@ DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_
 #: above this many physical DOFs the library leaves out force_q's derivatives: its Jacobian is
 #: n x 3n (3 million entries at n = 1002: a 48 MB C file that gcc had not compiled after 25 min)
 FORCE_Q_DERIVATIVES_MAX_N = 200
+#: above this many physical DOFs the library carries no full Jacobian of the functions that take the
+#: n-sized force u (``jac_ode``, ``jac_ode_implicit``): at n = 1002, m = 8 they were 26 of gcc's 36 s
+#: wall; CasADi then forms Jacobians from ``fwd1_F`` / ``adj1_F``, as fast for a few input columns
+#: (an actuator's; benchmarks/RESULTS.md, "Export at n = 1002") and 1.7x slower for all n of them
+FULL_JACOBIAN_MAX_N = 200
+#: the derivative functions of a function F, by prefix: (order, how it is made from F), under the
+#: names ``casadi.external`` looks up: ``jac_F``, ``fwd1_F``, ``adj1_F``, ``fwd1_adj1_F``
+DERIVATIVE_MAKERS = {"jac": (1, lambda f: f.jacobian()), "fwd1": (1, lambda f: f.forward(1)),
+                     "adj1": (1, lambda f: f.reverse(1)), "fwd1_adj1": (2, lambda f: f.reverse(1).forward(1))}
 
 
-def library_derivatives(n: int) -> dict[str, int]:
-    """The derivative orders the C library of a ROM with n physical DOFs carries: :data:`DERIVATIVES`,
-    without ``force_q`` above :data:`FORCE_Q_DERIVATIVES_MAX_N`."""
-    return {k: v for k, v in DERIVATIVES.items() if k != "force_q" or n <= FORCE_Q_DERIVATIVES_MAX_N}
-#: (order, how it is made from F) of each derivative function of a function F, under the names
-#: ``casadi.external`` looks up: ``jac_F``, ``fwd1_F``, ``adj1_F``, ``fwd1_adj1_F``
-DERIVATIVE_MAKERS = ((1, lambda f: f.jacobian()), (1, lambda f: f.forward(1)), (1, lambda f: f.reverse(1)),
-                     (2, lambda f: f.reverse(1).forward(1)))
+def library_derivatives(n: int) -> dict[str, list[str]]:
+    """The derivative functions (prefixes of :data:`DERIVATIVE_MAKERS`) the C library of a ROM with n
+    physical DOFs carries, per function: those of :data:`DERIVATIVES`' orders, without ``force_q``'s
+    above :data:`FORCE_Q_DERIVATIVES_MAX_N` and the full Jacobians of ``ode`` and ``ode_implicit``
+    above :data:`FULL_JACOBIAN_MAX_N`."""
+    out = {}
+    for name, order in DERIVATIVES.items():
+        if name == "force_q" and n > FORCE_Q_DERIVATIVES_MAX_N:
+            continue
+        wide = name in ("ode", "ode_implicit") and n > FULL_JACOBIAN_MAX_N
+        out[name] = [k for k, (level, _) in DERIVATIVE_MAKERS.items() if level <= order and not (wide and k == "jac")]
+    return out
+
 
 ROM_FILE = "rom.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -396,17 +410,19 @@ ATTRIBUTES: dict[str, str] = {
 }
 
 
-def derivative_functions(f: ca.Function, order: int) -> list[ca.Function]:
-    """The derivatives of ``f`` that ``casadi.external`` finds by name, up to ``order``.
+def derivative_functions(f: ca.Function, kinds) -> list[ca.Function]:
+    """The derivatives of ``f`` that ``casadi.external`` finds by name, of the ``kinds`` given
+    (prefixes of :data:`DERIVATIVE_MAKERS`).
 
-    Order 1: ``jac_F`` (the full Jacobian), ``fwd1_F`` and ``adj1_F`` (one forward,
-    one reverse direction; CasADi maps them for more directions). Order 2 adds
-    ``fwd1_adj1_F``, the forward derivative of the reverse one: the second order
-    that ``casadi.hessian``, ``jacobian`` of a gradient and IPOPT's exact Hessian use.
+    ``jac_F`` is the full Jacobian, ``fwd1_F`` and ``adj1_F`` one forward and one reverse
+    direction (CasADi maps them for more directions, and forms a Jacobian from them where
+    ``jac_F`` is missing); ``fwd1_adj1_F``, the forward derivative of the reverse one, is the
+    second order that ``casadi.hessian``, ``jacobian`` of a gradient and IPOPT's exact Hessian use.
     """
-    if order not in (1, 2):
-        raise ValueError(f"derivative order {order!r}: expected 1 or 2")
-    return [make(f) for level, make in DERIVATIVE_MAKERS if level <= order]
+    unknown = sorted(set(kinds) - set(DERIVATIVE_MAKERS))
+    if unknown:
+        raise ValueError(f"derivative kinds {unknown}: expected some of {list(DERIVATIVE_MAKERS)}")
+    return [make(f) for kind, (_, make) in DERIVATIVE_MAKERS.items() if kind in kinds]
 
 
 def rom_functions(system: MechanicalSystem) -> dict[str, ca.Function]:

@@ -296,10 +296,10 @@ def compiled_system(rom_dir: str | Path, *, trust: bool = False) -> MechanicalSy
         Without ``trust``, if the cache has no library for this ROM and there is no C compiler.
     """
     system, path, compiled = _checked_library(Path(rom_dir), REBUILT_LIBRARY_RTOL, 16, trust, True)
-    for name, order in library_derivatives(system.n).items():
+    for name, kinds in library_derivatives(system.n).items():
         try:
             adjoint = compiled[name].reverse(1)
-            if order == 2:
+            if "fwd1_adj1" in kinds:
                 adjoint.forward(1)
         except RuntimeError:
             raise ModelFolderError(
@@ -330,7 +330,7 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
     for name, order in DERIVATIVES.items():
         primal, count = arguments[name], arguments[name][0].shape[1]
         values = _outputs(reference[name].map(count)(*primal))
-        for derive in (make for level, make in DERIVATIVE_MAKERS if level <= order):
+        for derive in (make for level, make in DERIVATIVE_MAKERS.values() if level <= order):
             try:
                 got = derive(compiled[name])
             except RuntimeError:  # "Derivatives cannot be calculated": not in the library

@@ -15,7 +15,8 @@ from export.codegen import compile_library, find_compiler
 from export.folder import export_rom
 from llnn_sym.architecture import ModelConfig
 from llnn_sym.errors import ModelFolderError
-from llnn_sym.rom import CONTRACT, DERIVATIVES, rom_from_run, rom_functions, write_random_run
+from llnn_sym import rom as rom_module
+from llnn_sym.rom import CONTRACT, DERIVATIVES, library_derivatives, rom_from_run, rom_functions, write_random_run
 from llnn_sym.rom_folder import compiled_system, load_compiled, load_rom_folder, sample_arguments
 
 pytestmark = pytest.mark.skipif(find_compiler() is None, reason="no C compiler")
@@ -64,13 +65,43 @@ def test_jacobians_and_hessians_of_the_external_functions_agree_with_casadi(expo
 def test_the_folder_records_and_export_verified_the_derivatives(exported):
     _, result = exported
     meta = json.loads((result.rom_dir / "rom.json").read_text())
-    assert meta["c"]["derivatives"] == DERIVATIVES
+    assert meta["c"]["derivatives"] == library_derivatives(3) == {f: ["jac", "fwd1", "adj1", "fwd1_adj1"][:3 + (o == 2)]
+                                                                 for f, o in DERIVATIVES.items()}
     assert [f"c/{s}" in meta["files"] for s in meta["c"]["derivative_sources"]] == [True] * len(DERIVATIVES)
     checked = meta["verification"]["library_max_relative_difference"]
     names = {f"{p}_{f}" for f in DERIVATIVES for p in ("jac", "fwd1", "adj1")}
     names |= {f"fwd1_adj1_{f}" for f, order in DERIVATIVES.items() if order == 2}
     assert names <= set(checked) and max(checked.values()) < 1e-12
-    assert (result.rom_dir / "c" / "rom_ode_derivatives.c").is_file() and result.c.derivatives == DERIVATIVES
+    assert (result.rom_dir / "c" / "rom_ode_derivatives.c").is_file() and result.c.derivatives == library_derivatives(3)
+
+
+def test_above_the_size_limit_the_library_has_no_full_jacobian_of_ode_and_casadi_forms_it(tmp_path, monkeypatch):
+    """Above FULL_JACOBIAN_MAX_N the library leaves out jac_ode and jac_ode_implicit (their C is most
+    of the compile at n = 1002); the externals' Jacobians, formed by CasADi from fwd1 / adj1, still
+    agree with CasADi's own to 1e-12, and compiled_system accepts the library."""
+    run = write_random_run(tmp_path / "run", ModelConfig(n=3, m=2, **TINY), seed=5)
+    monkeypatch.setattr(rom_module, "FULL_JACOBIAN_MAX_N", 2)
+    monkeypatch.setenv("CFLAGS", "-O0")
+    result = export_rom(run, tmp_path / "rom", samples=8, progress=False, batch=0)
+    assert result.c.derivatives["ode"] == ["fwd1", "adj1", "fwd1_adj1"]
+    assert result.c.derivatives["ode_implicit"] == ["fwd1", "adj1"] and "jac" in result.c.derivatives["lift"]
+    library = str(result.c.library)
+    with pytest.raises(RuntimeError):
+        ca.external("jac_ode", library)
+    ca.external("fwd1_adj1_ode", library)  # the second order is there
+    reference, compiled = rom_functions(rom_from_run(run)), compiled_system(result.rom_dir, trust=True)
+    points = _points(rom_from_run(run))
+    for name in ("ode", "ode_implicit"):
+        ins = [ca.MX.sym(i, reference[name].size_in(k)) for k, i in enumerate(CONTRACT[name][0])]
+        z = ca.vertcat(*ins)
+        jac = lambda f: ca.Function("J", ins, [ca.jacobian(f(*ins), z)])  # noqa: E731
+        external = getattr(compiled, rom_module.ATTRIBUTES[name])
+        assert external.is_a("External"), name
+        got, want = jac(external), jac(reference[name])
+        for k in range(points[name][0].shape[1]):
+            args = [a[:, k] for a in points[name]]
+            g, r = np.array(got.call(args)[0]), np.array(want.call(args)[0])
+            assert np.max(np.abs(g - r)) <= 1e-12 * np.max(np.abs(r)), name
 
 
 def test_a_rebuilt_library_has_its_derivatives_checked(exported, tmp_path):
