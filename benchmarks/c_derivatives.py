@@ -59,9 +59,12 @@ def main(argv=None) -> dict:
         variants.insert(1, ("with_full_jacobians", True))
     limit = rom_module.FULL_JACOBIAN_MAX_N
     for label, derivatives in variants:
-        rom_module.FULL_JACOBIAN_MAX_N = n if label == "with_full_jacobians" else limit
         cpu, tic = children_cpu(), time.perf_counter()
-        result = export_rom(args.run, tmp / label, derivatives=derivatives, progress=False)
+        try:
+            rom_module.FULL_JACOBIAN_MAX_N = n if label == "with_full_jacobians" else limit
+            result = export_rom(args.run, tmp / label, derivatives=derivatives, progress=False)
+        finally:
+            rom_module.FULL_JACOBIAN_MAX_N = limit
         report[label] = {
             "codegen_compile_wall_s": round(result.seconds["codegen_compile"], 1),
             "compiler_cpu_s": round(children_cpu() - cpu, 1),
@@ -71,7 +74,6 @@ def main(argv=None) -> dict:
             "command": result.c.command.split("; ")[0],
         }
         print(label, report[label], flush=True)
-    rom_module.FULL_JACOBIAN_MAX_N = limit
     system = load_rom_folder(tmp / "with_derivatives")
     x, u, a = ca.MX.sym("x", 2 * system.m), ca.MX.sym("u", system.n), ca.MX.sym("a")
     actuator = ca.DM.zeros(system.n)
@@ -98,9 +100,9 @@ def main(argv=None) -> dict:
             f = timings[label][kind][0]
             call = lambda: f(*points[kind])  # noqa: E731
             once = best_time(call, 1, repeat=1)
-            report[f"{kind}_{label}_us"] = round(1e6 * best_time(call, max(1, min(200, int(0.2 / once)))), 1)
+            report[f"{kind}_{label}_us"] = round(1e6 * best_time(call, max(1, min(200, int(0.2 / max(once, 1e-9))))), 1)
     for key, value in report.items():
-        print(f"{key:32s} {value}")
+        print(f"{key:56s} {value}")
     if args.json:
         print(json.dumps(report))
     return report

@@ -6,10 +6,11 @@ header). With ``derivatives``, each differentiated function F gets a second unit
 ``NAME_F_derivatives.c`` (and ``.h``) with the derivative functions under the names
 ``casadi.external`` looks up (:func:`llnn_sym.rom.derivative_functions`): ``jac_F``, ``fwd1_F``,
 ``adj1_F`` and, at order 2, ``fwd1_adj1_F`` (forward over reverse, what ``hessian``
-and IPOPT's exact Hessian evaluate). The units are compiled side by side, one per
-core, and linked into the shared library ``libNAME.so`` that ``casadi.external``
-loads and C programs link; ``NAME.c`` alone still builds the functions without
-derivatives.
+and IPOPT's exact Hessian evaluate); which of them a ROM's library carries is
+:func:`llnn_sym.rom.library_derivatives` (no ``jac_ode``, ``jac_ode_implicit`` above
+n = 200). The units are compiled side by side, one per core, and linked into the
+shared library ``libNAME.so`` that ``casadi.external`` loads and C programs link;
+``NAME.c`` alone still builds the functions without derivatives.
 
 The networks' cost is in CasADi's dense matrix product kernel
 ``casadi_mtimes_dense``, whose generic loops accumulate into memory through a
@@ -34,7 +35,7 @@ import shlex
 import shutil
 import subprocess
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -315,7 +316,7 @@ def generate_c(
     name: str = "rom",
     compile: bool = True,
     tune: bool = True,
-    derivatives: Mapping[str, int] | None = None,
+    derivatives: Mapping[str, Sequence[str]] | None = None,
     batched: Mapping[str, ca.Function] | None = None,
 ) -> CBuild:
     """Write ``c_dir/NAME.c`` and ``NAME.h`` and, if a compiler exists, ``libNAME.so``.

@@ -33,7 +33,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import casadi as ca
@@ -64,7 +64,7 @@ CONTRACT: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "output": (("x",), ("y",)),
 }
 
-#: derivative orders of the exported C library (:func:`derivative_functions`):
+#: derivative orders of the exported C library (what it carries: :func:`library_derivatives`):
 #: first order of everything a simulation, an estimator or an optimizer differentiates,
 #: second order where an MPC's exact Hessian needs it (the dynamics and the decoded output)
 DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_q": 1, "lift": 1}
@@ -72,10 +72,11 @@ DERIVATIVES: dict[str, int] = {"ode": 2, "output": 2, "ode_implicit": 1, "force_
 #: n x 3n (3 million entries at n = 1002: a 48 MB C file that gcc had not compiled after 25 min)
 FORCE_Q_DERIVATIVES_MAX_N = 200
 #: above this many physical DOFs the library carries no full Jacobian of the functions that take the
-#: n-sized force u (``jac_ode``, ``jac_ode_implicit``): at n = 1002, m = 8 they were 26 of gcc's 36 s
-#: wall; CasADi then forms Jacobians from ``fwd1_F`` / ``adj1_F``, as fast for a few input columns
-#: (an actuator's; benchmarks/RESULTS.md, "Export at n = 1002") and 1.7x slower for all n of them
+#: n-sized force u (:data:`WIDE_INPUT_FUNCTIONS`): at n = 1002, m = 8 they took the compiler from 15
+#: to 65 s of CPU; CasADi then forms their Jacobians from ``fwd1_F`` / ``adj1_F``, as fast for a few
+#: input columns (an actuator's; benchmarks/RESULTS.md, "Export at n = 1002"), 1.7x slower for all n
 FULL_JACOBIAN_MAX_N = 200
+WIDE_INPUT_FUNCTIONS = ("ode", "ode_implicit")
 #: the derivative functions of a function F, by prefix: (order, how it is made from F), under the
 #: names ``casadi.external`` looks up: ``jac_F``, ``fwd1_F``, ``adj1_F``, ``fwd1_adj1_F``
 DERIVATIVE_MAKERS = {"jac": (1, lambda f: f.jacobian()), "fwd1": (1, lambda f: f.forward(1)),
@@ -91,8 +92,9 @@ def library_derivatives(n: int) -> dict[str, list[str]]:
     for name, order in DERIVATIVES.items():
         if name == "force_q" and n > FORCE_Q_DERIVATIVES_MAX_N:
             continue
-        wide = name in ("ode", "ode_implicit") and n > FULL_JACOBIAN_MAX_N
-        out[name] = [k for k, (level, _) in DERIVATIVE_MAKERS.items() if level <= order and not (wide and k == "jac")]
+        no_jacobian = name in WIDE_INPUT_FUNCTIONS and n > FULL_JACOBIAN_MAX_N
+        out[name] = [k for k, (level, _) in DERIVATIVE_MAKERS.items()
+                     if level <= order and not (no_jacobian and k == "jac")]
     return out
 
 
@@ -410,7 +412,7 @@ ATTRIBUTES: dict[str, str] = {
 }
 
 
-def derivative_functions(f: ca.Function, kinds) -> list[ca.Function]:
+def derivative_functions(f: ca.Function, kinds: Iterable[str]) -> list[ca.Function]:
     """The derivatives of ``f`` that ``casadi.external`` finds by name, of the ``kinds`` given
     (prefixes of :data:`DERIVATIVE_MAKERS`).
 

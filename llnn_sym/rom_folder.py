@@ -206,7 +206,7 @@ def load_compiled(rom_dir: str | Path, rtol: float = REBUILT_LIBRARY_RTOL, sampl
     By default the library is ours, never the folder's: C generated from the ROM rebuilt from
     the folder's data (:func:`load_rom_folder`), compiled into the per-user cache on first use
     (:func:`llnn_sym.library_cache.cached_library`; ``$LLNN_CACHE_DIR``, else
-    ``~/.cache/llnn-sym``), with the derivative functions of :data:`llnn_sym.rom.DERIVATIVES` if
+    ``~/.cache/llnn-sym``), with the derivative functions of :func:`llnn_sym.rom.library_derivatives` if
     ``derivatives`` (default: if the folder's export has them, rom.json's ``c.derivatives``) and
     the batched functions of rom.json's ``batch``. With ``trust=True`` it is the folder's own
     ``c/librom.so``: loading a library runs its code, so trust only folders you made.
@@ -317,9 +317,10 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
 
     For every function F of :data:`llnn_sym.rom.DERIVATIVES`: ``jac_F``, ``fwd1_F``,
     ``adj1_F`` and, where its order is 2, ``fwd1_adj1_F``, evaluated on the primal
-    ``arguments[F]`` (each (size, count)), their outputs, and random seeds. A
-    derivative CasADi cannot form from the library (one rebuilt from ``rom.c`` alone)
-    is skipped.
+    ``arguments[F]`` (each (size, count)), their outputs, and random seeds. A derivative
+    the library does not carry is skipped: one CasADi cannot form from it (a library
+    rebuilt from ``rom.c`` alone), and one it forms from others (``jac_ode`` above
+    :data:`llnn_sym.rom.FULL_JACOBIAN_MAX_N`, from the checked ``fwd1_ode``, ``adj1_ode``).
 
     Returns
     -------
@@ -334,6 +335,8 @@ def derivative_differences(compiled: dict[str, ca.Function], reference: dict[str
             try:
                 got = derive(compiled[name])
             except RuntimeError:  # "Derivatives cannot be calculated": not in the library
+                continue
+            if not got.is_a("External"):  # formed by CasADi from the library's other derivatives
                 continue
             want = derive(reference[name])
             # inputs: the primal ones, their outputs, then seeds (all vectors)

@@ -86,6 +86,9 @@ def test_above_the_size_limit_the_library_has_no_full_jacobian_of_ode_and_casadi
     assert result.c.derivatives["ode"] == ["fwd1", "adj1", "fwd1_adj1"]
     assert result.c.derivatives["ode_implicit"] == ["fwd1", "adj1"] and "jac" in result.c.derivatives["lift"]
     library = str(result.c.library)
+    checked = json.loads((result.rom_dir / "rom.json").read_text())["verification"]["library_max_relative_difference"]
+    assert {"fwd1_ode", "adj1_ode", "fwd1_adj1_ode", "fwd1_ode_implicit", "jac_lift"} <= set(checked)
+    assert not any(k.startswith("jac_") and "ode" in k for k in checked)  # only what the library carries
     with pytest.raises(RuntimeError):
         ca.external("jac_ode", library)
     ca.external("fwd1_adj1_ode", library)  # the second order is there
