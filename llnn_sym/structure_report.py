@@ -13,6 +13,9 @@ with the FE model on
 - static deflections under midspan point loads (:func:`llnn_sym.equilibria.equilibria`), from the
   linear range into the hardening one.
 
+Where the model is a ROM (an encoder and a decoder), the errors are also given with the
+mode-acceleration static correction R f added to its decoded q (:mod:`llnn_sym.recovery`).
+
 The truth is integrated by generalized-alpha (``simulate(method="auto")``), the ROM by cvodes.
 """
 from __future__ import annotations
@@ -27,6 +30,7 @@ from .equilibria import equilibria
 from .integrate import simulate
 from .linearize import linearize, modes
 from .mechanics import MechanicalSystem
+from .recovery import StaticCorrection
 from .metrics import global_error, worst_active_error
 from .structural import ConstantMassForm
 from .structure_plots import plot_deformation
@@ -99,13 +103,15 @@ def structure_sections(model: MechanicalSystem, truth: MechanicalSystem, beam: B
     P = unit_load(beam, form)
     load = P * beam.point_load(0.5)
     true_static = static_path(truth, load, STATIC_LEVELS)  # its 2 P entry is the release case's start
+    correct = StaticCorrection(truth, model) if model.encoder is not None and model.decoder is not None else None
+    errors = lambda true_q, q: [f"{global_error(true_q, q):.4f}", f"{worst_active_error(true_q, q):.4f}"]  # noqa: E731
     case_rows, figures, worst_global = [], [], 0.0
     for case in beam_cases(beam, form, P, true_static[STATIC_LEVELS.index(2.0)]):
         args = dict(t=case.t, u=case.force, y0=(case.q0, np.zeros(beam.n)))
         true, rom = simulate(truth, **args), simulate(model, **args)
-        g, w = global_error(true.q, rom.q), worst_active_error(true.q, rom.q)
-        worst_global = max(worst_global, g)
-        case_rows.append([case.name, escape(case.description), f"{g:.4f}", f"{w:.4f}"])
+        worst_global = max(worst_global, global_error(true.q, rom.q))
+        case_rows.append([case.name, escape(case.description), *errors(true.q, rom.q)]
+                         + (errors(true.q, rom.q + correct(case.force)) if correct else []))
         name = f"beam_{case.name}.png"
         plot_deformation(beam, out / name, case.t, rom.q, true.q, label="ROM", title=case.description)
         figures.append(f'<img src="{name}" alt="{case.name}">')
@@ -119,21 +125,31 @@ def structure_sections(model: MechanicalSystem, truth: MechanicalSystem, beam: B
     w_dofs, static_rows = beam.dofs("w"), []
     for level, true_q, rom_q in zip(STATIC_LEVELS, true_static, static_path(model, load, STATIC_LEVELS)):
         peak = float(np.max(np.abs(true_q[w_dofs])))
-        static_rows.append([f"{level * P:.3g}", f"{level:g} × linear h", f"{peak / beam.thickness:.4f}"] + (
-            [f"{np.max(np.abs(rom_q[w_dofs])) / beam.thickness:.4f}",
-             f"{global_error(true_q[None], rom_q[None]):.4f}"] if rom_q is not None else ["not found", ""]))
+        row = [f"{level * P:.3g}", f"{level:g} × linear h", f"{peak / beam.thickness:.4f}"]
+        if rom_q is None:
+            row += ["not found", ""] + ([""] if correct else [])
+        else:
+            fields = [rom_q] + ([rom_q + correct(level * load)] if correct else [])
+            row += [f"{np.max(np.abs(rom_q[w_dofs])) / beam.thickness:.4f}"]
+            row += [f"{global_error(true_q[None], q[None]):.4f}" for q in fields]
+        static_rows.append(row)
     note = (f"{beam.name}: {beam.n} FE DOFs, the ROM m = {m}. Cases {PERIODS} first periods long "
             f"({SAMPLES_PER_PERIOD} samples per period); the FE model is integrated by generalized-alpha "
             "(T1 / 1600 steps), the ROM by cvodes, from the same physical state. Global e = "
             "‖Q − Q<sup>FE</sup>‖<sub>F</sub> / ‖Q<sup>FE</sup>‖<sub>F</sub>; worst active DOF: the largest "
-            "per-DOF e over the DOFs whose rms is at least 1 % of the largest. w is in thicknesses h.")
+            "per-DOF e over the DOFs whose rms is at least 1 % of the largest. w is in thicknesses h."
+            + (" + R f: the same with the mode-acceleration static correction of the modes the ROM leaves out "
+               "(R f = K0<sup>−1</sup>f − J0 (J0<sup>T</sup>K0 J0)<sup>−1</sup>J0<sup>T</sup>f, llnn_sym.recovery) "
+               "added to its q." if correct else ""))
+    plus = ["global e<sub>q</sub> + R f", "worst active e<sub>q</sub> + R f"] if correct else []
     body = (f'<section id="beam"><h2>The beam against its finite-element model</h2><p class="note">{note}</p>'
-            + table(["case", "what", "global e<sub>q</sub>", "worst active e<sub>q</sub>"], case_rows)
+            + table(["case", "what", "global e<sub>q</sub>", "worst active e<sub>q</sub>", *plus], case_rows)
             + "".join(figures)
             + "<h3>Linear modes at q = 0</h3>"
             + table(["mode", "ω FE (rad/s)", "ω ROM", "ROM / FE − 1", "ζ FE (Rayleigh)", "ζ ROM"], mode_rows)
             + "<h3>Static deflection under a midspan point load</h3>"
-            + table(["load (N)", "level", "peak w / h FE", "peak w / h ROM", "field e<sub>q</sub>"], static_rows)
+            + table(["load (N)", "level", "peak w / h FE", "peak w / h ROM", "field e<sub>q</sub>",
+                     *(["field e<sub>q</sub> + R f"] if correct else [])], static_rows)
             + "</section>")
     worst_mode = max(abs(rom_modes.wn[k] / omega[k] - 1) for k in range(len(mode_rows)))
     cards = (card("held-out error", f"{worst_global:.4f}", escape("global e_q, worst of the beam cases"))

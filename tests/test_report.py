@@ -153,5 +153,12 @@ def test_a_beam_gets_pictures_of_its_deformation_modes_and_static_deflections(tm
     assert section.count("× linear h") == len(STATIC_LEVELS)
     beam, form = beam_of(truth), ConstantMassForm.from_system(truth)
     P = unit_load(beam, form)
+    # the static correction's columns (a ROM: its columns + R f): nothing added without a load
+    # (release), the point loads' deflection the 4 modes miss otherwise (static field errors fall)
+    rows = {r[0]: [float(x) for x in re.findall(r"<td>(\d+\.\d+)</td>", r[1])]
+            for r in re.findall(r'<tr><td class="l">([^<]*)</td>(.*?)</tr>', section, re.S)}
+    assert rows["release"][:2] == rows["release"][2:] and rows["two-tone"][:2] != rows["two-tone"][2:]
+    static = [rows[f"{level * P:.3g}"] for level in STATIC_LEVELS]  # peak FE, peak ROM, field e, + R f
+    assert all(len(r) == 4 and r[3] < r[2] for r in static), static
     cases = beam_cases(beam, form, P, static_path(truth, P * beam.point_load(0.5), [2.0])[0])
     assert [c.name for c in cases] == ["release", "two-tone"] and np.abs(cases[0].q0).max() > 0
