@@ -30,8 +30,8 @@ from .equilibria import equilibria
 from .integrate import simulate
 from .linearize import linearize, modes
 from .mechanics import MechanicalSystem
-from .recovery import StaticCorrection
 from .metrics import global_error, worst_active_error
+from .recovery import StaticCorrection
 from .structural import ConstantMassForm
 from .structure_plots import plot_deformation
 from .systems.beam import Beam
